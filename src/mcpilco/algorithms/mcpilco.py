@@ -1,0 +1,292 @@
+"""The MC-PILCO trial loop: explore, then (fit model, optimise policy, execute) per trial.
+
+Every phase writes its files atomically into the run directory and then records one line in
+``metrics.jsonl``; :meth:`MCPILCO.run` skips the phases already recorded, so the same call both
+starts and resumes a run. Each phase draws its randomness from a generator seeded by
+``(seed, trial, phase)``, which makes a resumed run reach the same result as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+from mcpilco.config import ExperimentConfig
+from mcpilco.distributions import InitialDistribution
+from mcpilco.models.dynamics import MODELS, DynamicsModel, FitSettings, make_kernel_factory
+from mcpilco.optimize import OptimResult, optimize_policy
+from mcpilco.policies.exploration import RandomPolicy, SinusoidPolicy
+from mcpilco.policies.rbf import RBFPolicy
+from mcpilco.rollout import rollout
+from mcpilco.runs import RunDir
+from mcpilco.systems import make_system, success_fn
+from mcpilco.systems.base import System, Trajectory
+from mcpilco.costs import make_cost
+
+log = logging.getLogger(__name__)
+
+PHASE_IDS = {"explore": 0, "model": 1, "policy": 2, "execute": 3, "init": 4}
+Events = Callable[[str, dict[str, Any]], None]
+
+
+class MeasurementError(ValueError):
+    """Measured data of a trial hold NaN or Inf; the data stay on disk."""
+
+
+def phase_seed(seed: int, trial: int, phase: str) -> int:
+    return int(np.random.SeedSequence([seed, trial, PHASE_IDS[phase]]).generate_state(1)[0])
+
+
+def torch_generator(seed: int, device: torch.device) -> torch.Generator:
+    g = torch.Generator(device=device)
+    g.manual_seed(seed)
+    return g
+
+
+def _dtype(name: str) -> torch.dtype:
+    return {"float32": torch.float32, "float64": torch.float64}[name]
+
+
+class MCPILCO:
+    """One MC-PILCO experiment bound to a run directory.
+
+    Args:
+        cfg: The validated experiment config.
+        run: Its run directory (created or opened by the caller).
+        events: Optional observer ``events(kind, info)``; kinds are ``phase_start``,
+            ``optim_step`` and ``phase_end``. The CLI draws progress bars from them.
+    """
+
+    def __init__(self, cfg: ExperimentConfig, run: RunDir, events: Events | None = None) -> None:
+        self.cfg = cfg
+        self.run_dir = run
+        self.events = events or (lambda kind, info: None)
+        self.device = torch.device(cfg.device)
+        self.dtype = _dtype(cfg.dtype)
+        self.system: System = make_system(
+            cfg.system.name,
+            dt=cfg.system.dt,
+            u_max=cfg.system.u_max,
+            noise_std=cfg.system.noise_std,
+            params=cfg.system.params,
+        )
+        self.spec = self.system.spec
+        self.initial = InitialDistribution.from_config(cfg.initial, self.spec.dim)
+        self.cost_fn = make_cost(cfg.cost.name, **cfg.cost.params)
+        self.success = success_fn(cfg.success)
+        self.model = self._new_model()
+        self.policy = self._new_policy()
+
+    # -- construction ---------------------------------------------------------------------
+    def _new_model(self) -> DynamicsModel:
+        m = self.cfg.model
+        return MODELS[m.kind](
+            self.spec,
+            self.system.input_dim,
+            self.system.dt,
+            make_kernel_factory(m.kernel, m.poly_degree),
+            FitSettings(
+                optimizer=m.fit_optimizer,
+                iterations=m.fit_iterations,
+                lr=m.fit_lr,
+                noise_std_init=m.noise_std_init,
+                noise_std_min=m.noise_std_min,
+                sod=m.sod,
+                sod_threshold=m.sod_threshold,
+                sod_relative=m.sod_relative,
+            ),
+            dtype=self.dtype,
+            device=self.device,
+        )
+
+    def _new_policy(self) -> RBFPolicy:
+        p = self.cfg.policy
+        g = torch_generator(phase_seed(self.cfg.seed, 0, "init"), self.device)
+        policy = RBFPolicy(
+            self.spec,
+            self.system.input_dim,
+            u_max=self.system.u_max,
+            num_basis=p.num_basis,
+            lengthscale_init=p.lengthscale_init or 1.0,
+            centre_range=p.centre_range or None,
+            generator=g,
+            dtype=self.dtype,
+        )
+        return policy.to(self.device)
+
+    # -- trials ---------------------------------------------------------------------------
+    @property
+    def learning_trials(self) -> range:
+        e = self.cfg.exploration_trials
+        return range(e, e + self.cfg.trials)
+
+    def run(self) -> list[dict[str, Any]]:
+        """Run (or resume) every phase not yet finished; returns all metrics rows."""
+        torch.set_num_threads(self.cfg.threads)
+        done = self.run_dir.finished()
+        for trial in range(self.cfg.exploration_trials):
+            if (trial, "explore") not in done:
+                self._explore(trial)
+        for trial in self.learning_trials:
+            if (trial, "model") in done:
+                self._load_model(trial)
+            else:
+                self._fit_model(trial)
+            if (trial, "policy") in done:
+                self._load_policy(trial)
+            else:
+                self._optimise(trial)
+            if (trial, "execute") not in done:
+                self._execute(trial)
+        return self.run_dir.metrics()
+
+    def _start(self, trial: int, phase: str) -> float:
+        self.events("phase_start", {"trial": trial, "phase": phase})
+        log.info("trial %d: %s", trial, phase)
+        return time.perf_counter()
+
+    def _finish(self, row: dict[str, Any]) -> None:
+        self.run_dir.finish_phase(row)
+        self.events("phase_end", row)
+
+    def trajectories(self, upto: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Measured (states, inputs) of trials ``0 .. upto-1``."""
+        out = []
+        for k in range(upto):
+            d = self.run_dir.read_npz(f"trial_{k:03d}/data.npz")
+            out.append((d["states"], d["inputs"]))
+        return out
+
+    def _episode(self, trial: int, phase: str, act: Callable[[np.ndarray, int], np.ndarray]):
+        t0 = self._start(trial, phase)
+        rng = np.random.default_rng(phase_seed(self.cfg.seed, trial, phase))
+        x0 = self.initial.sample_np(rng)
+        steps = self.cfg.episode_steps
+        sys = self.system
+        states = np.full((steps + 1, self.spec.dim), np.nan)
+        true = np.full((steps + 1, self.spec.dim), np.nan)
+        inputs = np.full((steps, sys.input_dim), np.nan)
+        states[0] = sys.reset(x0, rng)
+        true[0] = sys.state
+        bad_step = None
+        for t in range(steps):
+            u = np.clip(np.asarray(act(states[t], t), dtype=float).reshape(-1), -sys.u_max,
+                        sys.u_max)
+            inputs[t] = u
+            states[t + 1] = sys.step(u, rng)
+            true[t + 1] = sys.state
+            if not np.isfinite(states[t + 1]).all():
+                bad_step = t + 1
+                break
+        traj = Trajectory(states=states, true_states=true, inputs=inputs,
+                          times=np.arange(steps + 1) * sys.dt)
+        rel = f"trial_{trial:03d}/data.npz"
+        self.run_dir.write_npz(rel, **traj.to_dict())
+        if bad_step is None:
+            bad = np.argwhere(~np.isfinite(states))
+            bad_step = int(bad[0, 0]) if bad.size else None
+        if bad_step is not None:
+            raise MeasurementError(
+                f"trial {trial}: measured state is not finite at time step {bad_step}; "
+                f"the trial's data are kept in {self.run_dir.path / rel}"
+            )
+        with torch.no_grad():
+            c = self.cost_fn(torch.as_tensor(true, dtype=torch.float64)[:, None, :])
+        cost = float(c.sum())
+        ok = bool(self.success(true, sys.dt)) if self.success else None
+        self._finish({
+            "trial": trial,
+            "phase": phase,
+            "seconds": time.perf_counter() - t0,
+            "cost": cost,
+            "success": ok,
+        })
+
+    def _explore(self, trial: int) -> None:
+        rng = np.random.default_rng(phase_seed(self.cfg.seed, trial, "init"))
+        if self.cfg.exploration == "random":
+            act = RandomPolicy(self.system.u_max, rng)
+        else:
+            act = SinusoidPolicy(self.system.u_max, dt=self.system.dt, rng=rng)
+        self._episode(trial, "explore", act)
+
+    def _fit_model(self, trial: int) -> None:
+        t0 = self._start(trial, "model")
+        if trial > self.cfg.exploration_trials:
+            # Warm start from the previous trial's hyper-parameters, as an uninterrupted run does.
+            self._load_model(trial - 1)
+        data = self.trajectories(trial)
+        trace = self.model.fit(data)
+        self.run_dir.write_torch(f"trial_{trial:03d}/model.pt", self.model.state_dict())
+        self._finish({
+            "trial": trial,
+            "phase": "model",
+            "seconds": time.perf_counter() - t0,
+            "transitions": int(sum(len(u) for _, u in data)),
+            "kept_points": self.model.num_points,
+            "loss": trace[-1] if trace else None,
+        })
+
+    def _load_model(self, trial: int) -> None:
+        self.model.load_state_dict(self.run_dir.read_torch(f"trial_{trial:03d}/model.pt"))
+
+    def _load_policy(self, trial: int) -> None:
+        state = self.run_dir.read_torch(f"trial_{trial:03d}/policy.pt")
+        self.policy.load_state_dict(state)
+
+    def _optimise(self, trial: int) -> None:
+        t0 = self._start(trial, "policy")
+        first = trial == self.cfg.exploration_trials
+        if not first:
+            self._load_policy(trial - 1)
+        g = torch_generator(phase_seed(self.cfg.seed, trial, "policy"), self.device)
+        oc = self.cfg.optim
+        res: OptimResult = optimize_policy(
+            self.model,
+            self.policy,
+            self.initial,
+            self.cost_fn,
+            self.cfg.episode_steps,
+            oc,
+            oc.max_steps_first if first else oc.max_steps,
+            g,
+            callback=lambda e: self.events("optim_step", {"trial": trial, **e}),
+        )
+        td = f"trial_{trial:03d}"
+        with torch.no_grad():
+            x0 = self.initial.sample(oc.particles_saved, g, dtype=self.dtype, device=self.device)
+            states, inputs = rollout(self.model, self.policy, x0, self.cfg.episode_steps, g)
+        self.run_dir.write_npz(f"{td}/particles.npz", states=states.cpu().numpy(),
+                               inputs=inputs.cpu().numpy())
+        self.run_dir.write_jsonl(f"{td}/optim.jsonl", res.trace)
+        self.run_dir.write_npz(f"{td}/policy.npz", **_flatten_export(self.policy.export()))
+        self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
+        costs = [e["cost"] for e in res.trace]
+        self._finish({
+            "trial": trial,
+            "phase": "policy",
+            "seconds": time.perf_counter() - t0,
+            "steps": res.steps,
+            "cost": costs[-1] if costs else None,
+            "stop_reason": res.stop_reason,
+            "nan_resamples": res.nan_resamples,
+            "reinitialisations": res.reinitialisations,
+        })
+
+    def _execute(self, trial: int) -> None:
+        self.policy.eval()
+        self._episode(trial, "execute", lambda x, t: self.policy.act(x))
+
+
+def _flatten_export(exported: dict[str, Any]) -> dict[str, np.ndarray]:
+    import json
+
+    arrays = {k: np.asarray(v) for k, v in exported.items() if isinstance(v, np.ndarray)}
+    meta = {k: v for k, v in exported.items() if not isinstance(v, np.ndarray)}
+    arrays["metadata"] = np.asarray(json.dumps(meta))
+    return arrays

@@ -1,0 +1,284 @@
+"""The ``mcpilco`` command line. It owns progress bars, tables and figures."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from mcpilco import config as config_mod
+from mcpilco.config import ConfigError, ExperimentConfig
+
+log = logging.getLogger("mcpilco")
+
+
+def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+    o: dict[str, Any] = {}
+    for name in ("seed", "trials", "device", "dtype", "threads"):
+        v = getattr(args, name, None)
+        if v is not None:
+            o[name] = v
+    if getattr(args, "particles", None) is not None:
+        o.setdefault("optim", {})["particles"] = args.particles
+    for item in getattr(args, "set", None) or []:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item!r}: expected FIELD=VALUE, e.g. optim.lr=0.005")
+        import tomllib
+
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw
+        d = o
+        parts = key.split(".")
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+        d[parts[-1]] = value
+    return o
+
+
+def _load_config(args: argparse.Namespace) -> ExperimentConfig:
+    source = args.config if args.config else args.preset
+    if source is None:
+        raise ConfigError(
+            f"name a preset ({', '.join(config_mod.preset_names())}) or give --config FILE"
+        )
+    return config_mod.load(source, _overrides(args))
+
+
+def _check_device(cfg: ExperimentConfig) -> None:
+    import torch
+
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device: {cfg.device!r} requested but no CUDA device is available")
+    if cfg.device == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError("device: 'mps' requested but MPS is not available")
+
+
+class _Progress:
+    """Turns trial-loop events into tqdm bars."""
+
+    def __init__(self, cfg: ExperimentConfig, quiet: bool) -> None:
+        self.cfg = cfg
+        self.quiet = quiet
+        self.bar = None
+
+    def __call__(self, kind: str, info: dict[str, Any]) -> None:
+        if self.quiet:
+            return
+        from tqdm import tqdm
+
+        if kind == "phase_start":
+            phase = info["phase"]
+            if phase == "policy":
+                total = (
+                    self.cfg.optim.max_steps_first
+                    if info["trial"] == self.cfg.exploration_trials
+                    else self.cfg.optim.max_steps
+                )
+                self.bar = tqdm(total=total, desc=f"trial {info['trial']} policy", leave=False,
+                                dynamic_ncols=True)
+            else:
+                tqdm.write(f"trial {info['trial']}: {phase} ...")
+        elif kind == "optim_step" and self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(cost=f"{info['cost']:.3f}", lr=f"{info['lr']:.4f}",
+                                 dropout=f"{info['dropout']:.3f}", refresh=False)
+        elif kind == "phase_end":
+            if self.bar is not None:
+                self.bar.close()
+                self.bar = None
+            tqdm.write("  " + _phase_line(info))
+
+
+def _phase_line(r: dict[str, Any]) -> str:
+    parts = [f"trial {r['trial']} {r['phase']}: {r['seconds']:.1f} s"]
+    if r["phase"] in ("explore", "execute"):
+        parts.append(f"cost {r['cost']:.2f}")
+        if r.get("success") is not None:
+            parts.append("success" if r["success"] else "no success")
+    elif r["phase"] == "model":
+        parts.append(f"{r['transitions']} transitions, kept {r['kept_points']}")
+    elif r["phase"] == "policy":
+        parts.append(f"{r['steps']} steps ({r['stop_reason']}), predicted cost {r['cost']:.2f}")
+    return ", ".join(parts)
+
+
+def summary_rows(metrics: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per trial: real cost, success and the time of each phase."""
+    by: dict[int, dict[str, Any]] = {}
+    for r in metrics:
+        row = by.setdefault(r["trial"], {"trial": r["trial"]})
+        row[f"{r['phase']}_s"] = r["seconds"]
+        if r["phase"] in ("explore", "execute"):
+            row["cost"] = r["cost"]
+            row["success"] = r.get("success")
+        if r["phase"] == "policy":
+            row["steps"] = r["steps"]
+    return [by[k] for k in sorted(by)]
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    head = ["trial", "cost", "success", "model s", "policy s", "steps", "run s"]
+    lines = [" | ".join(f"{h:>8}" for h in head)]
+    lines.append("-" * len(lines[0]))
+    for r in rows:
+        run_s = r.get("explore_s", r.get("execute_s"))
+
+        def f(v, fmt):
+            return f"{v:{fmt}}" if v is not None else "-"
+
+        cells = [
+            str(r["trial"]),
+            f(r.get("cost"), ".2f"),
+            {True: "yes", False: "no", None: "-"}[r.get("success")],
+            f(r.get("model_s"), ".1f"),
+            f(r.get("policy_s"), ".1f"),
+            f(r.get("steps"), "d"),
+            f(run_s, ".2f"),
+        ]
+        lines.append(" | ".join(f"{c:>8}" for c in cells))
+    return "\n".join(lines)
+
+
+def _finish_run(run_dir: Path, metrics: list[dict[str, Any]], quiet: bool) -> None:
+    from mcpilco.plots import save_run_figures
+
+    if not quiet:
+        print(format_table(summary_rows(metrics)))
+    figs = save_run_figures(run_dir)
+    if not quiet:
+        print(f"run directory: {run_dir}")
+        print(f"figures: {', '.join(str(p.relative_to(run_dir)) for p in figs)}")
+
+
+def _default_out(cfg: ExperimentConfig) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = Path("runs") / f"{cfg.name}-seed{cfg.seed}-{stamp}"
+    out, k = base, 1
+    while out.exists():
+        out = base.with_name(f"{base.name}-{k}")
+        k += 1
+    return out
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from mcpilco.algorithms.mcpilco import MCPILCO
+    from mcpilco.runs import RunDir
+
+    cfg = _load_config(args)
+    _check_device(cfg)
+    out = Path(args.out) if args.out else _default_out(cfg)
+    run = RunDir.create(out, config_mod.to_toml(cfg))
+    algo = MCPILCO(cfg, run, _Progress(cfg, args.quiet))
+    metrics = algo.run()
+    _finish_run(out, metrics, args.quiet)
+    return 0
+
+
+def cmd_resume(args: argparse.Namespace) -> int:
+    from mcpilco.algorithms.mcpilco import MCPILCO
+    from mcpilco.runs import RunDir
+
+    run = RunDir.open(Path(args.run_dir))
+    cfg = config_mod.load(run.path / "config.toml")
+    _check_device(cfg)
+    metrics = MCPILCO(cfg, run, _Progress(cfg, args.quiet)).run()
+    _finish_run(run.path, metrics, args.quiet)
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from mcpilco.evaluate import evaluate_run
+
+    res = evaluate_run(Path(args.run_dir), episodes=args.episodes, seed=args.seed,
+                       trial=args.trial)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"policy of trial {res['trial']}: {res['episodes']} episodes, success rate "
+              f"{res['success_rate']:.2f}, mean cost {res['mean_cost']:.2f}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from mcpilco.evaluate import export_run
+
+    paths = export_run(Path(args.run_dir), out=Path(args.out) if args.out else None,
+                       trial=args.trial)
+    for p in paths:
+        print(p)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mcpilco",
+        description="Data-efficient reinforcement learning with MC-PILCO.",
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run a preset or a config file from scratch")
+    r.add_argument("preset", nargs="?", help=f"one of: {', '.join(config_mod.preset_names())}")
+    r.add_argument("--config", help="a TOML config file instead of a preset")
+    r.add_argument("--seed", type=int)
+    r.add_argument("--trials", type=int, help="number of learning trials after exploration")
+    r.add_argument("--particles", type=int)
+    r.add_argument("--out", help="run directory (must not exist or be empty)")
+    r.add_argument("--device", help="cpu or cuda")
+    r.add_argument("--dtype", choices=["float32", "float64"])
+    r.add_argument("--threads", type=int, help="torch threads")
+    r.add_argument("--set", action="append", metavar="FIELD=VALUE",
+                   help="override any config field, e.g. --set optim.lr=0.005 (repeatable)")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress bars or table")
+    r.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("resume", help="continue a run from its last finished phase")
+    s.add_argument("run_dir")
+    s.add_argument("-q", "--quiet", action="store_true")
+    s.set_defaults(func=cmd_resume)
+
+    e = sub.add_parser("eval", help="run the learned policy N times on the system")
+    e.add_argument("run_dir")
+    e.add_argument("--episodes", type=int, default=10)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--trial", type=int, help="policy of this trial (default: the last)")
+    e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.set_defaults(func=cmd_eval)
+
+    x = sub.add_parser("export", help="write the learned policy in numpy/JSON deployment form")
+    x.add_argument("run_dir")
+    x.add_argument("--out", help="output folder (default: RUN_DIR/export)")
+    x.add_argument("--trial", type=int, help="policy of this trial (default: the last)")
+    x.set_defaults(func=cmd_export)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        print(f"mcpilco: config error: {e}", file=sys.stderr)
+        return 2
+    except (FileExistsError, FileNotFoundError, ValueError) as e:
+        print(f"mcpilco: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mcpilco: interrupted; continue with 'mcpilco resume RUN_DIR'", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""Evaluate and export the learned policy of a run directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mcpilco import config as config_mod
+from mcpilco.algorithms.mcpilco import MCPILCO
+from mcpilco.runs import RunDir
+
+
+def _last_policy_trial(run: RunDir, trial: int | None) -> int:
+    trials = sorted(t for t, phase in run.finished() if phase == "policy")
+    if not trials:
+        raise ValueError(f"{run.path}: no finished policy optimisation yet")
+    if trial is None:
+        return trials[-1]
+    if trial not in trials:
+        raise ValueError(f"{run.path}: trial {trial} has no policy; trials with one: {trials}")
+    return trial
+
+
+def load_run(run_dir: Path, trial: int | None = None) -> tuple[MCPILCO, int]:
+    """The experiment of ``run_dir`` with the policy of ``trial`` (default: the last) loaded."""
+    run = RunDir.open(run_dir)
+    cfg = config_mod.load(run.path / "config.toml")
+    algo = MCPILCO(cfg, run)
+    k = _last_policy_trial(run, trial)
+    algo.policy.load_state_dict(run.read_torch(f"trial_{k:03d}/policy.pt"))
+    algo.policy.eval()
+    return algo, k
+
+
+def evaluate_run(
+    run_dir: Path, episodes: int = 10, seed: int = 0, trial: int | None = None
+) -> dict[str, Any]:
+    """Run the learned policy ``episodes`` times from p(x0) on the system (no dropout).
+
+    Returns:
+        ``episodes``, ``success_rate``, ``mean_cost``, ``costs`` and ``trial``.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes: must be at least 1, got {episodes}")
+    algo, k = load_run(run_dir, trial)
+    rng = np.random.default_rng(seed)
+    sys, steps = algo.system, algo.cfg.episode_steps
+    costs, wins = [], []
+    for _ in range(episodes):
+        x = sys.reset(algo.initial.sample_np(rng), rng)
+        true = [sys.state]
+        for _t in range(steps):
+            x = sys.step(algo.policy.act(x), rng)
+            true.append(sys.state)
+        true = np.asarray(true)
+        with torch.no_grad():
+            c = algo.cost_fn(torch.as_tensor(true, dtype=torch.float64)[:, None, :])
+        costs.append(float(c.sum()))
+        wins.append(bool(algo.success(true, sys.dt)) if algo.success else False)
+    return {
+        "trial": k,
+        "episodes": episodes,
+        "success_rate": float(np.mean(wins)),
+        "mean_cost": float(np.mean(costs)),
+        "costs": costs,
+    }
+
+
+def export_run(run_dir: Path, out: Path | None = None, trial: int | None = None) -> list[Path]:
+    """Write the learned policy as ``policy.npz`` (numpy loader) and ``policy.json``."""
+    from mcpilco.deploy import save_policy, to_json
+
+    algo, _k = load_run(run_dir, trial)
+    out = Path(out) if out is not None else algo.run_dir.path / "export"
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out}: already exists and is not empty; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    exported = algo.policy.export()
+    npz, js = out / "policy.npz", out / "policy.json"
+    save_policy(npz, exported)
+    to_json(js, exported)
+    return [npz, js]

@@ -1,0 +1,324 @@
+"""GP dynamics models: delta-state and speed-integration.
+
+Both models feed the GPs with ``[spec.features(x), u]`` (angles as sin/cos) and differ in what
+the GPs predict:
+
+* :class:`DeltaStateModel`: one GP per state component, predicting ``x[t+1] - x[t]``.
+* :class:`SpeedIntegrationModel`: one GP per velocity, predicting its change
+  ``d = dq[t+1] - dq[t]``; then ``dq[t+1] = dq[t] + d`` and
+  ``q[t+1] = q[t] + Ts*dq[t] + Ts/2*d``.
+
+A model is fitted on any number of trajectories; :meth:`DynamicsModel.step` then propagates
+M particles through a reparameterised sample of the GP predictive distribution.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from mcpilco.gp.exact import ExactGP, Posterior
+from mcpilco.gp.kernels import Kernel, PolynomialKernel, SEKernel
+from mcpilco.gp.sod import select_subset
+from mcpilco.spec import StateSpec
+
+log = logging.getLogger(__name__)
+
+KernelFactory = Callable[[int, int, torch.Tensor], Kernel]
+"""``(input_dim, num_outputs, training_inputs [N, D]) -> Kernel``."""
+
+
+def make_kernel_factory(name: str, poly_degree: int = 2) -> KernelFactory:
+    """Kernel by name: ``se``, ``poly`` or ``se+poly``; SE lengthscales start at the data std."""
+    allowed = ("se", "poly", "se+poly")
+    if name not in allowed:
+        raise ValueError(f"kernel {name!r} is not known; choose one of {allowed}")
+
+    def factory(input_dim: int, num_outputs: int, X: torch.Tensor) -> Kernel:
+        parts: list[Kernel] = []
+        if "se" in name:
+            ls = X.std(dim=0).clamp_min(1e-2).expand(num_outputs, input_dim).clone()
+            parts.append(SEKernel(input_dim, num_outputs=num_outputs, lengthscale=ls))
+        if "poly" in name:
+            parts.append(PolynomialKernel(input_dim, degree=poly_degree, num_outputs=num_outputs))
+        k = parts[0]
+        for p in parts[1:]:
+            k = k + p
+        return k.to(dtype=X.dtype, device=X.device)
+
+    return factory
+
+
+@dataclass
+class FitSettings:
+    """How GP hyper-parameters are fitted and which data are kept."""
+
+    optimizer: str = "adam"
+    iterations: int = 1500
+    lr: float = 0.01
+    noise_std_init: float = 0.05
+    noise_std_min: float = 1e-3
+    sod: bool = True
+    sod_threshold: float = 0.5
+    sod_relative: bool = True
+
+
+def _check_array(name: str, a: np.ndarray, width: int, trial: int) -> None:
+    if a.ndim != 2 or a.shape[1] != width:
+        raise ValueError(
+            f"trajectory {trial}: {name} has shape {tuple(a.shape)}, expected (T, {width})"
+        )
+    bad = np.argwhere(~np.isfinite(a))
+    if bad.size:
+        r, c = bad[0]
+        raise ValueError(
+            f"trajectory {trial}: {name} has a non-finite value {a[r, c]} at time step {r}, "
+            f"column {c}"
+        )
+
+
+class DynamicsModel:
+    """Base class: GP inputs and data handling shared by both model kinds.
+
+    Args:
+        spec: State description.
+        input_dim: Number of inputs ``du``.
+        dt: Sampling time (used by speed integration).
+        kernel_factory: Builds the kernel for ``num_outputs`` GPs from the training inputs.
+        fit: Hyper-parameter fitting and subset-of-data settings.
+        dtype, device: Of every tensor the model creates.
+    """
+
+    kind = "base"
+
+    def __init__(
+        self,
+        spec: StateSpec,
+        input_dim: int,
+        dt: float,
+        kernel_factory: KernelFactory,
+        fit: FitSettings | None = None,
+        dtype: torch.dtype = torch.float64,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        self.spec = spec
+        self.input_dim = int(input_dim)
+        self.dt = float(dt)
+        self.kernel_factory = kernel_factory
+        self.settings = fit or FitSettings()
+        self.dtype = dtype
+        self.device = torch.device(device)
+        self.gp: ExactGP | None = None
+        self.posterior: Posterior | None = None
+        self.indices: list[torch.Tensor] | None = None
+        self.X: torch.Tensor | None = None
+        self.Y: torch.Tensor | None = None
+
+    # -- what the GPs predict -------------------------------------------------------------
+    @property
+    def num_outputs(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def gp_input_dim(self) -> int:
+        return self.spec.feature_dim + self.input_dim
+
+    def gp_inputs(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``[..., dx]``, ``[..., du]`` -> ``[..., feature_dim + du]``."""
+        return torch.cat([self.spec.features(x), u], dim=-1)
+
+    def targets(self, states: torch.Tensor) -> torch.Tensor:
+        """``[T+1, dx]`` -> ``[T, num_outputs]`` GP targets of consecutive states."""
+        raise NotImplementedError
+
+    def integrate(self, x: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        """Next state from the current state ``[M, dx]`` and GP outputs ``[M, num_outputs]``."""
+        raise NotImplementedError
+
+    # -- data and fitting -----------------------------------------------------------------
+    def dataset(
+        self, trajectories: Sequence[tuple[np.ndarray, np.ndarray]]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Stack ``(states [T+1, dx], inputs [T, du])`` pairs into GP data ``X [N, D], Y [N, B]``."""
+        if len(trajectories) == 0:
+            raise ValueError("trajectories: no data to fit the model on")
+        xs, ys = [], []
+        for i, (states, inputs) in enumerate(trajectories):
+            states = np.asarray(states, dtype=float)
+            inputs = np.asarray(inputs, dtype=float)
+            _check_array("states", states, self.spec.dim, i)
+            _check_array("inputs", inputs, self.input_dim, i)
+            if states.shape[0] != inputs.shape[0] + 1:
+                raise ValueError(
+                    f"trajectory {i}: {states.shape[0]} states need {states.shape[0] - 1} "
+                    f"inputs, got {inputs.shape[0]}"
+                )
+            s = torch.as_tensor(states, dtype=self.dtype, device=self.device)
+            u = torch.as_tensor(inputs, dtype=self.dtype, device=self.device)
+            xs.append(self.gp_inputs(s[:-1], u))
+            ys.append(self.targets(s))
+        X, Y = torch.cat(xs), torch.cat(ys)
+        if X.shape[0] == 0:
+            raise ValueError("trajectories: every trajectory is empty")
+        return X, Y
+
+    def fit(self, trajectories: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[float]:
+        """Fit the GPs on all trajectories, select the subset of data, build the posterior.
+
+        Hyper-parameters start from the previous fit when there was one (warm start).
+
+        Returns:
+            The trace of the negative log marginal likelihood.
+        """
+        X, Y = self.dataset(trajectories)
+        st = self.settings
+        if self.gp is None:
+            kernel = self.kernel_factory(self.gp_input_dim, self.num_outputs, X)
+            self.gp = ExactGP(
+                kernel, noise_std=st.noise_std_init, noise_std_min=st.noise_std_min
+            ).to(dtype=self.dtype, device=self.device)
+        self.gp.set_data(X, Y)
+        self.X, self.Y = X, Y
+        trace = self.gp.fit(optimizer=st.optimizer, iterations=st.iterations, lr=st.lr)
+        self._build_posterior()
+        log.info(
+            "model fitted on %d transitions, kept %s points, final loss %.4f",
+            X.shape[0],
+            self.num_points,
+            trace[-1] if trace else float("nan"),
+        )
+        return trace
+
+    def _build_posterior(self) -> None:
+        st = self.settings
+        assert self.gp is not None
+        with torch.no_grad():
+            self.indices = (
+                select_subset(self.gp, threshold=st.sod_threshold, relative=st.sod_relative)
+                if st.sod
+                else None
+            )
+        self.posterior = self.gp.posterior(self.indices)
+
+    @property
+    def num_points(self) -> list[int]:
+        return [] if self.posterior is None else list(self.posterior.num_points)
+
+    # -- prediction -----------------------------------------------------------------------
+    def predict(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Predictive mean and variance of the GP outputs for particles ``[M, dx]``, ``[M, du]``.
+
+        Returns:
+            ``mean [M, num_outputs]``, ``var [M, num_outputs]`` (latent function plus noise).
+        """
+        if self.posterior is None:
+            raise RuntimeError("the model has not been fitted")
+        if x.shape[-1] != self.spec.dim:
+            raise ValueError(f"x: width {x.shape[-1]}, expected {self.spec.dim}")
+        if u.shape[-1] != self.input_dim:
+            raise ValueError(f"u: width {u.shape[-1]}, expected {self.input_dim}")
+        return self.posterior.predict(self.gp_inputs(x, u), include_noise=True)
+
+    def step(self, x: torch.Tensor, u: torch.Tensor, eps: torch.Tensor | None) -> torch.Tensor:
+        """One reparameterised sample of the next state.
+
+        Args:
+            x: ``[M, dx]`` particles.
+            u: ``[M, du]`` inputs.
+            eps: ``[M, num_outputs]`` standard-normal noise; ``None`` gives the mean.
+
+        Returns:
+            ``[M, dx]`` next states, differentiable with respect to ``x`` and ``u``.
+        """
+        mean, var = self.predict(x, u)
+        d = mean if eps is None else mean + var.sqrt() * eps
+        return self.integrate(x, d)
+
+    # -- persistence ----------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        assert self.gp is not None
+        return {
+            "kind": self.kind,
+            "gp": self.gp.state_dict(),
+            "X": self.X.detach().cpu(),
+            "Y": self.Y.detach().cpu(),
+            "indices": None if self.indices is None else [i.cpu() for i in self.indices],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state["kind"] != self.kind:
+            raise ValueError(f"model file holds a {state['kind']!r} model, not {self.kind!r}")
+        X = state["X"].to(self.dtype).to(self.device)
+        Y = state["Y"].to(self.dtype).to(self.device)
+        kernel = self.kernel_factory(self.gp_input_dim, self.num_outputs, X)
+        self.gp = ExactGP(
+            kernel, noise_std=self.settings.noise_std_init, noise_std_min=self.settings.noise_std_min
+        ).to(dtype=self.dtype, device=self.device)
+        self.gp.set_data(X, Y)
+        self.X, self.Y = X, Y
+        self.gp.load_state_dict(state["gp"])
+        self.indices = (
+            None if state["indices"] is None else [i.to(self.device) for i in state["indices"]]
+        )
+        self.posterior = self.gp.posterior(self.indices)
+
+
+class DeltaStateModel(DynamicsModel):
+    """One GP per state component predicting ``x[t+1] - x[t]``."""
+
+    kind = "delta"
+
+    @property
+    def num_outputs(self) -> int:
+        return self.spec.dim
+
+    def targets(self, states: torch.Tensor) -> torch.Tensor:
+        return states[1:] - states[:-1]
+
+    def integrate(self, x: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        return x + d
+
+
+class SpeedIntegrationModel(DynamicsModel):
+    """One GP per velocity predicting its change; positions integrated from the velocities."""
+
+    kind = "speed"
+
+    def __init__(self, spec: StateSpec, *args: Any, **kwargs: Any) -> None:
+        if not spec.is_mechanical:
+            raise ValueError(
+                "speed-integration model: the state must consist of positions and their "
+                f"velocities; StateSpec has positions {spec.positions}, velocities "
+                f"{spec.velocities} for {spec.dim} components"
+            )
+        super().__init__(spec, *args, **kwargs)
+        self._q = list(spec.positions)
+        self._dq = list(spec.velocities)
+        # Scatter q and dq back to state order.
+        order = self._q + self._dq
+        self._inverse = [order.index(i) for i in range(spec.dim)]
+
+    @property
+    def num_outputs(self) -> int:
+        return len(self._dq)
+
+    def targets(self, states: torch.Tensor) -> torch.Tensor:
+        dq = states[:, self._dq]
+        return dq[1:] - dq[:-1]
+
+    def integrate(self, x: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        q, dq = x[..., self._q], x[..., self._dq]
+        q_next = q + self.dt * dq + (0.5 * self.dt) * d
+        dq_next = dq + d
+        return torch.cat([q_next, dq_next], dim=-1)[..., self._inverse]
+
+
+MODELS: dict[str, type[DynamicsModel]] = {
+    "delta": DeltaStateModel,
+    "speed": SpeedIntegrationModel,
+}

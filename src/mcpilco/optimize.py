@@ -1,0 +1,176 @@
+"""Policy optimisation: Adam on the Monte Carlo cost with the monitoring-signal schedule.
+
+The schedule follows the MC-PILCO journal paper. With ``d_j = J_j - J_{j-1}`` the difference of
+consecutive cost estimates, two exponential filters (``alpha_s``) track its mean ``m`` and its
+variance ``v``; the monitoring signal is ``m / sqrt(v)``. When ``|signal| < sigma_s`` for ``n_s``
+consecutive steps, and at least ``min_steps`` steps have been taken, the learning rate is halved
+(floor ``lr_min``), ``sigma_s`` halved (floor ``sigma_s_min``) and dropout lowered by
+``dropout_step``; when the learning rate already sits at its floor, optimisation stops.
+
+A non-finite cost is handled by drawing fresh particles (up to ``nan_retries`` times) and, when
+that does not help, by re-initialising the policy and Adam. Both are counted in the result.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from mcpilco.config import OptimConfig
+from mcpilco.distributions import InitialDistribution
+from mcpilco.models.dynamics import DynamicsModel
+from mcpilco.rollout import rollout
+
+log = logging.getLogger(__name__)
+
+CostFn = Callable[[torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class OptimResult:
+    """What one policy optimisation did.
+
+    ``trace`` holds one dict per step: ``step, cost, lr, dropout, signal``.
+    """
+
+    trace: list[dict[str, float]] = field(default_factory=list)
+    stop_reason: str = ""
+    nan_resamples: int = 0
+    reinitialisations: int = 0
+    seconds: float = 0.0
+
+    @property
+    def steps(self) -> int:
+        return len(self.trace)
+
+
+class MonitoringSchedule:
+    """The monitoring-signal schedule on its own, so that it can be tested and reused."""
+
+    def __init__(self, cfg: OptimConfig) -> None:
+        self.cfg = cfg
+        self.lr = cfg.lr
+        self.sigma_s = cfg.sigma_s
+        self.dropout = cfg.dropout
+        self.mean = 0.0
+        self.var = 0.0
+        self.prev: float | None = None
+        self.count = 0
+        self.steps = 0
+        self.signal = 0.0
+
+    def update(self, cost: float) -> bool:
+        """Feed one cost estimate; returns True when optimisation should stop."""
+        a = self.cfg.alpha_s
+        self.steps += 1
+        if self.prev is not None:
+            d = cost - self.prev
+            self.mean = a * self.mean + (1 - a) * d
+            self.var = a * self.var + (1 - a) * (d - self.mean) ** 2
+            self.signal = self.mean / math.sqrt(self.var) if self.var > 0 else 0.0
+            self.count = self.count + 1 if abs(self.signal) < self.sigma_s else 0
+        self.prev = cost
+        if self.steps >= self.cfg.min_steps and self.count >= self.cfg.n_s:
+            if self.lr <= self.cfg.lr_min:
+                return True
+            self.lr = max(self.lr / 2, self.cfg.lr_min)
+            self.sigma_s = max(self.sigma_s / 2, self.cfg.sigma_s_min)
+            self.dropout = max(self.dropout - self.cfg.dropout_step, 0.0)
+            self.count = 0
+            log.debug("schedule: lr %.4g, sigma_s %.4g, dropout %.3g", self.lr, self.sigma_s,
+                      self.dropout)
+        return False
+
+
+def expected_cost(states: torch.Tensor, cost_fn: CostFn) -> torch.Tensor:
+    """J = sum over t of the particle mean of c(x_t) for ``states [T+1, M, dx]``."""
+    return cost_fn(states).mean(dim=1).sum()
+
+
+def optimize_policy(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    initial: InitialDistribution,
+    cost_fn: CostFn,
+    horizon: int,
+    cfg: OptimConfig,
+    max_steps: int,
+    generator: torch.Generator,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+) -> OptimResult:
+    """Optimise ``policy`` in place on the model's particle rollouts.
+
+    Args:
+        model: A fitted dynamics model.
+        policy: Differentiable policy with ``reinitialize(generator)``.
+        initial: p(x0) for the particles.
+        cost_fn: ``[T+1, M, dx] -> [T+1, M]``.
+        horizon: Steps per rollout.
+        cfg: Optimisation settings.
+        max_steps: Upper bound on the number of Adam steps.
+        generator: Randomness of particles, model samples and dropout masks.
+        callback: Called after every step with that step's trace entry.
+    """
+    t0 = time.perf_counter()
+    dtype = next(policy.parameters()).dtype
+    device = next(policy.parameters()).device
+    sched = MonitoringSchedule(cfg)
+    opt = torch.optim.Adam(policy.parameters(), lr=sched.lr)
+    res = OptimResult()
+    nan_streak = 0
+    policy.train()
+    while res.steps < max_steps:
+        x0 = initial.sample(cfg.particles, generator, dtype=dtype, device=device)
+        states, _ = rollout(model, policy, x0, horizon, generator, dropout=sched.dropout)
+        J = expected_cost(states, cost_fn)
+        if not torch.isfinite(J):
+            nan_streak += 1
+            res.nan_resamples += 1
+            if nan_streak > cfg.nan_retries:
+                log.warning("cost stayed non-finite %d times: re-initialising the policy",
+                            nan_streak)
+                policy.reinitialize(generator)
+                opt = torch.optim.Adam(policy.parameters(), lr=sched.lr)
+                res.reinitialisations += 1
+                nan_streak = 0
+                if res.reinitialisations > cfg.nan_retries:
+                    res.stop_reason = "non-finite cost after re-initialisation"
+                    break
+            continue
+        nan_streak = 0
+        opt.zero_grad(set_to_none=True)
+        J.backward()
+        grads_ok = all(
+            p.grad is None or bool(torch.isfinite(p.grad).all()) for p in policy.parameters()
+        )
+        if not grads_ok:
+            res.nan_resamples += 1
+            continue
+        opt.step()
+        cost = float(J.detach())
+        entry = {
+            "step": res.steps,
+            "cost": cost,
+            "lr": sched.lr,
+            "dropout": sched.dropout,
+            "signal": sched.signal,
+        }
+        res.trace.append(entry)
+        if callback is not None:
+            callback(entry)
+        if sched.update(cost):
+            res.stop_reason = "converged"
+            break
+        for g in opt.param_groups:
+            g["lr"] = sched.lr
+    else:
+        res.stop_reason = "max_steps"
+    policy.eval()
+    res.seconds = time.perf_counter() - t0
+    return res

@@ -1,0 +1,98 @@
+"""Figures drawn only from what a run wrote to its directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mcpilco.runs import RunDir
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _spec_names(run: RunDir) -> list[str]:
+    import tomllib
+
+    from mcpilco.systems import make_system
+
+    cfg = tomllib.loads((run.path / "config.toml").read_text())
+    sysc = cfg["system"]
+    system = make_system(sysc["name"], dt=sysc["dt"], u_max=sysc["u_max"],
+                         noise_std=sysc["noise_std"], params=sysc.get("params", {}))
+    return list(system.spec.names)
+
+
+def save_run_figures(run_dir: Path) -> list[Path]:
+    """Write ``figures/cost_per_trial.png``, ``figures/optim_trace.png`` and one
+    ``figures/particles_trial_KKK.png`` per optimised trial. Returns the paths written."""
+    plt = _plt()
+    run = RunDir.open(run_dir)
+    figdir = run.path / "figures"
+    figdir.mkdir(exist_ok=True)
+    metrics = run.metrics()
+    written: list[Path] = []
+
+    real = [r for r in metrics if r["phase"] in ("explore", "execute")]
+    if real:
+        fig, ax = plt.subplots(figsize=(5, 3.2))
+        trials = [r["trial"] for r in real]
+        ax.plot(trials, [r["cost"] for r in real], "o-", color="C0")
+        for r in real:
+            if r.get("success"):
+                ax.plot(r["trial"], r["cost"], "*", color="C2", markersize=14)
+        ax.set_xlabel("trial (0 = exploration)")
+        ax.set_ylabel("cumulative cost")
+        ax.set_title("real cost per trial (star: success)")
+        ax.set_xticks(trials)
+        fig.tight_layout()
+        written.append(figdir / "cost_per_trial.png")
+        fig.savefig(written[-1], dpi=100)
+        plt.close(fig)
+
+    policy_trials = sorted(r["trial"] for r in metrics if r["phase"] == "policy")
+    if policy_trials:
+        fig, ax = plt.subplots(figsize=(6, 3.2))
+        for k in policy_trials:
+            from mcpilco.runs import read_jsonl
+
+            trace = read_jsonl(run.path / f"trial_{k:03d}/optim.jsonl")
+            ax.plot([e["cost"] for e in trace], label=f"trial {k}", lw=1)
+        ax.set_xlabel("optimisation step")
+        ax.set_ylabel("predicted cost J")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        written.append(figdir / "optim_trace.png")
+        fig.savefig(written[-1], dpi=100)
+        plt.close(fig)
+
+    names = _spec_names(run) if policy_trials else []
+    executed = {r["trial"] for r in metrics if r["phase"] == "execute"}
+    for k in policy_trials:
+        part = run.read_npz(f"trial_{k:03d}/particles.npz")["states"]  # [T+1, P, dx]
+        real_states = None
+        if k in executed:
+            real_states = run.read_npz(f"trial_{k:03d}/data.npz")["true_states"]
+        dx = part.shape[-1]
+        fig, axes = plt.subplots(dx, 1, figsize=(6, 1.8 * dx), sharex=True)
+        axes = np.atleast_1d(axes)
+        t = np.arange(part.shape[0])
+        for i, ax in enumerate(axes):
+            ax.plot(t, part[:, :, i], color="C0", alpha=0.15, lw=0.8)
+            if real_states is not None:
+                ax.plot(t, real_states[:, i], color="C3", lw=1.8, label="real")
+            ax.set_ylabel(names[i] if i < len(names) else f"x{i}")
+        axes[0].set_title(f"trial {k}: predicted particles (blue) and real trajectory (red)")
+        axes[-1].set_xlabel("time step")
+        fig.tight_layout()
+        written.append(figdir / f"particles_trial_{k:03d}.png")
+        fig.savefig(written[-1], dpi=90)
+        plt.close(fig)
+    return written

@@ -1,0 +1,60 @@
+import pytest
+
+from mcpilco import config
+from mcpilco.config import ConfigError
+
+
+def test_presets_load():
+    for name in ("cartpole", "cartpole-se", "pendulum"):
+        cfg = config.load(name)
+        assert cfg.name == name
+    assert config.load("cartpole-se").model.kernel == "se"
+    assert config.load("cartpole-se").optim.particles == 400  # inherited from cartpole
+
+
+def test_reference_defaults():
+    cfg = config.load("cartpole")
+    assert cfg.model.kind == "speed" and cfg.model.kernel == "se+poly"
+    assert cfg.model.sod_threshold == 0.5
+    assert cfg.optim.particles == 400 and cfg.trials == 5 and cfg.episode_steps == 60
+    assert cfg.optim.alpha_s == 0.99 and cfg.optim.sigma_s == 0.08 and cfg.optim.n_s == 200
+
+
+def test_toml_round_trip(tmp_path):
+    cfg = config.load("cartpole", {"seed": 7, "optim": {"lr": 0.02}})
+    p = tmp_path / "c.toml"
+    p.write_text(config.to_toml(cfg))
+    assert config.load(p) == cfg
+
+
+def test_unknown_preset_lists_allowed():
+    with pytest.raises(ConfigError, match=r"unknown preset 'nope'.*cartpole"):
+        config.load("nope")
+
+
+@pytest.mark.parametrize(
+    ("override", "pattern"),
+    [
+        ({"optim": {"particle": 3}}, r"optim\.particle: unknown field.*particles"),
+        ({"bogus": 1}, r"bogus: unknown field in the top level"),
+        ({"optim": {"particles": "many"}}, r"optim\.particles: expected an integer"),
+        ({"optim": {"particles": 0}}, r"optim\.particles: 0 is out of range"),
+        ({"optim": {"lr": -1.0}}, r"optim\.lr: -1\.0 is out of range"),
+        ({"model": {"kernel": "matern"}}, r"model\.kernel: 'matern' is not allowed.*se\+poly"),
+        ({"dtype": "float16"}, r"dtype: 'float16' is not allowed"),
+        ({"model": {"sod": 1}}, r"model\.sod: expected true or false"),
+        ({"model": "x"}, r"model: expected a table"),
+        ({"optim": {"lr": float("nan")}}, r"optim\.lr: expected a finite number"),
+        ({"optim": {"lr_min": 0.5}}, r"optim\.lr_min"),
+    ],
+)
+def test_bad_fields_named(override, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        config.load("cartpole", override)
+
+
+def test_bad_toml_file(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("this is = = not toml")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        config.load(p)

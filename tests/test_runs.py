@@ -1,0 +1,51 @@
+import json
+
+import numpy as np
+import pytest
+
+from mcpilco.runs import RunDir, RunExistsError, atomic_write_bytes
+
+
+def test_create_refuses_existing_run(tmp_path):
+    RunDir.create(tmp_path / "r", "a = 1\n")
+    with pytest.raises(RunExistsError, match="never overwritten"):
+        RunDir.create(tmp_path / "r", "a = 2\n")
+    assert (tmp_path / "r" / "config.toml").read_text() == "a = 1\n"
+
+
+def test_create_accepts_empty_dir(tmp_path):
+    (tmp_path / "r").mkdir()
+    RunDir.create(tmp_path / "r", "a = 1\n")
+
+
+def test_atomic_write_leaves_no_temporary(tmp_path):
+    p = tmp_path / "f.bin"
+    atomic_write_bytes(p, b"hello")
+    atomic_write_bytes(p, b"world")
+    assert p.read_bytes() == b"world"
+    assert [q.name for q in tmp_path.iterdir()] == ["f.bin"]
+
+
+def test_checksums_detect_alteration(tmp_path):
+    run = RunDir.create(tmp_path / "r", "")
+    run.write_npz("trial_000/data.npz", states=np.ones((3, 2)))
+    assert run.read_npz("trial_000/data.npz")["states"].shape == (3, 2)
+    sums = json.loads((tmp_path / "r" / "checksums.json").read_text())
+    assert "trial_000/data.npz" in sums
+    run.write_bytes("x.txt", b"1")
+    (tmp_path / "r" / "x.txt").write_bytes(b"2")
+    with pytest.raises(ValueError, match="does not match the checksum"):
+        run.verify("x.txt")
+
+
+def test_phases_and_nan_in_metrics(tmp_path):
+    run = RunDir.create(tmp_path / "r", "")
+    run.finish_phase({"trial": 0, "phase": "explore", "cost": float("nan")})
+    run.finish_phase({"trial": 1, "phase": "model"})
+    assert run.finished() == {(0, "explore"), (1, "model")}
+    assert run.metrics()[0]["cost"] is None
+
+
+def test_open_requires_config(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not a run directory"):
+        RunDir.open(tmp_path)
