@@ -71,7 +71,7 @@ def evaluate_run(
 
 def export_run(run_dir: Path, out: Path | None = None, trial: int | None = None) -> list[Path]:
     """Write the learned policy as ``policy.npz`` (numpy loader) and ``policy.json``."""
-    from mcpilco.deploy import save_policy, to_json
+    from mcpilco.deploy import DeployedPolicy, save_policy
 
     algo, _k = load_run(run_dir, trial)
     out = Path(out) if out is not None else algo.run_dir.path / "export"
@@ -81,5 +81,5 @@ def export_run(run_dir: Path, out: Path | None = None, trial: int | None = None)
     exported = algo.policy.export()
     npz, js = out / "policy.npz", out / "policy.json"
     save_policy(npz, exported)
-    to_json(js, exported)
+    DeployedPolicy(exported).to_json(js)
     return [npz, js]

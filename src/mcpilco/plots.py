@@ -21,13 +21,10 @@ def _plt():
 def _spec_names(run: RunDir) -> list[str]:
     import tomllib
 
-    from mcpilco.systems import make_system
+    from mcpilco.systems import build_system
 
-    cfg = tomllib.loads((run.path / "config.toml").read_text())
-    sysc = cfg["system"]
-    system = make_system(sysc["name"], dt=sysc["dt"], u_max=sysc["u_max"],
-                         noise_std=sysc["noise_std"], params=sysc.get("params", {}))
-    return list(system.spec.names)
+    s = tomllib.loads((run.path / "config.toml").read_text())["system"]
+    return list(build_system(s["name"], s["dt"], s["u_max"], s["noise_std"], s["params"]).spec.names)
 
 
 def save_run_figures(run_dir: Path) -> list[Path]:

@@ -24,7 +24,7 @@ from mcpilco.policies.exploration import RandomPolicy, SinusoidPolicy
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.rollout import rollout
 from mcpilco.runs import RunDir
-from mcpilco.systems import make_system, success_fn
+from mcpilco.systems import build_system, success_fn
 from mcpilco.systems.base import System, Trajectory
 from mcpilco.costs import make_cost
 
@@ -68,13 +68,8 @@ class MCPILCO:
         self.events = events or (lambda kind, info: None)
         self.device = torch.device(cfg.device)
         self.dtype = _dtype(cfg.dtype)
-        self.system: System = make_system(
-            cfg.system.name,
-            dt=cfg.system.dt,
-            u_max=cfg.system.u_max,
-            noise_std=cfg.system.noise_std,
-            params=cfg.system.params,
-        )
+        sc = cfg.system
+        self.system: System = build_system(sc.name, sc.dt, sc.u_max, sc.noise_std, sc.params)
         self.spec = self.system.spec
         self.initial = InitialDistribution.from_config(cfg.initial, self.spec.dim)
         self.cost_fn = make_cost(cfg.cost.name, **cfg.cost.params)
@@ -212,7 +207,7 @@ class MCPILCO:
         if self.cfg.exploration == "random":
             act = RandomPolicy(self.system.u_max, rng)
         else:
-            act = SinusoidPolicy(self.system.u_max, dt=self.system.dt, rng=rng)
+            act = SinusoidPolicy(self.system.u_max, self.system.dt, rng)
         self._episode(trial, "explore", act)
 
     def _fit_model(self, trial: int) -> None:
@@ -264,7 +259,6 @@ class MCPILCO:
         self.run_dir.write_npz(f"{td}/particles.npz", states=states.cpu().numpy(),
                                inputs=inputs.cpu().numpy())
         self.run_dir.write_jsonl(f"{td}/optim.jsonl", res.trace)
-        self.run_dir.write_npz(f"{td}/policy.npz", **_flatten_export(self.policy.export()))
         self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
         costs = [e["cost"] for e in res.trace]
         self._finish({
@@ -281,12 +275,3 @@ class MCPILCO:
     def _execute(self, trial: int) -> None:
         self.policy.eval()
         self._episode(trial, "execute", lambda x, t: self.policy.act(x))
-
-
-def _flatten_export(exported: dict[str, Any]) -> dict[str, np.ndarray]:
-    import json
-
-    arrays = {k: np.asarray(v) for k, v in exported.items() if isinstance(v, np.ndarray)}
-    meta = {k: v for k, v in exported.items() if not isinstance(v, np.ndarray)}
-    arrays["metadata"] = np.asarray(json.dumps(meta))
-    return arrays

@@ -1,0 +1,74 @@
+"""Shared set-up for the benchmarks: a cart-pole model with a chosen number of kept points."""
+
+from __future__ import annotations
+
+import platform
+import subprocess
+import time
+
+import numpy as np
+import torch
+
+from mcpilco import config
+from mcpilco.algorithms.mcpilco import MCPILCO
+from mcpilco.policies.exploration import RandomPolicy
+from mcpilco.runs import RunDir
+from mcpilco.systems import run_episode
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import os
+
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}"
+
+
+def commit() -> str:
+    try:
+        return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def gemm_rate(dtype: torch.dtype, n: int = 512, repeats: int = 20) -> float:
+    """Measured FLOP/s of an n x n matmul in ``dtype`` on the current thread setting."""
+    a = torch.randn(n, n, dtype=dtype)
+    b = torch.randn(n, n, dtype=dtype)
+    for _ in range(3):
+        a @ b
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t)
+    return 2 * n**3 / float(np.median(times))
+
+
+def cartpole_setup(n_points: int, dtype: torch.dtype, tmp: str, seed: int = 0,
+                   fit_iterations: int = 100):
+    """An MCPILCO object on the reference config whose model keeps exactly ``n_points`` points
+    per GP (random-input cart-pole data, SoD off, hyper-parameters fitted briefly)."""
+    cfg = config.load("cartpole", {
+        "dtype": {torch.float32: "float32", torch.float64: "float64"}[dtype],
+        "model": {"sod": False, "fit_iterations": fit_iterations},
+    })
+    algo = MCPILCO(cfg, RunDir.create(tmp, config.to_toml(cfg)))
+    rng = np.random.default_rng(seed)
+    episodes = -(-n_points // cfg.episode_steps)
+    trajs = [run_episode(algo.system, RandomPolicy(algo.system.u_max, rng), cfg.episode_steps,
+                         rng) for _ in range(episodes)]
+    data = [(t.states, t.inputs) for t in trajs]
+    excess = episodes * cfg.episode_steps - n_points
+    if excess:
+        s, u = data[-1]
+        data[-1] = (s[: len(u) - excess + 1], u[: len(u) - excess])
+    algo.model.fit(data)
+    assert algo.model.num_points == [n_points] * algo.model.num_outputs
+    return algo

@@ -1,0 +1,233 @@
+"""Squashed radial-basis-function policy (the MC-PILCO policy).
+
+``u(x) = u_max * tanh(sum_i w_i phi_i(f(x)) / u_max)`` with Gaussian basis functions
+``phi_i(f) = exp(-0.5 * ||(f - c_i) / lambda||^2)`` on the features ``f(x) = spec.features(x)``
+(non-angle components in state order, then sin and cos of each angle). Centres ``c_i`` ``[nb, F]``,
+ARD lengthscales ``lambda`` ``[F]`` (shared by all basis functions, stored as their logarithm) and
+weights ``w`` ``[nb, du]`` are all trainable.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from mcpilco.spec import StateSpec
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_WEIGHT_RANGE = 0.1
+"""Default half-width of the uniform initial weights, relative to ``u_max``."""
+
+
+def _per_feature(value: float | Sequence[float], width: int, name: str) -> torch.Tensor:
+    t = torch.as_tensor(value, dtype=torch.float64)
+    if t.ndim == 0:
+        t = t.expand(width).clone()
+    if t.shape != (width,):
+        raise ValueError(f"{name}: expected a scalar or {width} values, got shape {tuple(t.shape)}")
+    if not torch.all(t > 0):
+        raise ValueError(f"{name}: values must be positive, got {t.tolist()}")
+    return t
+
+
+def default_centre_range(spec: StateSpec) -> list[float]:
+    """Half-widths of the initial centre box, one per feature.
+
+    1 for sin/cos features and for non-velocity components, 2 for velocities (state units).
+    """
+    vel = set(spec.velocities)
+    non_angles = [i for i in range(spec.dim) if i not in set(spec.angles)]
+    ranges = [2.0 if i in vel else 1.0 for i in non_angles]
+    return ranges + [1.0] * (2 * len(spec.angles))
+
+
+class RBFPolicy(torch.nn.Module):
+    """RBF network with a tanh squashing to ``[-u_max, u_max]``.
+
+    Args:
+        spec: State description (angles become sin/cos features).
+        input_dim: ``du``.
+        u_max: Input bound(s), scalar or ``[du]``.
+        num_basis: ``nb``, number of basis functions.
+        lengthscale_init: Initial lengthscale(s), scalar or ``[F]``.
+        centre_range: Half-widths ``[F]`` (or a scalar) of the box in which the initial centres
+            are drawn uniformly, per feature; default :func:`default_centre_range`.
+        weight_range: Initial weights are uniform in ``[-weight_range * u_max, weight_range *
+            u_max]`` (per input); default 0.1.
+        generator: Source of the initial parameters (CPU generator). None: a fresh generator
+            seeded with 0, so construction is deterministic.
+        dtype: Parameter dtype.
+
+    Shapes: ``F = spec.feature_dim``; forward maps ``[..., dx]`` to ``[..., du]``.
+    """
+
+    def __init__(
+        self,
+        spec: StateSpec,
+        input_dim: int,
+        u_max: float | Sequence[float],
+        num_basis: int = 200,
+        lengthscale_init: float | Sequence[float] = 1.0,
+        centre_range: float | Sequence[float] | None = None,
+        generator: torch.Generator | None = None,
+        dtype: torch.dtype = torch.float64,
+        weight_range: float = DEFAULT_WEIGHT_RANGE,
+    ) -> None:
+        super().__init__()
+        if input_dim < 1:
+            raise ValueError(f"input_dim must be at least 1, got {input_dim}")
+        if num_basis < 1:
+            raise ValueError(f"num_basis must be at least 1, got {num_basis}")
+        if weight_range < 0:
+            raise ValueError(f"weight_range must be non-negative, got {weight_range}")
+        self.spec = spec
+        self.input_dim = int(input_dim)
+        self.num_basis = int(num_basis)
+        self.feature_dim = spec.feature_dim
+        self.weight_range = float(weight_range)
+        umax = torch.as_tensor(u_max, dtype=torch.float64)
+        if umax.ndim == 0:
+            umax = umax.expand(self.input_dim).clone()
+        if umax.shape != (self.input_dim,) or not torch.all(umax > 0):
+            raise ValueError(f"u_max: expected {self.input_dim} positive values, got {u_max}")
+        F = self.feature_dim
+        self._lengthscale_init = _per_feature(lengthscale_init, F, "lengthscale_init")
+        self._centre_range = _per_feature(
+            default_centre_range(spec) if centre_range is None else centre_range, F, "centre_range"
+        )
+        self.register_buffer("u_max", umax.to(dtype))
+        self.centres = torch.nn.Parameter(torch.empty(num_basis, F, dtype=dtype))
+        self.log_lengthscales = torch.nn.Parameter(torch.empty(F, dtype=dtype))
+        self.weights = torch.nn.Parameter(torch.empty(num_basis, input_dim, dtype=dtype))
+        if generator is None:
+            generator = torch.Generator().manual_seed(0)
+        self.reinitialize(generator)
+
+    @property
+    def lengthscales(self) -> torch.Tensor:
+        """``[F]`` ARD lengthscales."""
+        return self.log_lengthscales.exp()
+
+    @torch.no_grad()
+    def reinitialize(self, generator: torch.Generator) -> None:
+        """Draw fresh parameters (centres, weights) and reset the lengthscales to their init.
+
+        Used at construction and when optimisation hits a persistent NaN.
+        """
+        nb, F, du = self.num_basis, self.feature_dim, self.input_dim
+        r = self._centre_range
+        centres = (2.0 * torch.rand(nb, F, generator=generator, dtype=torch.float64) - 1.0) * r
+        wr = self.weight_range * self.u_max.detach().cpu().to(torch.float64)
+        weights = (2.0 * torch.rand(nb, du, generator=generator, dtype=torch.float64) - 1.0) * wr
+        self.centres.copy_(centres)
+        self.weights.copy_(weights)
+        self.log_lengthscales.copy_(self._lengthscale_init.log())
+
+    def basis(self, x: torch.Tensor) -> torch.Tensor:
+        """Basis activations ``phi`` ``[..., nb]`` of states ``x`` ``[..., dx]``.
+
+        With ``z = f(x) / lambda`` and ``c'_i = c_i / lambda``, the exponent
+        ``-0.5 ||z - c'_i||^2 = z . c'_i - 0.5 ||z||^2 - 0.5 ||c'_i||^2`` is computed as a single
+        matmul of augmented matrices ``[z, -0.5 ||z||^2, 1]`` ``[..., F+2]`` and
+        ``[c', 1, -0.5 ||c'||^2]`` ``[nb, F+2]`` (about twice as fast, forward and backward, as
+        forming the squared distances and far faster than broadcasting ``[..., nb, F]``).
+        """
+        f = self.spec.features(x)
+        inv = torch.exp(-self.log_lengthscales)
+        z = f * inv  # [..., F]
+        cz = self.centres * inv  # [nb, F]
+        a = torch.cat([z, -0.5 * (z * z).sum(-1, keepdim=True), torch.ones_like(z[..., :1])], -1)
+        b = torch.cat([cz, torch.ones_like(cz[:, :1]), -0.5 * (cz * cz).sum(-1, keepdim=True)], -1)
+        return torch.exp(torch.matmul(a, b.transpose(0, 1)))
+
+    def forward(self, x: torch.Tensor, dropout_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Policy inputs for states.
+
+        Args:
+            x: ``[..., dx]`` states (the policy's dtype).
+            dropout_mask: Optional ``[..., nb]`` mask (broadcastable) multiplying the basis
+                activations. A floating mask is used as given (e.g. from
+                :meth:`sample_dropout_mask`, already scaled by ``1/(1-p)``); a boolean mask keeps
+                the activations where True and zeroes them elsewhere, without rescaling.
+                None: no dropout (the policy never applies dropout on its own).
+
+        Returns:
+            ``[..., du]`` inputs in ``[-u_max, u_max]``.
+        """
+        phi = self.basis(x)
+        if dropout_mask is not None:
+            if dropout_mask.dtype == torch.bool:
+                phi = phi.masked_fill(~dropout_mask, 0.0)
+            else:
+                phi = phi * dropout_mask
+        a = torch.matmul(phi, self.weights)
+        return self.u_max * torch.tanh(a / self.u_max)
+
+    def sample_dropout_mask(
+        self, shape_prefix: Sequence[int] | torch.Size, p: float, generator: torch.Generator
+    ) -> torch.Tensor:
+        """Inverted-dropout mask ``[*shape_prefix, nb]``.
+
+        Each entry is ``1/(1-p)`` with probability ``1 - p`` and 0 otherwise, so that the mask
+        has mean 1. ``p = 0`` gives all ones.
+
+        Args:
+            shape_prefix: Leading shape, e.g. ``(M,)`` for one mask per particle.
+            p: Drop probability in ``[0, 1)``.
+            generator: Random source; must live on the policy's device.
+        """
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"dropout probability must be in [0, 1), got {p}")
+        shape = (*tuple(shape_prefix), self.num_basis)
+        dtype, device = self.centres.dtype, self.centres.device
+        if p == 0.0:
+            return torch.ones(shape, dtype=dtype, device=device)
+        # float32 uniforms are enough for a Bernoulli draw and faster to generate
+        keep = torch.rand(shape, generator=generator, dtype=torch.float32, device=device) >= p
+        return keep.to(dtype) * (1.0 / (1.0 - p))
+
+    @torch.no_grad()
+    def act(self, x: np.ndarray) -> np.ndarray:
+        """Evaluate on the real system: no gradient and never any dropout.
+
+        Args:
+            x: ``[dx]`` or ``[M, dx]`` states.
+
+        Returns:
+            ``[du]`` or ``[M, du]`` inputs (float64 numpy).
+        """
+        xt = torch.as_tensor(np.asarray(x), dtype=self.centres.dtype, device=self.centres.device)
+        return self.forward(xt).cpu().numpy().astype(np.float64)
+
+    def controller(self) -> Callable[[np.ndarray, int], np.ndarray]:
+        """A ``(measured_state, t) -> input`` callable for :func:`mcpilco.systems.run_episode`."""
+        return lambda x, t: self.act(x)
+
+    def export(self) -> dict:
+        """Everything needed to evaluate the policy without torch (see :mod:`mcpilco.deploy`).
+
+        Returns:
+            A dict with ``kind`` ("rbf"), ``spec`` (:meth:`StateSpec.to_dict`), ``input_dim``,
+            ``num_basis``, ``feature_names`` and ``feature_layout`` (a description), and float64
+            numpy arrays ``u_max [du]``, ``centres [nb, F]``, ``lengthscales [F]``,
+            ``weights [nb, du]``.
+        """
+        return {
+            "kind": "rbf",
+            "spec": self.spec.to_dict(),
+            "input_dim": self.input_dim,
+            "num_basis": self.num_basis,
+            "feature_names": self.spec.feature_names(),
+            "feature_layout": "non-angle state components in state order, then sin of each "
+            "angle, then cos of each angle",
+            "formula": "u = u_max * tanh(sum_i w_i exp(-0.5 ||(f(x) - c_i) / lengthscales||^2)"
+            " / u_max)",
+            "u_max": self.u_max.detach().cpu().numpy().astype(np.float64),
+            "centres": self.centres.detach().cpu().numpy().astype(np.float64),
+            "lengthscales": self.lengthscales.detach().cpu().numpy().astype(np.float64),
+            "weights": self.weights.detach().cpu().numpy().astype(np.float64),
+        }

@@ -1,0 +1,125 @@
+"""Simulated plants and a small explicit registry of them.
+
+Example:
+    >>> import numpy as np
+    >>> system = make_system("cartpole", dt=0.05)
+    >>> traj = run_episode(system, lambda x, t: np.zeros(1), steps=60, rng=np.random.default_rng(0))
+    >>> traj.states.shape
+    (61, 4)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+from typing import Any
+
+from mcpilco.systems.base import Controller, ODESystem, System, Trajectory, run_episode
+from mcpilco.systems.cartpole import (
+    CARTPOLE_SPEC,
+    CartPole,
+    CartPoleParams,
+    angular_distance,
+    cartpole_dynamics,
+    cartpole_energy,
+    cartpole_success,
+)
+from mcpilco.systems.pendulum import (
+    PENDULUM_SPEC,
+    Pendulum,
+    PendulumParams,
+    pendulum_dynamics,
+    pendulum_energy,
+    pendulum_success,
+)
+
+SYSTEMS: dict[str, type[System]] = {"cartpole": CartPole, "pendulum": Pendulum}
+"""Name -> system class, used by configs."""
+
+SYSTEM_PARAMS: dict[str, type] = {"cartpole": CartPoleParams, "pendulum": PendulumParams}
+"""Name -> parameter dataclass of that system (fields settable from ``[system.params]``)."""
+
+SUCCESS = {"cartpole": cartpole_success, "pendulum": pendulum_success}
+"""Name -> ``success(true_states [T+1, dx], dt, ...) -> bool``."""
+
+
+def make_system(name: str, **kwargs: Any) -> System:
+    """Build a registered system by name; ``kwargs`` go to its constructor.
+
+    Raises:
+        ValueError: for an unknown name or keyword (the message lists the allowed ones).
+    """
+    try:
+        cls = SYSTEMS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown system {name!r}; known systems: {', '.join(sorted(SYSTEMS))}"
+        ) from None
+    allowed = [p for p in inspect.signature(cls).parameters if p != "self"]
+    unknown = [k for k in kwargs if k not in allowed]
+    if unknown:
+        raise ValueError(
+            f"system {name!r}: unknown parameter {unknown[0]!r}; allowed: {', '.join(allowed)}"
+        )
+    return cls(**kwargs)
+
+
+def build_system(
+    name: str, dt: float, u_max: float, noise_std: float, params: dict[str, Any] | None = None
+) -> System:
+    """Build a system from config values; ``params`` overrides its parameter dataclass fields."""
+    params = dict(params or {})
+    kwargs: dict[str, Any] = {"dt": dt, "u_max": u_max, "noise_std": noise_std}
+    if name in SYSTEM_PARAMS:
+        cls = SYSTEM_PARAMS[name]
+        allowed = [f.name for f in dataclasses.fields(cls) if f.init]
+        unknown = [k for k in params if k not in allowed]
+        if unknown:
+            raise ValueError(
+                f"system.params.{unknown[0]}: unknown parameter of {name!r}; "
+                f"allowed: {', '.join(allowed)}"
+            )
+        kwargs["params"] = cls(**params)
+    elif params:
+        raise ValueError(f"system.params: system {name!r} takes no parameters")
+    return make_system(name, **kwargs)
+
+
+def success_fn(name: str):
+    """``success(true_states, dt) -> bool`` by name; ``"none"`` gives ``None``."""
+    if name == "none":
+        return None
+    try:
+        return SUCCESS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown success criterion {name!r}; known: none, {', '.join(sorted(SUCCESS))}"
+        ) from None
+
+
+__all__ = [
+    "SYSTEM_PARAMS",
+    "build_system",
+    "success_fn",
+    "CARTPOLE_SPEC",
+    "PENDULUM_SPEC",
+    "SUCCESS",
+    "SYSTEMS",
+    "CartPole",
+    "CartPoleParams",
+    "Controller",
+    "ODESystem",
+    "Pendulum",
+    "PendulumParams",
+    "System",
+    "Trajectory",
+    "angular_distance",
+    "cartpole_dynamics",
+    "cartpole_energy",
+    "cartpole_success",
+    "make_system",
+    "pendulum_dynamics",
+    "pendulum_energy",
+    "pendulum_success",
+    "run_episode",
+]

@@ -1,0 +1,151 @@
+"""Tests of the cost functions and their registry."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from mcpilco.costs import (
+    COSTS,
+    cartpole_cost,
+    make_cost,
+    pendulum_cost,
+    saturating_cost,
+    trajectory_cost,
+    wrap_angle,
+)
+
+
+def _gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+def test_cartpole_cost_hand_values():
+    x = torch.tensor(
+        [
+            [0.0, math.pi, 0.0, 0.0],  # at the target
+            [0.0, 0.0, 0.0, 0.0],  # hanging down
+            [0.5, -math.pi, 3.0, 4.0],  # upright via the negative angle, cart off-centre
+            [0.0, 3 * math.pi, 0.0, 0.0],  # raw angle: not wrapped
+        ],
+        dtype=torch.float64,
+    )
+    c = cartpole_cost(x)
+    expected = [
+        0.0,
+        1 - math.exp(-((math.pi / 3.0) ** 2)),
+        1 - math.exp(-(0.5**2)),
+        1 - math.exp(-((2 * math.pi / 3.0) ** 2)),
+    ]
+    torch.testing.assert_close(c, torch.tensor(expected, dtype=torch.float64))
+    c2 = cartpole_cost(x, l_theta=1.0, l_p=0.25)
+    assert c2[2].item() == pytest.approx(1 - math.exp(-4.0))
+
+
+def test_pendulum_cost_hand_values():
+    x = torch.tensor([[math.pi, 1.0], [0.0, 0.0], [-math.pi + 0.3, 0.0]], dtype=torch.float64)
+    expected = torch.tensor(
+        [0.0, 1 - math.exp(-((math.pi / 2.0) ** 2)), 1 - math.exp(-((0.3 / 2.0) ** 2))],
+        dtype=torch.float64,
+    )
+    torch.testing.assert_close(pendulum_cost(x, l_theta=2.0), expected)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_shapes_and_range(dtype):
+    x = torch.randn(60, 400, 4, generator=_gen(), dtype=dtype) * 3
+    for cost in (
+        cartpole_cost,
+        make_cost("saturating", target=[0, math.pi, 0, 0], lengthscales=1.0, angles=[1]),
+    ):
+        c = cost(x)
+        assert c.shape == (60, 400) and c.dtype == dtype
+        assert torch.all((c >= 0) & (c <= 1))
+    assert pendulum_cost(x[..., :2]).shape == (60, 400)
+    assert cartpole_cost(x[0, 0]).shape == ()
+    assert cartpole_cost(x.reshape(6, 10, 400, 4)).shape == (6, 10, 400)
+    ref = torch.zeros(60, 4, dtype=dtype)
+    assert trajectory_cost(x, ref, 1.0).shape == (60, 400)
+    assert trajectory_cost(x.reshape(60, 20, 20, 4), ref, 1.0).shape == (60, 20, 20)
+
+
+def test_saturating_cost_formula_and_inf_lengthscale():
+    x = torch.tensor([[1.0, 2.0, 100.0]], dtype=torch.float64)
+    target = torch.tensor([0.5, 1.0, 0.0], dtype=torch.float64)
+    c = saturating_cost(x, target, [0.5, 2.0, math.inf])
+    expected = 1 - math.exp(-(1.0**2) - 0.5**2)
+    assert c.item() == pytest.approx(expected, rel=1e-14)
+
+
+def test_saturating_cost_angle_wrapping():
+    target = [math.pi, 0.0]
+    ls = [1.0, 1.0]
+    a = torch.tensor([[-math.pi + 0.2, 0.0]], dtype=torch.float64)  # 0.2 rad from pi
+    b = torch.tensor([[math.pi - 0.1, 0.0]], dtype=torch.float64)  # 0.1 rad from pi
+    c_wrapped = saturating_cost(a, target, ls, angles=[0])
+    assert c_wrapped.item() == pytest.approx(1 - math.exp(-0.04), rel=1e-10)
+    assert saturating_cost(b, target, ls, angles=[0]).item() == pytest.approx(
+        1 - math.exp(-0.01), rel=1e-10
+    )
+    # without wrapping, the distance is 2 pi - 0.2
+    assert saturating_cost(a, target, ls).item() == pytest.approx(
+        1 - math.exp(-((2 * math.pi - 0.2) ** 2))
+    )
+    # multiples of 2 pi give identical costs
+    many = torch.tensor(
+        [[math.pi + 0.3 + 2 * math.pi * k, 0.0] for k in range(-3, 4)], dtype=torch.float64
+    )
+    c = saturating_cost(many, target, ls, angles=(0,))
+    torch.testing.assert_close(c, torch.full_like(c, 1 - math.exp(-0.09)))
+
+
+def test_wrap_angle_range():
+    a = torch.linspace(-20, 20, 1001, dtype=torch.float64)
+    w = wrap_angle(a)
+    assert torch.all(w > -math.pi) and torch.all(w <= math.pi)
+    torch.testing.assert_close(torch.sin(w), torch.sin(a))
+    torch.testing.assert_close(torch.cos(w), torch.cos(a))
+    assert wrap_angle(torch.tensor(-math.pi, dtype=torch.float64)).item() == pytest.approx(math.pi)
+
+
+def test_trajectory_cost_per_time_step():
+    T, M = 5, 3
+    ref = torch.arange(T, dtype=torch.float64)[:, None].repeat(1, 2)
+    x = ref[:, None, :].repeat(1, M, 1).clone()
+    torch.testing.assert_close(trajectory_cost(x, ref, 1.0), torch.zeros(T, M, dtype=x.dtype))
+    x[2, 1, 0] += 0.5
+    c = trajectory_cost(x, ref, [0.25, 1.0])
+    assert c[2, 1].item() == pytest.approx(1 - math.exp(-4.0))
+    assert c.sum().item() == pytest.approx(1 - math.exp(-4.0))
+    with pytest.raises(ValueError, match="reference"):
+        trajectory_cost(x, ref[:4], 1.0)
+
+
+def test_costs_are_differentiable():
+    x = (torch.randn(10, 7, 4, generator=_gen(1), dtype=torch.float64) * 2).requires_grad_()
+    for cost in (
+        cartpole_cost,
+        make_cost("saturating", target=[0, math.pi, 0, 0], lengthscales=[1, 3, 10, 10], angles=[1]),
+        make_cost("trajectory", reference=torch.zeros(10, 4), lengthscales=2.0, angles=[1]),
+    ):
+        (g,) = torch.autograd.grad(cost(x).mean(), x)
+        assert torch.all(torch.isfinite(g)) and g.abs().sum() > 0
+    assert torch.autograd.gradcheck(
+        lambda y: saturating_cost(y, [0.0, math.pi, 0, 0], [1.0, 3.0, 2.0, 2.0], angles=[1]),
+        (x[:2, :2].detach().clone().requires_grad_(),),
+    )
+
+
+def test_registry_and_errors():
+    assert set(COSTS) == {"saturating", "cartpole", "pendulum", "trajectory"}
+    x = torch.randn(4, 3, 4, generator=_gen(2), dtype=torch.float64)
+    torch.testing.assert_close(make_cost("cartpole", l_theta=2.0)(x), cartpole_cost(x, l_theta=2.0))
+    torch.testing.assert_close(make_cost("cartpole")(x), cartpole_cost(x))
+    with pytest.raises(ValueError, match=r"unknown cost 'foo'.*cartpole.*saturating"):
+        make_cost("foo")
+    with pytest.raises(ValueError, match=r"'l_x'.*allowed: l_theta, l_p"):
+        make_cost("cartpole", l_x=1.0)
+    with pytest.raises(ValueError, match="target"):
+        make_cost("saturating", lengthscales=1.0)

@@ -1,0 +1,143 @@
+import numpy as np
+import pytest
+import torch
+
+from conftest import pendulum_data
+from mcpilco.models import DeltaStateModel, FitSettings, SpeedIntegrationModel, make_kernel_factory
+from mcpilco.spec import StateSpec
+
+CARTPOLE = StateSpec(("p", "theta", "dp", "dtheta"), angles=(1,), positions=(0, 1),
+                     velocities=(2, 3))
+
+
+def _model(cls, spec, iterations=200, kernel="se", sod=False, dtype=torch.float64):
+    return cls(spec, 1, 0.05, make_kernel_factory(kernel),
+               FitSettings(iterations=iterations, lr=0.05, sod=sod), dtype=dtype)
+
+
+def test_speed_integration_step_by_hand():
+    m = _model(SpeedIntegrationModel, CARTPOLE)
+    x = torch.tensor([[0.1, 2.0, -0.3, 1.5]], dtype=torch.float64)
+    d = torch.tensor([[0.2, -0.4]], dtype=torch.float64)
+    dt = 0.05
+    expected = [
+        0.1 + dt * -0.3 + dt / 2 * 0.2,
+        2.0 + dt * 1.5 + dt / 2 * -0.4,
+        -0.3 + 0.2,
+        1.5 - 0.4,
+    ]
+    torch.testing.assert_close(m.integrate(x, d)[0], torch.tensor(expected, dtype=torch.float64))
+
+
+def test_speed_integration_with_unordered_state():
+    spec = StateSpec(("dq", "q"), positions=(1,), velocities=(0,))
+    m = _model(SpeedIntegrationModel, spec)
+    x = torch.tensor([[2.0, 1.0]], dtype=torch.float64)
+    out = m.integrate(x, torch.tensor([[0.5]], dtype=torch.float64))
+    torch.testing.assert_close(out[0], torch.tensor([2.5, 1.0 + 0.05 * 2 + 0.025 * 0.5],
+                                                    dtype=torch.float64))
+
+
+def test_targets_of_both_models():
+    states = torch.tensor([[0, 0, 1, 2], [1, 1, 3, 5.0]], dtype=torch.float64)
+    speed = _model(SpeedIntegrationModel, CARTPOLE)
+    delta = _model(DeltaStateModel, CARTPOLE)
+    torch.testing.assert_close(speed.targets(states), torch.tensor([[2.0, 3.0]],
+                                                                   dtype=torch.float64))
+    torch.testing.assert_close(delta.targets(states), torch.tensor([[1.0, 1, 2, 3]],
+                                                                   dtype=torch.float64))
+    assert speed.gp_input_dim == 6 and delta.num_outputs == 4
+
+
+def test_speed_model_needs_mechanical_state():
+    with pytest.raises(ValueError, match="positions and their velocities"):
+        _model(SpeedIntegrationModel, StateSpec(("a", "b")))
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    system, trajs = pendulum_data(5, seed=1)
+    m = _model(SpeedIntegrationModel, system.spec, iterations=300, kernel="se+poly", sod=True)
+    data = [(t.states, t.inputs) for t in trajs]
+    # 200 transitions for fitting.
+    data = data[:3] + [(data[3][0][:21], data[3][1][:20])]
+    m.fit(data)
+    return m, trajs[4]
+
+
+def test_one_step_rmse_on_held_out_pendulum(fitted):
+    model, held = fitted
+    x = torch.as_tensor(held.states[:-1])
+    u = torch.as_tensor(held.inputs)
+    with torch.no_grad():
+        pred = model.step(x, u, None).numpy()
+    err = pred - held.states[1:]
+    rmse = np.sqrt((err**2).mean(axis=0))
+    # Measurement noise is 0.01 on every state, so errors near 0.01-0.03 are the floor.
+    assert rmse[0] < 0.03, rmse
+    assert rmse[1] < 0.08, rmse
+    # Far better than assuming constant velocity.
+    naive = held.states[:-1].copy()
+    naive[:, 0] += 0.05 * naive[:, 1]
+    naive_rmse = np.sqrt(((naive - held.states[1:]) ** 2).mean(axis=0))
+    assert rmse[1] < 0.3 * naive_rmse[1]
+
+
+def test_reparameterised_sample_gradient(fitted):
+    model, _ = fitted
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(5, 2, generator=gen, dtype=torch.float64, requires_grad=True)
+    u = torch.randn(5, 1, generator=gen, dtype=torch.float64, requires_grad=True)
+    eps = torch.randn(5, 1, generator=gen, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda a, b: model.step(a, b, eps), (x, u))
+
+
+def test_sample_is_mean_plus_std_times_noise(fitted):
+    model, _ = fitted
+    x = torch.zeros(3, 2, dtype=torch.float64)
+    u = torch.tensor([[1.0], [0.0], [-1.0]], dtype=torch.float64)
+    eps = torch.tensor([[1.0], [-2.0], [0.5]], dtype=torch.float64)
+    mean, var = model.predict(x, u)
+    expected = model.integrate(x, mean + var.sqrt() * eps)
+    torch.testing.assert_close(model.step(x, u, eps), expected)
+
+
+def test_save_load_round_trip(fitted):
+    model, held = fitted
+    clone = _model(SpeedIntegrationModel, model.spec, kernel="se+poly", sod=True)
+    clone.load_state_dict(model.state_dict())
+    x = torch.as_tensor(held.states[:-1])
+    u = torch.as_tensor(held.inputs)
+    for a, b in zip(model.predict(x, u), clone.predict(x, u)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert clone.num_points == model.num_points
+
+
+def test_float32_model_runs():
+    system, trajs = pendulum_data(2)
+    m = _model(SpeedIntegrationModel, system.spec, iterations=50, dtype=torch.float32)
+    m.fit([(t.states, t.inputs) for t in trajs])
+    mean, var = m.predict(torch.zeros(4, 2), torch.zeros(4, 1))
+    assert mean.dtype == torch.float32 and (var > 0).all()
+
+
+def test_bad_data_named():
+    system, trajs = pendulum_data(1)
+    m = _model(SpeedIntegrationModel, system.spec)
+    s = trajs[0].states.copy()
+    s[7, 1] = np.nan
+    with pytest.raises(ValueError, match=r"trajectory 0: states .* at time step 7, column 1"):
+        m.fit([(s, trajs[0].inputs)])
+    with pytest.raises(ValueError, match=r"trajectory 0: .*61 states need 60 inputs, got 59"):
+        m.fit([(trajs[0].states, trajs[0].inputs[:-1])])
+    with pytest.raises(ValueError, match=r"inputs has shape \(60, 2\), expected \(T, 1\)"):
+        m.fit([(trajs[0].states, np.zeros((60, 2)))])
+    with pytest.raises(ValueError, match="no data"):
+        m.fit([])
+
+
+def test_query_of_wrong_width(fitted):
+    model, _ = fitted
+    with pytest.raises(ValueError, match="x: width 3, expected 2"):
+        model.predict(torch.zeros(2, 3, dtype=torch.float64), torch.zeros(2, 1,
+                                                                          dtype=torch.float64))
