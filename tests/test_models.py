@@ -89,7 +89,9 @@ def test_reparameterised_sample_gradient(fitted):
     x = torch.randn(5, 2, generator=gen, dtype=torch.float64, requires_grad=True)
     u = torch.randn(5, 1, generator=gen, dtype=torch.float64, requires_grad=True)
     eps = torch.randn(5, 1, generator=gen, dtype=torch.float64)
-    assert torch.autograd.gradcheck(lambda a, b: model.step(a, b, eps), (x, u))
+    # eps 1e-4: the fitted GP is ill-conditioned, so smaller steps drown in round-off.
+    assert torch.autograd.gradcheck(lambda a, b: model.step(a, b, eps), (x, u), eps=1e-4,
+                                    atol=1e-5, rtol=1e-3)
 
 
 def test_sample_is_mean_plus_std_times_noise(fitted):
