@@ -51,19 +51,25 @@ def gemm_rate(dtype: torch.dtype, n: int = 512, repeats: int = 20) -> float:
     return 2 * n**3 / float(np.median(times))
 
 
-def cartpole_setup(n_points: int, dtype: torch.dtype, tmp: str, seed: int = 0,
-                   fit_iterations: int = 100):
+def cartpole_setup(
+    n_points: int, dtype: torch.dtype, tmp: str, seed: int = 0, fit_iterations: int = 100
+):
     """An MCPILCO object on the reference config whose model keeps exactly ``n_points`` points
     per GP (random-input cart-pole data, SoD off, hyper-parameters fitted briefly)."""
-    cfg = config.load("cartpole", {
-        "dtype": {torch.float32: "float32", torch.float64: "float64"}[dtype],
-        "model": {"sod": False, "fit_iterations": fit_iterations},
-    })
+    cfg = config.load(
+        "cartpole",
+        {
+            "dtype": {torch.float32: "float32", torch.float64: "float64"}[dtype],
+            "model": {"sod": False, "fit_iterations": fit_iterations},
+        },
+    )
     algo = MCPILCO(cfg, RunDir.create(tmp, config.to_toml(cfg)))
     rng = np.random.default_rng(seed)
     episodes = -(-n_points // cfg.episode_steps)
-    trajs = [run_episode(algo.system, RandomPolicy(algo.system.u_max, rng), cfg.episode_steps,
-                         rng) for _ in range(episodes)]
+    trajs = [
+        run_episode(algo.system, RandomPolicy(algo.system.u_max, rng), cfg.episode_steps, rng)
+        for _ in range(episodes)
+    ]
     data = [(t.states, t.inputs) for t in trajs]
     excess = episodes * cfg.episode_steps - n_points
     if excess:

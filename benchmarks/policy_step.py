@@ -47,8 +47,7 @@ def time_step(algo, repeats: int, warmup: int = 2) -> list[float]:
     for i in range(warmup + repeats):
         t0 = time.perf_counter()
         x0 = algo.initial.sample(cfg.optim.particles, g, dtype=algo.dtype)
-        states, _ = rollout(algo.model, policy, x0, cfg.episode_steps, g,
-                            dropout=cfg.optim.dropout)
+        states, _ = rollout(algo.model, policy, x0, cfg.episode_steps, g, dropout=cfg.optim.dropout)
         J = expected_cost(states, algo.cost_fn)
         opt.zero_grad()
         J.backward()
@@ -85,12 +84,18 @@ def main() -> None:
                     with profile(activities=[ProfilerActivity.CPU]) as prof:
                         time_step(algo, 1, warmup=0)
                     print(f"--- N={n} {dname}")
-                    print(prof.key_averages().table(sort_by="self_cpu_time_total",
-                                                    row_limit=18))
+                    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=18))
             cfg = algo.cfg
-            flops = step_flops(cfg.optim.particles, n, cfg.episode_steps,
-                               algo.model.gp_input_dim, algo.model.num_outputs,
-                               cfg.policy.num_basis, algo.spec.feature_dim, cfg.model.poly_degree)
+            flops = step_flops(
+                cfg.optim.particles,
+                n,
+                cfg.episode_steps,
+                algo.model.gp_input_dim,
+                algo.model.num_outputs,
+                cfg.policy.num_basis,
+                algo.spec.feature_dim,
+                cfg.model.poly_degree,
+            )
             row = {
                 "N": n,
                 "M": cfg.optim.particles,
@@ -106,8 +111,11 @@ def main() -> None:
             }
             row["ratio_to_gemm_bound"] = row["median_s"] / row["gemm_bound_s"]
             results.append(row)
-            print(f"N={n:4d} {dname}: median {row['median_s']:.4f} s/step, GEMM bound "
-                  f"{row['gemm_bound_s']:.4f} s ({row['ratio_to_gemm_bound']:.1f}x)", flush=True)
+            print(
+                f"N={n:4d} {dname}: median {row['median_s']:.4f} s/step, GEMM bound "
+                f"{row['gemm_bound_s']:.4f} s ({row['ratio_to_gemm_bound']:.1f}x)",
+                flush=True,
+            )
     out = {
         "benchmark": "policy_step",
         "machine": machine(),

@@ -6,13 +6,20 @@ from conftest import pendulum_data
 from mcpilco.models import DeltaStateModel, FitSettings, SpeedIntegrationModel, make_kernel_factory
 from mcpilco.spec import StateSpec
 
-CARTPOLE = StateSpec(("p", "theta", "dp", "dtheta"), angles=(1,), positions=(0, 1),
-                     velocities=(2, 3))
+CARTPOLE = StateSpec(
+    ("p", "theta", "dp", "dtheta"), angles=(1,), positions=(0, 1), velocities=(2, 3)
+)
 
 
 def _model(cls, spec, iterations=200, kernel="se", sod=False, dtype=torch.float64):
-    return cls(spec, 1, 0.05, make_kernel_factory(kernel),
-               FitSettings(iterations=iterations, lr=0.05, sod=sod), dtype=dtype)
+    return cls(
+        spec,
+        1,
+        0.05,
+        make_kernel_factory(kernel),
+        FitSettings(iterations=iterations, lr=0.05, sod=sod),
+        dtype=dtype,
+    )
 
 
 def test_speed_integration_step_by_hand():
@@ -34,18 +41,21 @@ def test_speed_integration_with_unordered_state():
     m = _model(SpeedIntegrationModel, spec)
     x = torch.tensor([[2.0, 1.0]], dtype=torch.float64)
     out = m.integrate(x, torch.tensor([[0.5]], dtype=torch.float64))
-    torch.testing.assert_close(out[0], torch.tensor([2.5, 1.0 + 0.05 * 2 + 0.025 * 0.5],
-                                                    dtype=torch.float64))
+    torch.testing.assert_close(
+        out[0], torch.tensor([2.5, 1.0 + 0.05 * 2 + 0.025 * 0.5], dtype=torch.float64)
+    )
 
 
 def test_targets_of_both_models():
     states = torch.tensor([[0, 0, 1, 2], [1, 1, 3, 5.0]], dtype=torch.float64)
     speed = _model(SpeedIntegrationModel, CARTPOLE)
     delta = _model(DeltaStateModel, CARTPOLE)
-    torch.testing.assert_close(speed.targets(states), torch.tensor([[2.0, 3.0]],
-                                                                   dtype=torch.float64))
-    torch.testing.assert_close(delta.targets(states), torch.tensor([[1.0, 1, 2, 3]],
-                                                                   dtype=torch.float64))
+    torch.testing.assert_close(
+        speed.targets(states), torch.tensor([[2.0, 3.0]], dtype=torch.float64)
+    )
+    torch.testing.assert_close(
+        delta.targets(states), torch.tensor([[1.0, 1, 2, 3]], dtype=torch.float64)
+    )
     assert speed.gp_input_dim == 6 and delta.num_outputs == 4
 
 
@@ -60,7 +70,7 @@ def fitted():
     m = _model(SpeedIntegrationModel, system.spec, iterations=300, kernel="se+poly", sod=True)
     data = [(t.states, t.inputs) for t in trajs]
     # 200 transitions for fitting.
-    data = data[:3] + [(data[3][0][:21], data[3][1][:20])]
+    data = [*data[:3], (data[3][0][:21], data[3][1][:20])]
     m.fit(data)
     return m, trajs[4]
 
@@ -90,8 +100,9 @@ def test_reparameterised_sample_gradient(fitted):
     u = torch.randn(5, 1, generator=gen, dtype=torch.float64, requires_grad=True)
     eps = torch.randn(5, 1, generator=gen, dtype=torch.float64)
     # eps 1e-4: the fitted GP is ill-conditioned, so smaller steps drown in round-off.
-    assert torch.autograd.gradcheck(lambda a, b: model.step(a, b, eps), (x, u), eps=1e-4,
-                                    atol=1e-5, rtol=1e-3)
+    assert torch.autograd.gradcheck(
+        lambda a, b: model.step(a, b, eps), (x, u), eps=1e-4, atol=1e-5, rtol=1e-3
+    )
 
 
 def test_sample_is_mean_plus_std_times_noise(fitted):
@@ -141,5 +152,6 @@ def test_bad_data_named():
 def test_query_of_wrong_width(fitted):
     model, _ = fitted
     with pytest.raises(ValueError, match="x: width 3, expected 2"):
-        model.predict(torch.zeros(2, 3, dtype=torch.float64), torch.zeros(2, 1,
-                                                                          dtype=torch.float64))
+        model.predict(
+            torch.zeros(2, 3, dtype=torch.float64), torch.zeros(2, 1, dtype=torch.float64)
+        )

@@ -217,3 +217,29 @@ def test_sinusoid_policy():
     assert spec[freqs > 4.0].max() < 0.05 * spec.max()
     two = SinusoidPolicy(np.array([1.0, 2.0]), dt, np.random.default_rng(1))
     assert two(None, 3).shape == (2,)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("masked", [False, True])
+def test_fused_forward_and_backward_equal_plain_autograd(dtype, masked):
+    from mcpilco.spec import StateSpec
+
+    spec = StateSpec(
+        ("p", "theta", "dp", "dtheta"), angles=(1,), positions=(0, 1), velocities=(2, 3)
+    )
+    g = torch.Generator().manual_seed(3)
+    pol = RBFPolicy(
+        spec, 2, u_max=[10.0, 3.0], num_basis=30, generator=g, dtype=dtype, weight_range=2.0
+    )
+    x = torch.randn(50, 4, generator=g, dtype=dtype, requires_grad=True)
+    mask = pol.sample_dropout_mask((50,), 0.25, g) if masked else None
+    w = torch.randn(50, 2, generator=g, dtype=dtype)
+    grads = []
+    for fn in (pol.forward, pol.forward_reference):
+        out = fn(x, mask)
+        params = [x, *pol.parameters()]
+        grads.append((out, torch.autograd.grad((out * w).sum(), params)))
+    tol = {"rtol": 1e-10, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 1e-4, "atol": 1e-5}
+    torch.testing.assert_close(grads[0][0], grads[1][0], **tol)
+    for a, b in zip(grads[0][1], grads[1][1]):
+        torch.testing.assert_close(a, b, **tol)

@@ -81,14 +81,22 @@ class _Progress:
                     if info["trial"] == self.cfg.exploration_trials
                     else self.cfg.optim.max_steps
                 )
-                self.bar = tqdm(total=total, desc=f"trial {info['trial']} policy", leave=False,
-                                dynamic_ncols=True)
+                self.bar = tqdm(
+                    total=total,
+                    desc=f"trial {info['trial']} policy",
+                    leave=False,
+                    dynamic_ncols=True,
+                )
             else:
                 tqdm.write(f"trial {info['trial']}: {phase} ...")
         elif kind == "optim_step" and self.bar is not None:
             self.bar.update(1)
-            self.bar.set_postfix(cost=f"{info['cost']:.3f}", lr=f"{info['lr']:.4f}",
-                                 dropout=f"{info['dropout']:.3f}", refresh=False)
+            self.bar.set_postfix(
+                cost=f"{info['cost']:.3f}",
+                lr=f"{info['lr']:.4f}",
+                dropout=f"{info['dropout']:.3f}",
+                refresh=False,
+            )
         elif kind == "phase_end":
             if self.bar is not None:
                 self.bar.close()
@@ -196,21 +204,23 @@ def cmd_resume(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from mcpilco.evaluate import evaluate_run
 
-    res = evaluate_run(Path(args.run_dir), episodes=args.episodes, seed=args.seed,
-                       trial=args.trial)
+    res = evaluate_run(Path(args.run_dir), episodes=args.episodes, seed=args.seed, trial=args.trial)
     if args.json:
         print(json.dumps(res))
     else:
-        print(f"policy of trial {res['trial']}: {res['episodes']} episodes, success rate "
-              f"{res['success_rate']:.2f}, mean cost {res['mean_cost']:.2f}")
+        print(
+            f"policy of trial {res['trial']}: {res['episodes']} episodes, success rate "
+            f"{res['success_rate']:.2f}, mean cost {res['mean_cost']:.2f}"
+        )
     return 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:
     from mcpilco.evaluate import export_run
 
-    paths = export_run(Path(args.run_dir), out=Path(args.out) if args.out else None,
-                       trial=args.trial)
+    paths = export_run(
+        Path(args.run_dir), out=Path(args.out) if args.out else None, trial=args.trial
+    )
     for p in paths:
         print(p)
     return 0
@@ -234,8 +244,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--device", help="cpu or cuda")
     r.add_argument("--dtype", choices=["float32", "float64"])
     r.add_argument("--threads", type=int, help="torch threads")
-    r.add_argument("--set", action="append", metavar="FIELD=VALUE",
-                   help="override any config field, e.g. --set optim.lr=0.005 (repeatable)")
+    r.add_argument(
+        "--set",
+        action="append",
+        metavar="FIELD=VALUE",
+        help="override any config field, e.g. --set optim.lr=0.005 (repeatable)",
+    )
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bars or table")
     r.set_defaults(func=cmd_run)
 

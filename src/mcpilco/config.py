@@ -263,7 +263,9 @@ def _check_ranges(cfg: ExperimentConfig) -> None:
         if hi is not None and v > hi:
             raise ConfigError(f"{path}: {v!r} is out of range; must be <= {hi}")
     if cfg.optim.lr_min > cfg.optim.lr:
-        raise ConfigError(f"optim.lr_min: {cfg.optim.lr_min} must not exceed optim.lr {cfg.optim.lr}")
+        raise ConfigError(
+            f"optim.lr_min: {cfg.optim.lr_min} must not exceed optim.lr {cfg.optim.lr}"
+        )
     if cfg.optim.sigma_s_min > cfg.optim.sigma_s:
         raise ConfigError("optim.sigma_s_min: must not exceed optim.sigma_s")
 

@@ -83,8 +83,9 @@ class MonitoringSchedule:
             self.sigma_s = max(self.sigma_s / 2, self.cfg.sigma_s_min)
             self.dropout = max(self.dropout - self.cfg.dropout_step, 0.0)
             self.count = 0
-            log.debug("schedule: lr %.4g, sigma_s %.4g, dropout %.3g", self.lr, self.sigma_s,
-                      self.dropout)
+            log.debug(
+                "schedule: lr %.4g, sigma_s %.4g, dropout %.3g", self.lr, self.sigma_s, self.dropout
+            )
         return False
 
 
@@ -133,8 +134,9 @@ def optimize_policy(
             nan_streak += 1
             res.nan_resamples += 1
             if nan_streak > cfg.nan_retries:
-                log.warning("cost stayed non-finite %d times: re-initialising the policy",
-                            nan_streak)
+                log.warning(
+                    "cost stayed non-finite %d times: re-initialising the policy", nan_streak
+                )
                 policy.reinitialize(generator)
                 opt = torch.optim.Adam(policy.parameters(), lr=sched.lr)
                 res.reinitialisations += 1

@@ -24,7 +24,9 @@ def _spec_names(run: RunDir) -> list[str]:
     from mcpilco.systems import build_system
 
     s = tomllib.loads((run.path / "config.toml").read_text())["system"]
-    return list(build_system(s["name"], s["dt"], s["u_max"], s["noise_std"], s["params"]).spec.names)
+    return list(
+        build_system(s["name"], s["dt"], s["u_max"], s["noise_std"], s["params"]).spec.names
+    )
 
 
 def save_run_figures(run_dir: Path) -> list[Path]:

@@ -2,19 +2,42 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from mcpilco.models.dynamics import DynamicsModel
 
 
-def dropout_masks(
-    shape: tuple[int, ...], p: float, generator: torch.Generator, like: torch.Tensor
-) -> torch.Tensor | None:
-    """Inverted-dropout masks: 0 with probability ``p``, else ``1/(1-p)``; ``None`` when p = 0."""
-    if p <= 0:
+def dropout_keep(
+    shape: tuple[int, ...], p: float, generator: torch.Generator, device: torch.device
+) -> tuple[torch.Tensor, float] | None:
+    """Boolean keep masks with drop probability ``p`` rounded to a multiple of 1/256.
+
+    Each decision compares one random byte with ``round(256 p)``, so one 64-bit random integer
+    serves eight decisions: about four times cheaper than a float uniform per entry, which
+    dominated the time of small rollouts. The schedule's values (0.25, 0.125) are exact.
+
+    Returns:
+        ``(keep [shape] bool, scale)`` with ``scale = 1 / (1 - p_used)``, or ``None`` when the
+        rounded probability is zero.
+    """
+    thr = round(256 * p)
+    if thr <= 0:
         return None
-    keep = torch.rand(shape, generator=generator, dtype=like.dtype, device=like.device) >= p
-    return keep.to(like.dtype) / (1.0 - p)
+    if thr >= 256:
+        raise ValueError(f"dropout probability must be below 1, got {p}")
+    n = math.prod(shape)
+    r = torch.randint(
+        -(2**63),
+        2**63 - 1,
+        ((n + 7) // 8,),
+        dtype=torch.int64,
+        generator=generator,
+        device=device,
+    )
+    keep = r.view(torch.uint8)[:n].view(shape) >= thr
+    return keep, 256.0 / (256 - thr)
 
 
 def rollout(
@@ -52,11 +75,12 @@ def rollout(
         else None
     )
     nb = getattr(policy, "num_basis", None)
-    masks = dropout_masks((steps, m, nb), dropout, generator, x0) if nb else None
+    masks = dropout_keep((steps, m, nb), dropout, generator, x0.device) if nb else None
     xs, us = [x0], []
     x = x0
     for t in range(steps):
-        u = policy(x, None if masks is None else masks[t])
+        mask = None if masks is None else masks[0][t].to(x0.dtype).mul_(masks[1])
+        u = policy(x, mask)
         x = model.step(x, u, None if eps is None else eps[t])
         xs.append(x)
         us.append(u)

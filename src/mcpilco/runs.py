@@ -190,8 +190,10 @@ class RunDir:
             return
         got = hashlib.sha256((self.path / rel).read_bytes()).hexdigest()
         if got != want:
-            raise ValueError(f"{self.path / rel}: content does not match the checksum recorded "
-                             "when it was written; the file was altered or damaged")
+            raise ValueError(
+                f"{self.path / rel}: content does not match the checksum recorded "
+                "when it was written; the file was altered or damaged"
+            )
 
     # -- metrics and phases ---------------------------------------------------------------
     @property

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from mcpilco.config import ExperimentConfig
+from mcpilco.costs import make_cost
 from mcpilco.distributions import InitialDistribution
 from mcpilco.models.dynamics import MODELS, DynamicsModel, FitSettings, make_kernel_factory
 from mcpilco.optimize import OptimResult, optimize_policy
@@ -26,7 +27,6 @@ from mcpilco.rollout import rollout
 from mcpilco.runs import RunDir
 from mcpilco.systems import build_system, success_fn
 from mcpilco.systems.base import System, Trajectory
-from mcpilco.costs import make_cost
 
 log = logging.getLogger(__name__)
 
@@ -170,16 +170,18 @@ class MCPILCO:
         true[0] = sys.state
         bad_step = None
         for t in range(steps):
-            u = np.clip(np.asarray(act(states[t], t), dtype=float).reshape(-1), -sys.u_max,
-                        sys.u_max)
+            u = np.clip(
+                np.asarray(act(states[t], t), dtype=float).reshape(-1), -sys.u_max, sys.u_max
+            )
             inputs[t] = u
             states[t + 1] = sys.step(u, rng)
             true[t + 1] = sys.state
             if not np.isfinite(states[t + 1]).all():
                 bad_step = t + 1
                 break
-        traj = Trajectory(states=states, true_states=true, inputs=inputs,
-                          times=np.arange(steps + 1) * sys.dt)
+        traj = Trajectory(
+            states=states, true_states=true, inputs=inputs, times=np.arange(steps + 1) * sys.dt
+        )
         rel = f"trial_{trial:03d}/data.npz"
         self.run_dir.write_npz(rel, **traj.to_dict())
         if bad_step is None:
@@ -194,13 +196,15 @@ class MCPILCO:
             c = self.cost_fn(torch.as_tensor(true, dtype=torch.float64)[:, None, :])
         cost = float(c.sum())
         ok = bool(self.success(true, sys.dt)) if self.success else None
-        self._finish({
-            "trial": trial,
-            "phase": phase,
-            "seconds": time.perf_counter() - t0,
-            "cost": cost,
-            "success": ok,
-        })
+        self._finish(
+            {
+                "trial": trial,
+                "phase": phase,
+                "seconds": time.perf_counter() - t0,
+                "cost": cost,
+                "success": ok,
+            }
+        )
 
     def _explore(self, trial: int) -> None:
         rng = np.random.default_rng(phase_seed(self.cfg.seed, trial, "init"))
@@ -218,14 +222,16 @@ class MCPILCO:
         data = self.trajectories(trial)
         trace = self.model.fit(data)
         self.run_dir.write_torch(f"trial_{trial:03d}/model.pt", self.model.state_dict())
-        self._finish({
-            "trial": trial,
-            "phase": "model",
-            "seconds": time.perf_counter() - t0,
-            "transitions": int(sum(len(u) for _, u in data)),
-            "kept_points": self.model.num_points,
-            "loss": trace[-1] if trace else None,
-        })
+        self._finish(
+            {
+                "trial": trial,
+                "phase": "model",
+                "seconds": time.perf_counter() - t0,
+                "transitions": int(sum(len(u) for _, u in data)),
+                "kept_points": self.model.num_points,
+                "loss": trace[-1] if trace else None,
+            }
+        )
 
     def _load_model(self, trial: int) -> None:
         self.model.load_state_dict(self.run_dir.read_torch(f"trial_{trial:03d}/model.pt"))
@@ -256,21 +262,24 @@ class MCPILCO:
         with torch.no_grad():
             x0 = self.initial.sample(oc.particles_saved, g, dtype=self.dtype, device=self.device)
             states, inputs = rollout(self.model, self.policy, x0, self.cfg.episode_steps, g)
-        self.run_dir.write_npz(f"{td}/particles.npz", states=states.cpu().numpy(),
-                               inputs=inputs.cpu().numpy())
+        self.run_dir.write_npz(
+            f"{td}/particles.npz", states=states.cpu().numpy(), inputs=inputs.cpu().numpy()
+        )
         self.run_dir.write_jsonl(f"{td}/optim.jsonl", res.trace)
         self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
         costs = [e["cost"] for e in res.trace]
-        self._finish({
-            "trial": trial,
-            "phase": "policy",
-            "seconds": time.perf_counter() - t0,
-            "steps": res.steps,
-            "cost": costs[-1] if costs else None,
-            "stop_reason": res.stop_reason,
-            "nan_resamples": res.nan_resamples,
-            "reinitialisations": res.reinitialisations,
-        })
+        self._finish(
+            {
+                "trial": trial,
+                "phase": "policy",
+                "seconds": time.perf_counter() - t0,
+                "steps": res.steps,
+                "cost": costs[-1] if costs else None,
+                "stop_reason": res.stop_reason,
+                "nan_resamples": res.nan_resamples,
+                "reinitialisations": res.reinitialisations,
+            }
+        )
 
     def _execute(self, trial: int) -> None:
         self.policy.eval()

@@ -144,7 +144,7 @@ class DynamicsModel:
     def dataset(
         self, trajectories: Sequence[tuple[np.ndarray, np.ndarray]]
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Stack ``(states [T+1, dx], inputs [T, du])`` pairs into GP data ``X [N, D], Y [N, B]``."""
+        """Stack ``(states [T+1, dx], inputs [T, du])`` pairs into ``X [N, D]``, ``Y [N, B]``."""
         if len(trajectories) == 0:
             raise ValueError("trajectories: no data to fit the model on")
         xs, ys = [], []
@@ -257,7 +257,9 @@ class DynamicsModel:
         Y = state["Y"].to(self.dtype).to(self.device)
         kernel = self.kernel_factory(self.gp_input_dim, self.num_outputs, X)
         self.gp = ExactGP(
-            kernel, noise_std=self.settings.noise_std_init, noise_std_min=self.settings.noise_std_min
+            kernel,
+            noise_std=self.settings.noise_std_init,
+            noise_std_min=self.settings.noise_std_min,
         ).to(dtype=self.dtype, device=self.device)
         self.gp.set_data(X, Y)
         self.X, self.Y = X, Y

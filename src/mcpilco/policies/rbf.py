@@ -45,6 +45,46 @@ def default_centre_range(spec: StateSpec) -> list[float]:
     return ranges + [1.0] * (2 * len(spec.angles))
 
 
+class _RBFFunction(torch.autograd.Function):
+    """Fused forward and hand-written backward of the squashed RBF network on features.
+
+    Forward: ``z = f / lambda``, ``E = z c'^T - |z|^2/2 - |c'|^2/2`` (``c' = c / lambda``),
+    ``phi = exp(E) * mask``, ``u = u_max tanh(phi W / u_max)``. Backward with ``g_a = g_u (1 -
+    (u/u_max)^2)``: ``g_W = phi^T g_a`` and ``g_E = (g_a W^T) * phi``, from which
+    ``g_z = g_E c' - z rowsum(g_E)`` and ``g_c' = g_E^T z - c' colsum(g_E)``. This is four passes
+    over the ``M x nb`` activations instead of the dozen autograd takes, which matters because
+    the policy runs at every step of every particle rollout.
+    """
+
+    @staticmethod
+    def forward(ctx, f, log_l, centres, weights, u_max, mask):  # type: ignore[override]
+        inv = torch.exp(-log_l)
+        z = f * inv
+        cz = centres * inv
+        e = torch.addmm((-0.5 * (cz * cz).sum(-1)).unsqueeze(0), z, cz.t()) - 0.5 * (z * z).sum(
+            -1, keepdim=True
+        )
+        phi = e.exp_()
+        if mask is not None:
+            phi.mul_(mask)
+        su = torch.tanh(phi @ weights / u_max)
+        ctx.save_for_backward(f, inv, z, cz, weights, u_max, phi, su)
+        return u_max * su
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, gu):  # type: ignore[override]
+        f, inv, z, cz, weights, _u_max, phi, su = ctx.saved_tensors
+        ga = gu * (1.0 - su * su)
+        gw = phi.t() @ ga
+        ge = (ga @ weights.t()).mul_(phi)
+        gz = torch.addmm(-z * ge.sum(-1, keepdim=True), ge, cz)
+        gcz = torch.addmm(-cz * ge.sum(0).unsqueeze(-1), ge.t(), z)
+        gf = gz * inv
+        ginv = (gz * f).sum(0) + (gcz * (cz / inv)).sum(0)
+        return gf, -ginv * inv, gcz * inv, gw, None, None
+
+
 class RBFPolicy(torch.nn.Module):
     """RBF network with a tanh squashing to ``[-u_max, u_max]``.
 
@@ -158,12 +198,22 @@ class RBFPolicy(torch.nn.Module):
         Returns:
             ``[..., du]`` inputs in ``[-u_max, u_max]``.
         """
+        if dropout_mask is not None and dropout_mask.dtype == torch.bool:
+            dropout_mask = dropout_mask.to(self.centres.dtype)
+        f = self.spec.features(x)
+        if f.dim() == 2:
+            return _RBFFunction.apply(
+                f, self.log_lengthscales, self.centres, self.weights, self.u_max, dropout_mask
+            )
+        return self.forward_reference(x, dropout_mask)
+
+    def forward_reference(
+        self, x: torch.Tensor, dropout_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The same map with plain autograd (any leading shape); tests check both agree."""
         phi = self.basis(x)
         if dropout_mask is not None:
-            if dropout_mask.dtype == torch.bool:
-                phi = phi.masked_fill(~dropout_mask, 0.0)
-            else:
-                phi = phi * dropout_mask
+            phi = phi * dropout_mask
         a = torch.matmul(phi, self.weights)
         return self.u_max * torch.tanh(a / self.u_max)
 

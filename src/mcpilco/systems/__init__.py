@@ -98,13 +98,11 @@ def success_fn(name: str):
 
 
 __all__ = [
-    "SYSTEM_PARAMS",
-    "build_system",
-    "success_fn",
     "CARTPOLE_SPEC",
     "PENDULUM_SPEC",
     "SUCCESS",
     "SYSTEMS",
+    "SYSTEM_PARAMS",
     "CartPole",
     "CartPoleParams",
     "Controller",
@@ -114,6 +112,7 @@ __all__ = [
     "System",
     "Trajectory",
     "angular_distance",
+    "build_system",
     "cartpole_dynamics",
     "cartpole_energy",
     "cartpole_success",
@@ -122,4 +121,5 @@ __all__ = [
     "pendulum_energy",
     "pendulum_success",
     "run_episode",
+    "success_fn",
 ]
