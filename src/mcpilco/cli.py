@@ -87,8 +87,18 @@ class _Progress:
                     leave=False,
                     dynamic_ncols=True,
                 )
-            else:
-                tqdm.write(f"trial {info['trial']}: {phase} ...")
+            elif phase == "model":
+                it = self.cfg.model.fit_iterations
+                self.bar = tqdm(
+                    total=it if self.cfg.model.fit_optimizer == "adam" else None,
+                    desc=f"trial {info['trial']} model",
+                    leave=False,
+                    dynamic_ncols=True,
+                )
+        elif kind == "fit_step" and self.bar is not None:
+            self.bar.update(1)
+            if info["step"] % 10 == 0:
+                self.bar.set_postfix(loss=f"{info['loss']:.3f}", refresh=False)
         elif kind == "optim_step" and self.bar is not None:
             self.bar.update(1)
             self.bar.set_postfix(

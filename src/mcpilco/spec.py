@@ -7,6 +7,13 @@ from dataclasses import dataclass, field
 import torch
 
 
+def take(x: torch.Tensor, idx: tuple[int, ...]) -> torch.Tensor:
+    """``x[..., idx]``, as a cheap slice when the indices are consecutive."""
+    if idx and idx == tuple(range(idx[0], idx[0] + len(idx))):
+        return x[..., idx[0] : idx[0] + len(idx)]
+    return x[..., list(idx)]
+
+
 @dataclass(frozen=True)
 class StateSpec:
     """What each component of a state vector is.
@@ -91,9 +98,8 @@ class StateSpec:
             raise ValueError(f"state has width {x.shape[-1]}, StateSpec expects {self.dim}")
         if not self.angles:
             return x
-        a = x[..., list(self.angles)]
-        parts = [x[..., list(self._non_angles)], torch.sin(a), torch.cos(a)]
-        return torch.cat(parts, dim=-1)
+        a = take(x, self.angles)
+        return torch.cat([take(x, self._non_angles), torch.sin(a), torch.cos(a)], dim=-1)
 
     def feature_names(self) -> list[str]:
         names = [self.names[i] for i in self._non_angles]

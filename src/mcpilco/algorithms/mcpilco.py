@@ -59,7 +59,7 @@ class MCPILCO:
         cfg: The validated experiment config.
         run: Its run directory (created or opened by the caller).
         events: Optional observer ``events(kind, info)``; kinds are ``phase_start``,
-            ``optim_step`` and ``phase_end``. The CLI draws progress bars from them.
+            ``fit_step``, ``optim_step`` and ``phase_end``. The CLI draws progress bars from them.
     """
 
     def __init__(self, cfg: ExperimentConfig, run: RunDir, events: Events | None = None) -> None:
@@ -220,7 +220,12 @@ class MCPILCO:
             # Warm start from the previous trial's hyper-parameters, as an uninterrupted run does.
             self._load_model(trial - 1)
         data = self.trajectories(trial)
-        trace = self.model.fit(data)
+        trace = self.model.fit(
+            data,
+            callback=lambda i, loss: self.events(
+                "fit_step", {"trial": trial, "step": i, "loss": loss}
+            ),
+        )
         self.run_dir.write_torch(f"trial_{trial:03d}/model.pt", self.model.state_dict())
         self._finish(
             {

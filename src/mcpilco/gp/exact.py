@@ -18,7 +18,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -459,6 +459,7 @@ class ExactGP(nn.Module):
         iterations: int = 1500,
         lr: float | None = None,
         tol: float | None = None,
+        callback: Callable[[int, float], None] | None = None,
     ) -> list[float]:
         """Fit kernel and noise hyper-parameters by maximising the marginal likelihood.
 
@@ -469,6 +470,8 @@ class ExactGP(nn.Module):
             tol: Stop when the loss changes by less than ``tol`` between iterations
                 (Adam) / L-BFGS ``tolerance_change``. ``None``: run all iterations (Adam),
                 L-BFGS default 1e-9.
+            callback: Called as ``callback(evaluation, loss)`` after every loss evaluation
+                (progress reporting).
 
         Returns:
             The loss trace (one entry per Adam step / per L-BFGS function evaluation).
@@ -488,6 +491,8 @@ class ExactGP(nn.Module):
                 loss.backward()
                 opt.step()
                 trace.append(loss.item())
+                if callback is not None:
+                    callback(len(trace), trace[-1])
                 if tol is not None and len(trace) > 1 and abs(trace[-2] - trace[-1]) < tol:
                     break
         else:
@@ -509,6 +514,8 @@ class ExactGP(nn.Module):
                     raise GPNumericalError(f"ExactGP.fit: non-finite loss {loss.item()}")
                 loss.backward()
                 trace.append(loss.item())
+                if callback is not None:
+                    callback(len(trace), trace[-1])
                 return loss
 
             opt.step(closure)

@@ -377,10 +377,20 @@ class _PolyCross(CrossKernel):
             b = kernel.num_outputs
             x2b = x2.unsqueeze(0).expand(b, -1, -1) if x2.dim() == 2 else x2
             self.x2t = _t(x2b).contiguous()
+            # (x1 * w_j) @ x2^T == x1 @ (x2 * w_j)^T: fold the weights into the fixed side once.
+            self.x2wt = [
+                _t(x2b * self.w[j].unsqueeze(-2)).contiguous() for j in range(self.w.shape[0])
+            ]
 
     def __call__(self, x1: Tensor) -> Tensor:
         x1 = self.kernel._check(x1, "x1")
-        return _poly_eval(x1, self.x2t, self.w, self.c, self.kernel.num_outputs)
+        b = self.kernel.num_outputs
+        x1b = x1.unsqueeze(0).expand(b, -1, -1) if x1.dim() == 2 else x1
+        out = None
+        for j, x2wt in enumerate(self.x2wt):
+            f = torch.baddbmm(self.c[j].view(-1, 1, 1), x1b, x2wt)
+            out = f if out is None else out * f
+        return out
 
     def diag(self, x1: Tensor) -> Tensor:
         x1 = self.kernel._check(x1, "x1")

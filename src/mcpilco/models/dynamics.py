@@ -25,7 +25,7 @@ import torch
 from mcpilco.gp.exact import ExactGP, Posterior
 from mcpilco.gp.kernels import Kernel, PolynomialKernel, SEKernel
 from mcpilco.gp.sod import select_subset
-from mcpilco.spec import StateSpec
+from mcpilco.spec import StateSpec, take
 
 log = logging.getLogger(__name__)
 
@@ -167,10 +167,15 @@ class DynamicsModel:
             raise ValueError("trajectories: every trajectory is empty")
         return X, Y
 
-    def fit(self, trajectories: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[float]:
+    def fit(
+        self,
+        trajectories: Sequence[tuple[np.ndarray, np.ndarray]],
+        callback: Callable[[int, float], None] | None = None,
+    ) -> list[float]:
         """Fit the GPs on all trajectories, select the subset of data, build the posterior.
 
         Hyper-parameters start from the previous fit when there was one (warm start).
+        ``callback(iteration, loss)`` is called after every fitting iteration.
 
         Returns:
             The trace of the negative log marginal likelihood.
@@ -184,7 +189,9 @@ class DynamicsModel:
             ).to(dtype=self.dtype, device=self.device)
         self.gp.set_data(X, Y)
         self.X, self.Y = X, Y
-        trace = self.gp.fit(optimizer=st.optimizer, iterations=st.iterations, lr=st.lr)
+        trace = self.gp.fit(
+            optimizer=st.optimizer, iterations=st.iterations, lr=st.lr, callback=callback
+        )
         self._build_posterior()
         log.info(
             "model fitted on %d transitions, kept %s points, final loss %.4f",
@@ -304,6 +311,7 @@ class SpeedIntegrationModel(DynamicsModel):
         # Scatter q and dq back to state order.
         order = self._q + self._dq
         self._inverse = [order.index(i) for i in range(spec.dim)]
+        self._ordered = self._inverse == list(range(spec.dim))
 
     @property
     def num_outputs(self) -> int:
@@ -314,10 +322,11 @@ class SpeedIntegrationModel(DynamicsModel):
         return dq[1:] - dq[:-1]
 
     def integrate(self, x: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
-        q, dq = x[..., self._q], x[..., self._dq]
-        q_next = q + self.dt * dq + (0.5 * self.dt) * d
+        q, dq = take(x, tuple(self._q)), take(x, tuple(self._dq))
         dq_next = dq + d
-        return torch.cat([q_next, dq_next], dim=-1)[..., self._inverse]
+        q_next = torch.add(q, dq + 0.5 * d, alpha=self.dt)
+        out = torch.cat([q_next, dq_next], dim=-1)
+        return out if self._ordered else out[..., self._inverse]
 
 
 MODELS: dict[str, type[DynamicsModel]] = {
