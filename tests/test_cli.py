@@ -1,0 +1,38 @@
+import pytest
+import torch
+
+from mcpilco.cli import build_parser, format_table, main, summary_rows
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the no-GPU error")
+def test_cuda_without_gpu_is_refused_before_work(tmp_path, capsys):
+    assert main(["run", "pendulum", "--device", "cuda", "--out", str(tmp_path / "r")]) == 2
+    assert "device: 'cuda' requested but no CUDA device" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_resume_of_missing_dir(tmp_path, capsys):
+    assert main(["resume", str(tmp_path / "none")]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+
+
+def test_every_verb_has_help():
+    parser = build_parser()
+    for verb in ("run", "resume", "eval", "export"):
+        with pytest.raises(SystemExit) as e:
+            parser.parse_args([verb, "--help"])
+        assert e.value.code == 0
+
+
+def test_table_of_trials():
+    metrics = [
+        {"trial": 0, "phase": "explore", "seconds": 0.1, "cost": 39.0, "success": False},
+        {"trial": 1, "phase": "model", "seconds": 2.0},
+        {"trial": 1, "phase": "policy", "seconds": 30.0, "steps": 800},
+        {"trial": 1, "phase": "execute", "seconds": 0.1, "cost": 12.5, "success": True},
+    ]
+    rows = summary_rows(metrics)
+    assert rows[1] == {"trial": 1, "model_s": 2.0, "policy_s": 30.0, "steps": 800,
+                       "execute_s": 0.1, "cost": 12.5, "success": True}
+    text = format_table(rows)
+    assert "12.50" in text and "yes" in text and "800" in text

@@ -1,0 +1,124 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import pendulum_data
+from mcpilco.config import InitialConfig, OptimConfig
+from mcpilco.costs import make_cost
+from mcpilco.distributions import InitialDistribution
+from mcpilco.models import FitSettings, SpeedIntegrationModel, make_kernel_factory
+from mcpilco.optimize import MonitoringSchedule, optimize_policy
+from mcpilco.policies.rbf import RBFPolicy
+from mcpilco.rollout import dropout_keep, rollout
+
+
+def test_schedule_halves_lr_then_stops_at_floor():
+    cfg = OptimConfig(lr=0.01, lr_min=0.0025, min_steps=10, n_s=5, sigma_s=0.08,
+                      dropout=0.25, dropout_step=0.125)
+    s = MonitoringSchedule(cfg)
+    changes, steps = [], 0
+    rng = np.random.default_rng(0)
+    stop = False
+    while not stop and steps < 1000:
+        before = (s.lr, s.dropout, s.sigma_s)
+        stop = s.update(10.0 + 0.01 * rng.standard_normal())  # a flat, noisy cost
+        steps += 1
+        if (s.lr, s.dropout, s.sigma_s) != before:
+            changes.append((steps, s.lr, s.dropout, s.sigma_s))
+    assert stop
+    assert [c[1:] for c in changes] == [(0.005, 0.125, 0.04), (0.0025, 0.0, 0.02)]
+    assert changes[0][0] >= cfg.min_steps
+
+
+def test_schedule_keeps_going_while_cost_falls():
+    cfg = OptimConfig(min_steps=10, n_s=5)
+    s = MonitoringSchedule(cfg)
+    for j in range(300):
+        assert not s.update(100.0 - j)  # steady descent: |signal| is large
+    assert s.lr == cfg.lr and s.signal < -1
+
+
+def test_dropout_keep_rate_and_scale():
+    g = torch.Generator().manual_seed(0)
+    keep, scale = dropout_keep((200, 500), 0.25, g, torch.device("cpu"))
+    assert keep.dtype == torch.bool and math.isclose(scale, 1 / 0.75)
+    assert abs(keep.double().mean().item() - 0.75) < 0.01
+    assert dropout_keep((3, 3), 0.0, g, torch.device("cpu")) is None
+    a = dropout_keep((4, 6), 0.125, torch.Generator().manual_seed(1), torch.device("cpu"))[0]
+    b = dropout_keep((4, 6), 0.125, torch.Generator().manual_seed(1), torch.device("cpu"))[0]
+    assert torch.equal(a, b)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    system, trajs = pendulum_data(2)
+    model = SpeedIntegrationModel(system.spec, 1, system.dt, make_kernel_factory("se"),
+                                  FitSettings(iterations=100, lr=0.05))
+    model.fit([(t.states, t.inputs) for t in trajs])
+    init = InitialDistribution.from_config(InitialConfig(), 2)
+    return system, model, init
+
+
+def _policy(system, seed=0):
+    return RBFPolicy(system.spec, 1, system.u_max, num_basis=10,
+                     generator=torch.Generator().manual_seed(seed))
+
+
+def test_rollout_shapes_and_determinism(setup):
+    system, model, init = setup
+    pol = _policy(system)
+    x0 = init.sample(7, torch.Generator().manual_seed(0))
+    a, ua = rollout(model, pol, x0, 5, torch.Generator().manual_seed(1), dropout=0.25)
+    b, _ = rollout(model, pol, x0, 5, torch.Generator().manual_seed(1), dropout=0.25)
+    assert a.shape == (6, 7, 2) and ua.shape == (5, 7, 1)
+    assert torch.equal(a, b)
+    mean_path, _ = rollout(model, pol, x0, 5, torch.Generator(), sample=False)
+    assert not torch.equal(mean_path, a)
+
+
+def test_optimisation_lowers_the_predicted_cost(setup):
+    system, model, init = setup
+    pol = _policy(system)
+    cfg = OptimConfig(particles=30, lr=0.05, min_steps=1000)
+    res = optimize_policy(model, pol, init, make_cost("pendulum"), 30, cfg, 40,
+                          torch.Generator().manual_seed(0))
+    costs = [e["cost"] for e in res.trace]
+    assert res.steps == 40 and res.stop_reason == "max_steps"
+    assert np.mean(costs[-5:]) < np.mean(costs[:5])
+    assert not pol.training
+
+
+def test_nan_cost_is_resampled_then_policy_reinitialised(setup):
+    system, model, init = setup
+    pol = _policy(system)
+    calls = {"n": 0}
+    base = make_cost("pendulum")
+
+    def flaky(x):
+        calls["n"] += 1
+        c = base(x)
+        return c * float("nan") if calls["n"] in (2, 3) else c
+
+    cfg = OptimConfig(particles=10, nan_retries=5, min_steps=1000)
+    res = optimize_policy(model, pol, init, flaky, 10, cfg, 5, torch.Generator().manual_seed(0))
+    assert res.nan_resamples == 2 and res.reinitialisations == 0 and res.steps == 5
+
+    before = pol.centres.detach().clone()
+    calls["n"] = 0
+
+    def stuck(x):
+        calls["n"] += 1
+        c = base(x)
+        return c * float("nan") if calls["n"] <= 4 else c
+
+    cfg = OptimConfig(particles=10, nan_retries=2, min_steps=1000)
+    res = optimize_policy(model, pol, init, stuck, 10, cfg, 3, torch.Generator().manual_seed(0))
+    assert res.reinitialisations == 1 and res.nan_resamples == 4 and res.steps == 3
+    assert not torch.equal(pol.centres.detach(), before)
+
+    cfg = OptimConfig(particles=10, nan_retries=1, min_steps=1000)
+    res = optimize_policy(model, pol, init, lambda x: base(x) * float("nan"), 10, cfg, 3,
+                          torch.Generator().manual_seed(0))
+    assert res.steps == 0 and "non-finite" in res.stop_reason
