@@ -32,7 +32,14 @@ def test_table_of_trials():
         {"trial": 1, "phase": "execute", "seconds": 0.1, "cost": 12.5, "success": True},
     ]
     rows = summary_rows(metrics)
-    assert rows[1] == {"trial": 1, "model_s": 2.0, "policy_s": 30.0, "steps": 800,
-                       "execute_s": 0.1, "cost": 12.5, "success": True}
+    assert rows[1] == {
+        "trial": 1,
+        "model_s": 2.0,
+        "policy_s": 30.0,
+        "steps": 800,
+        "execute_s": 0.1,
+        "cost": 12.5,
+        "success": True,
+    }
     text = format_table(rows)
     assert "12.50" in text and "yes" in text and "800" in text

@@ -25,8 +25,12 @@ def test_uniform_bounds():
 
 
 def test_mixture_of_two_starts():
-    cfg = InitialConfig(kind="mixture", means=[[-1.0, 0.0], [1.0, 0.0]],
-                        stds=[[0.01, 0.01], [0.01, 0.01]], weights=[1.0, 3.0])
+    cfg = InitialConfig(
+        kind="mixture",
+        means=[[-1.0, 0.0], [1.0, 0.0]],
+        stds=[[0.01, 0.01], [0.01, 0.01]],
+        weights=[1.0, 3.0],
+    )
     d = InitialDistribution.from_config(cfg, 2)
     x = d.sample(8000, torch.Generator().manual_seed(0))[:, 0]
     assert ((x - 1).abs() < 0.1).double().mean().item() == pytest.approx(0.75, abs=0.02)
@@ -37,11 +41,9 @@ def test_mixture_of_two_starts():
     ("cfg", "pattern"),
     [
         (InitialConfig(mean=[0.0]), r"initial\.mean: has 1 entries, the state has 2"),
-        (InitialConfig(kind="uniform", low=[1.0, 1.0], high=[0.0, 2.0]),
-         r"initial\.high\[0\]"),
+        (InitialConfig(kind="uniform", low=[1.0, 1.0], high=[0.0, 2.0]), r"initial\.high\[0\]"),
         (InitialConfig(kind="mixture"), "at least one component"),
-        (InitialConfig(kind="mixture", means=[[0.0, 0.0]], stds=[], weights=[1.0]),
-         "needs 1 stds"),
+        (InitialConfig(kind="mixture", means=[[0.0, 0.0]], stds=[], weights=[1.0]), "needs 1 stds"),
         (InitialConfig(std=[-1.0, 1.0]), "non-negative"),
     ],
 )

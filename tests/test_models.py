@@ -126,12 +126,21 @@ def test_save_load_round_trip(fitted):
     assert clone.num_points == model.num_points
 
 
-def test_float32_model_runs():
+def test_float32_rollouts_use_the_float64_fit():
     system, trajs = pendulum_data(2)
-    m = _model(SpeedIntegrationModel, system.spec, iterations=50, dtype=torch.float32)
-    m.fit([(t.states, t.inputs) for t in trajs])
-    mean, var = m.predict(torch.zeros(4, 2), torch.zeros(4, 1))
-    assert mean.dtype == torch.float32 and (var > 0).all()
+    data = [(t.states, t.inputs) for t in trajs]
+    m64 = _model(SpeedIntegrationModel, system.spec, iterations=50, sod=True)
+    m32 = _model(SpeedIntegrationModel, system.spec, iterations=50, sod=True, dtype=torch.float32)
+    m64.fit(data)
+    m32.fit(data)
+    assert m32.num_points == m64.num_points  # same float64 fit and subset
+    x = torch.as_tensor(trajs[0].states[:-1])
+    u = torch.as_tensor(trajs[0].inputs)
+    mean64, var64 = m64.predict(x, u)
+    mean32, var32 = m32.predict(x.float(), u.float())
+    assert mean32.dtype == torch.float32 and (var32 > 0).all()
+    torch.testing.assert_close(mean32.double(), mean64, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(var32.double(), var64, rtol=1e-2, atol=1e-6)
 
 
 def test_bad_data_named():

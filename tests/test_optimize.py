@@ -15,8 +15,9 @@ from mcpilco.rollout import dropout_keep, rollout
 
 
 def test_schedule_halves_lr_then_stops_at_floor():
-    cfg = OptimConfig(lr=0.01, lr_min=0.0025, min_steps=10, n_s=5, sigma_s=0.08,
-                      dropout=0.25, dropout_step=0.125)
+    cfg = OptimConfig(
+        lr=0.01, lr_min=0.0025, min_steps=10, n_s=5, sigma_s=0.08, dropout=0.25, dropout_step=0.125
+    )
     s = MonitoringSchedule(cfg)
     changes, steps = [], 0
     rng = np.random.default_rng(0)
@@ -54,16 +55,18 @@ def test_dropout_keep_rate_and_scale():
 @pytest.fixture(scope="module")
 def setup():
     system, trajs = pendulum_data(2)
-    model = SpeedIntegrationModel(system.spec, 1, system.dt, make_kernel_factory("se"),
-                                  FitSettings(iterations=100, lr=0.05))
+    model = SpeedIntegrationModel(
+        system.spec, 1, system.dt, make_kernel_factory("se"), FitSettings(iterations=100, lr=0.05)
+    )
     model.fit([(t.states, t.inputs) for t in trajs])
     init = InitialDistribution.from_config(InitialConfig(), 2)
     return system, model, init
 
 
 def _policy(system, seed=0):
-    return RBFPolicy(system.spec, 1, system.u_max, num_basis=10,
-                     generator=torch.Generator().manual_seed(seed))
+    return RBFPolicy(
+        system.spec, 1, system.u_max, num_basis=10, generator=torch.Generator().manual_seed(seed)
+    )
 
 
 def test_rollout_shapes_and_determinism(setup):
@@ -82,8 +85,9 @@ def test_optimisation_lowers_the_predicted_cost(setup):
     system, model, init = setup
     pol = _policy(system)
     cfg = OptimConfig(particles=30, lr=0.05, min_steps=1000)
-    res = optimize_policy(model, pol, init, make_cost("pendulum"), 30, cfg, 40,
-                          torch.Generator().manual_seed(0))
+    res = optimize_policy(
+        model, pol, init, make_cost("pendulum"), 30, cfg, 40, torch.Generator().manual_seed(0)
+    )
     costs = [e["cost"] for e in res.trace]
     assert res.steps == 40 and res.stop_reason == "max_steps"
     assert np.mean(costs[-5:]) < np.mean(costs[:5])
@@ -119,6 +123,14 @@ def test_nan_cost_is_resampled_then_policy_reinitialised(setup):
     assert not torch.equal(pol.centres.detach(), before)
 
     cfg = OptimConfig(particles=10, nan_retries=1, min_steps=1000)
-    res = optimize_policy(model, pol, init, lambda x: base(x) * float("nan"), 10, cfg, 3,
-                          torch.Generator().manual_seed(0))
+    res = optimize_policy(
+        model,
+        pol,
+        init,
+        lambda x: base(x) * float("nan"),
+        10,
+        cfg,
+        3,
+        torch.Generator().manual_seed(0),
+    )
     assert res.steps == 0 and "non-finite" in res.stop_reason

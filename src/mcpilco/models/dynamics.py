@@ -91,7 +91,10 @@ class DynamicsModel:
         dt: Sampling time (used by speed integration).
         kernel_factory: Builds the kernel for ``num_outputs`` GPs from the training inputs.
         fit: Hyper-parameter fitting and subset-of-data settings.
-        dtype, device: Of every tensor the model creates.
+        dtype: Of the particles the model propagates. GPs are always fitted in float64 (the
+            Cholesky factorisations need it); with ``float32`` the prediction cache is
+            converted once per fit, so rollouts run in single precision.
+        device: Of every tensor the model creates.
     """
 
     kind = "base"
@@ -112,6 +115,7 @@ class DynamicsModel:
         self.kernel_factory = kernel_factory
         self.settings = fit or FitSettings()
         self.dtype = dtype
+        self.fit_dtype = torch.float64
         self.device = torch.device(device)
         self.gp: ExactGP | None = None
         self.posterior: Posterior | None = None
@@ -158,8 +162,8 @@ class DynamicsModel:
                     f"trajectory {i}: {states.shape[0]} states need {states.shape[0] - 1} "
                     f"inputs, got {inputs.shape[0]}"
                 )
-            s = torch.as_tensor(states, dtype=self.dtype, device=self.device)
-            u = torch.as_tensor(inputs, dtype=self.dtype, device=self.device)
+            s = torch.as_tensor(states, dtype=self.fit_dtype, device=self.device)
+            u = torch.as_tensor(inputs, dtype=self.fit_dtype, device=self.device)
             xs.append(self.gp_inputs(s[:-1], u))
             ys.append(self.targets(s))
         X, Y = torch.cat(xs), torch.cat(ys)
@@ -186,7 +190,7 @@ class DynamicsModel:
             kernel = self.kernel_factory(self.gp_input_dim, self.num_outputs, X)
             self.gp = ExactGP(
                 kernel, noise_std=st.noise_std_init, noise_std_min=st.noise_std_min
-            ).to(dtype=self.dtype, device=self.device)
+            ).to(dtype=self.fit_dtype, device=self.device)
         self.gp.set_data(X, Y)
         self.X, self.Y = X, Y
         trace = self.gp.fit(
@@ -210,7 +214,12 @@ class DynamicsModel:
                 if st.sod
                 else None
             )
-        self.posterior = self.gp.posterior(self.indices)
+        self.posterior = self._prediction_cache()
+
+    def _prediction_cache(self) -> Posterior:
+        assert self.gp is not None
+        post = self.gp.posterior(self.indices)
+        return post if self.dtype == self.fit_dtype else post.to(dtype=self.dtype)
 
     @property
     def num_points(self) -> list[int]:
@@ -260,21 +269,21 @@ class DynamicsModel:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state["kind"] != self.kind:
             raise ValueError(f"model file holds a {state['kind']!r} model, not {self.kind!r}")
-        X = state["X"].to(self.dtype).to(self.device)
-        Y = state["Y"].to(self.dtype).to(self.device)
+        X = state["X"].to(self.fit_dtype).to(self.device)
+        Y = state["Y"].to(self.fit_dtype).to(self.device)
         kernel = self.kernel_factory(self.gp_input_dim, self.num_outputs, X)
         self.gp = ExactGP(
             kernel,
             noise_std=self.settings.noise_std_init,
             noise_std_min=self.settings.noise_std_min,
-        ).to(dtype=self.dtype, device=self.device)
+        ).to(dtype=self.fit_dtype, device=self.device)
         self.gp.set_data(X, Y)
         self.X, self.Y = X, Y
         self.gp.load_state_dict(state["gp"])
         self.indices = (
             None if state["indices"] is None else [i.to(self.device) for i in state["indices"]]
         )
-        self.posterior = self.gp.posterior(self.indices)
+        self.posterior = self._prediction_cache()
 
 
 class DeltaStateModel(DynamicsModel):
