@@ -7,7 +7,7 @@ consecutive steps, and at least ``min_steps`` steps have been taken, the learnin
 (floor ``lr_min``), ``sigma_s`` halved (floor ``sigma_s_min``) and dropout lowered by
 ``dropout_step``; when the learning rate already sits at its floor, optimisation stops.
 
-A non-finite cost is handled by drawing fresh particles (up to ``nan_retries`` times) and, when
+A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries`` times) and, when
 that does not help, by re-initialising the policy and Adam. Both are counted in the result.
 """
 
@@ -130,12 +130,20 @@ def optimize_policy(
         x0 = initial.sample(cfg.particles, generator, dtype=dtype, device=device)
         states, _ = rollout(model, policy, x0, horizon, generator, dropout=sched.dropout)
         J = expected_cost(states, cost_fn)
-        if not torch.isfinite(J):
+        ok = bool(torch.isfinite(J))
+        if ok:
+            opt.zero_grad(set_to_none=True)
+            J.backward()
+            ok = all(
+                p.grad is None or bool(torch.isfinite(p.grad).all()) for p in policy.parameters()
+            )
+        if not ok:
             nan_streak += 1
             res.nan_resamples += 1
             if nan_streak > cfg.nan_retries:
                 log.warning(
-                    "cost stayed non-finite %d times: re-initialising the policy", nan_streak
+                    "cost or gradient stayed non-finite %d times: re-initialising the policy",
+                    nan_streak,
                 )
                 policy.reinitialize(generator)
                 opt = torch.optim.Adam(policy.parameters(), lr=sched.lr)
@@ -146,14 +154,6 @@ def optimize_policy(
                     break
             continue
         nan_streak = 0
-        opt.zero_grad(set_to_none=True)
-        J.backward()
-        grads_ok = all(
-            p.grad is None or bool(torch.isfinite(p.grad).all()) for p in policy.parameters()
-        )
-        if not grads_ok:
-            res.nan_resamples += 1
-            continue
         opt.step()
         cost = float(J.detach())
         entry = {
