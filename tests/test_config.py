@@ -58,3 +58,17 @@ def test_bad_toml_file(tmp_path):
     p.write_text("this is = = not toml")
     with pytest.raises(ConfigError, match="not valid TOML"):
         config.load(p)
+
+
+def test_every_preset_loads_and_is_documented():
+    readme = (config.PRESET_DIR / "README.md").read_text()
+    names = config.preset_names()
+    assert {"cartpole", "cartpole-se", "pendulum", "cartpole-delta", "cartpole-two-starts"} <= set(
+        names
+    )
+    for name in names:
+        cfg = config.load(name)
+        assert cfg.name == name
+        assert f"`{name}`" in readme, name
+    assert config.load("cartpole-two-starts").initial.kind == "mixture"
+    assert config.load("cartpole-delta").model.kind == "delta"
