@@ -3,7 +3,8 @@ import pytest
 import torch
 
 from conftest import pendulum_data
-from mcpilco.models import DeltaStateModel, FitSettings, SpeedIntegrationModel, make_kernel_factory
+from mcpilco.config import ModelConfig
+from mcpilco.models import DeltaStateModel, SpeedIntegrationModel, make_kernel_factory
 from mcpilco.spec import StateSpec
 
 CARTPOLE = StateSpec(
@@ -17,7 +18,7 @@ def _model(cls, spec, iterations=200, kernel="se", sod=False, dtype=torch.float6
         1,
         0.05,
         make_kernel_factory(kernel),
-        FitSettings(iterations=iterations, lr=0.05, sod=sod),
+        ModelConfig(fit_iterations=iterations, fit_lr=0.05, sod=sod),
         dtype=dtype,
     )
 

@@ -5,10 +5,10 @@ import pytest
 import torch
 
 from conftest import pendulum_data
-from mcpilco.config import InitialConfig, OptimConfig
+from mcpilco.config import InitialConfig, ModelConfig, OptimConfig
 from mcpilco.costs import make_cost
 from mcpilco.distributions import InitialDistribution
-from mcpilco.models import FitSettings, SpeedIntegrationModel, make_kernel_factory
+from mcpilco.models import SpeedIntegrationModel, make_kernel_factory
 from mcpilco.optimize import MonitoringSchedule, optimize_policy
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.rollout import dropout_keep, rollout
@@ -56,7 +56,11 @@ def test_dropout_keep_rate_and_scale():
 def setup():
     system, trajs = pendulum_data(2)
     model = SpeedIntegrationModel(
-        system.spec, 1, system.dt, make_kernel_factory("se"), FitSettings(iterations=100, lr=0.05)
+        system.spec,
+        1,
+        system.dt,
+        make_kernel_factory("se"),
+        ModelConfig(fit_iterations=100, fit_lr=0.05),
     )
     model.fit([(t.states, t.inputs) for t in trajs])
     init = InitialDistribution.from_config(InitialConfig(), 2)

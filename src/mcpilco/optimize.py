@@ -7,8 +7,9 @@ consecutive steps, and at least ``min_steps`` steps have been taken, the learnin
 (floor ``lr_min``), ``sigma_s`` halved (floor ``sigma_s_min``) and dropout lowered by
 ``dropout_step``; when the learning rate already sits at its floor, optimisation stops.
 
-A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries`` times) and, when
-that does not help, by re-initialising the policy and Adam. Both are counted in the result.
+A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries``
+times) and, when that does not help, by re-initialising the policy and Adam. Both are counted
+in the result.
 """
 
 from __future__ import annotations

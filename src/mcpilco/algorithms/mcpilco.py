@@ -19,7 +19,7 @@ import torch
 from mcpilco.config import ExperimentConfig
 from mcpilco.costs import make_cost
 from mcpilco.distributions import InitialDistribution
-from mcpilco.models.dynamics import MODELS, DynamicsModel, FitSettings, make_kernel_factory
+from mcpilco.models.dynamics import MODELS, DynamicsModel, make_kernel_factory
 from mcpilco.optimize import OptimResult, optimize_policy
 from mcpilco.policies.exploration import RandomPolicy, SinusoidPolicy
 from mcpilco.policies.rbf import RBFPolicy
@@ -85,16 +85,7 @@ class MCPILCO:
             self.system.input_dim,
             self.system.dt,
             make_kernel_factory(m.kernel, m.poly_degree),
-            FitSettings(
-                optimizer=m.fit_optimizer,
-                iterations=m.fit_iterations,
-                lr=m.fit_lr,
-                noise_std_init=m.noise_std_init,
-                noise_std_min=m.noise_std_min,
-                sod=m.sod,
-                sod_threshold=m.sod_threshold,
-                sod_relative=m.sod_relative,
-            ),
+            m,
             dtype=self.dtype,
             device=self.device,
         )

@@ -4,7 +4,6 @@ from mcpilco.models.dynamics import (
     MODELS,
     DeltaStateModel,
     DynamicsModel,
-    FitSettings,
     SpeedIntegrationModel,
     make_kernel_factory,
 )
@@ -13,7 +12,6 @@ __all__ = [
     "MODELS",
     "DeltaStateModel",
     "DynamicsModel",
-    "FitSettings",
     "SpeedIntegrationModel",
     "make_kernel_factory",
 ]

@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
+from mcpilco.config import ModelConfig
 from mcpilco.gp.exact import ExactGP, Posterior
 from mcpilco.gp.kernels import Kernel, PolynomialKernel, SEKernel
 from mcpilco.gp.sod import select_subset
@@ -54,20 +54,6 @@ def make_kernel_factory(name: str, poly_degree: int = 2) -> KernelFactory:
     return factory
 
 
-@dataclass
-class FitSettings:
-    """How GP hyper-parameters are fitted and which data are kept."""
-
-    optimizer: str = "adam"
-    iterations: int = 1500
-    lr: float = 0.01
-    noise_std_init: float = 0.05
-    noise_std_min: float = 1e-3
-    sod: bool = True
-    sod_threshold: float = 0.5
-    sod_relative: bool = True
-
-
 def _check_array(name: str, a: np.ndarray, width: int, trial: int) -> None:
     if a.ndim != 2 or a.shape[1] != width:
         raise ValueError(
@@ -90,7 +76,9 @@ class DynamicsModel:
         input_dim: Number of inputs ``du``.
         dt: Sampling time (used by speed integration).
         kernel_factory: Builds the kernel for ``num_outputs`` GPs from the training inputs.
-        fit: Hyper-parameter fitting and subset-of-data settings.
+        settings: Hyper-parameter fitting and subset-of-data settings (the ``fit_*``, ``noise_*``
+            and ``sod*`` fields of :class:`~mcpilco.config.ModelConfig`; ``kind`` and ``kernel``
+            are chosen by the class and ``kernel_factory``).
         dtype: Of the particles the model propagates. GPs are always fitted in float64 (the
             Cholesky factorisations need it); with ``float32`` the prediction cache is
             converted once per fit, so rollouts run in single precision.
@@ -105,7 +93,7 @@ class DynamicsModel:
         input_dim: int,
         dt: float,
         kernel_factory: KernelFactory,
-        fit: FitSettings | None = None,
+        settings: ModelConfig | None = None,
         dtype: torch.dtype = torch.float64,
         device: str | torch.device = "cpu",
     ) -> None:
@@ -113,7 +101,7 @@ class DynamicsModel:
         self.input_dim = int(input_dim)
         self.dt = float(dt)
         self.kernel_factory = kernel_factory
-        self.settings = fit or FitSettings()
+        self.settings = settings or ModelConfig()
         self.dtype = dtype
         self.fit_dtype = torch.float64
         self.device = torch.device(device)
@@ -194,7 +182,10 @@ class DynamicsModel:
         self.gp.set_data(X, Y)
         self.X, self.Y = X, Y
         trace = self.gp.fit(
-            optimizer=st.optimizer, iterations=st.iterations, lr=st.lr, callback=callback
+            optimizer=st.fit_optimizer,
+            iterations=st.fit_iterations,
+            lr=st.fit_lr,
+            callback=callback,
         )
         self._build_posterior()
         log.info(
