@@ -236,6 +236,103 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+class _SweepProgress:
+    """One tqdm bar over seeds with a live count of successes."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet
+        self.bar = None
+        self.successes = 0
+        self.failed = 0
+
+    def __call__(self, kind: str, info: dict[str, Any]) -> None:
+        if self.quiet:
+            return
+        from tqdm import tqdm
+
+        if kind == "sweep_start":
+            self.bar = tqdm(total=len(info["seeds"]), desc="seeds", unit="seed", dynamic_ncols=True)
+        elif kind == "seed_end" and self.bar is not None:
+            r = info["result"]
+            self.successes += r.succeeded
+            self.failed += r.status == "failed"
+            self.bar.update(1)
+            post = {"success": self.successes}
+            if self.failed:
+                post["failed"] = self.failed
+            self.bar.set_postfix(post)
+            if r.status == "failed":
+                tqdm.write(f"  seed {r.seed} failed: {r.error}")
+            elif r.status == "done":
+                solved = f"solved by trial {r.solved_by}" if r.solved_by is not None else "unsolved"
+                tqdm.write(f"  seed {r.seed}: {solved}, last trial cost {r.cost[-1]:.2f}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from mcpilco import sweep as sweep_mod
+
+    source = args.config if args.config else args.preset
+    if source is None:
+        raise ConfigError(
+            f"name a preset ({', '.join(config_mod.preset_names())}) or give --config FILE"
+        )
+    cfg = config_mod.load(source, _overrides(args))
+    _check_device(cfg)
+    out = Path(args.out) if args.out else Path("runs") / f"sweep-{cfg.name}"
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    progress = _SweepProgress(args.quiet)
+    try:
+        results = sweep_mod.sweep(
+            source,
+            seeds,
+            out,
+            overrides=_overrides(args),
+            workers=args.workers,
+            ray=args.ray,
+            events=progress,
+        )
+    finally:
+        progress.close()
+    s = sweep_mod.summarise(results)
+    failed = [r for r in results if r.status == "failed"]
+    if not args.quiet:
+        print(f"sweep directory: {out}")
+        print(f"seeds succeeded: {s.get('successes', 0)} of {len(results)}")
+        if s["success_rate_per_trial"]:
+            rates = " ".join(f"{v:.2f}" for v in s["success_rate_per_trial"])
+            solved = " ".join(f"{v:.2f}" for v in s["solved_by_trial_rate"])
+            print(f"success rate per trial: {rates}")
+            print(f"solved by trial k:      {solved}")
+    for r in failed:
+        print(
+            f"mcpilco: seed {r.seed} failed: {r.error} (see {sweep_mod.seed_dir(out, r.seed)}/"
+            f"{sweep_mod.ERROR_TXT})",
+            file=sys.stderr,
+        )
+    return 1 if failed else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from mcpilco.report import write_report
+
+    paths = write_report([Path(d) for d in args.dirs], Path(args.out))
+    for p in paths:
+        print(p)
+    return 0
+
+
+def cmd_animate(args: argparse.Namespace) -> int:
+    from mcpilco.animate import animate_run
+
+    out = animate_run(Path(args.run_dir), args.trial, Path(args.out) if args.out else None)
+    print(out)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mcpilco",
@@ -281,6 +378,41 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--out", help="output folder (default: RUN_DIR/export)")
     x.add_argument("--trial", type=int, help="policy of this trial (default: the last)")
     x.set_defaults(func=cmd_export)
+
+    w = sub.add_parser("sweep", help="run one config over many seeds in parallel")
+    w.add_argument("preset", nargs="?", help=f"one of: {', '.join(config_mod.preset_names())}")
+    w.add_argument("--config", help="a TOML config file instead of a preset")
+    w.add_argument("--seeds", type=int, default=10, help="number of seeds (default 10)")
+    w.add_argument("--first-seed", type=int, default=0, help="seeds FIRST .. FIRST+N-1")
+    w.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    w.add_argument("--out", help="sweep directory (default runs/sweep-NAME); resumed if it exists")
+    w.add_argument("--trials", type=int, help="number of learning trials after exploration")
+    w.add_argument("--particles", type=int)
+    w.add_argument("--threads", type=int, help="torch threads per seed (default 1)")
+    w.add_argument(
+        "--set",
+        action="append",
+        metavar="FIELD=VALUE",
+        help="override any config field, e.g. --set optim.lr=0.005 (repeatable)",
+    )
+    w.add_argument(
+        "--ray",
+        metavar="ADDRESS|local",
+        help="run one Ray task per seed on the cluster at ADDRESS (or a local Ray instance)",
+    )
+    w.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+    w.set_defaults(func=cmd_sweep)
+
+    rp = sub.add_parser("report", help="figures, tables and an HTML page from sweep directories")
+    rp.add_argument("dirs", nargs="+", metavar="DIR", help="sweep directories (seed_*/ runs)")
+    rp.add_argument("--out", required=True, help="output folder")
+    rp.set_defaults(func=cmd_report)
+
+    an = sub.add_parser("animate", help="GIF of the real trajectory of one trial")
+    an.add_argument("run_dir")
+    an.add_argument("--trial", type=int, required=True)
+    an.add_argument("--out", help="GIF file (default: RUN_DIR/figures/trial_KKK.gif)")
+    an.set_defaults(func=cmd_animate)
     return p
 
 
@@ -296,7 +428,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"mcpilco: config error: {e}", file=sys.stderr)
         return 2
-    except (FileExistsError, FileNotFoundError, ValueError) as e:
+    except (FileExistsError, FileNotFoundError, ValueError, ConnectionError) as e:
         print(f"mcpilco: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

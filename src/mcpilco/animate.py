@@ -1,0 +1,148 @@
+"""GIF of the real (noiseless) trajectory of one trial: cart-pole or pendulum, with matplotlib.
+
+Reads ``RUN_DIR/config.toml`` (system and its parameters) and ``trial_KKK/data.npz``
+(``true_states``, ``inputs``, ``times``); writes one frame per time step with
+``matplotlib.animation.PillowWriter`` at the real frame rate (1 / ``system.dt``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from mcpilco import config as config_mod
+from mcpilco.runs import RunDir
+from mcpilco.systems import SYSTEM_PARAMS
+
+
+def _length(cfg: config_mod.ExperimentConfig) -> float:
+    cls = SYSTEM_PARAMS[cfg.system.name]
+    init = {f.name for f in dataclasses.fields(cls) if f.init}
+    params = cls(**{k: v for k, v in cfg.system.params.items() if k in init})
+    return float(params.length)
+
+
+def make_animation(
+    system: str,
+    true_states: np.ndarray,
+    inputs: np.ndarray,
+    dt: float,
+    length: float,
+    u_max: float,
+    title: str = "",
+):
+    """Build the animation (returns ``(figure, FuncAnimation)``).
+
+    Args:
+        system: ``cartpole`` (state ``p, theta, dp, dtheta``) or ``pendulum`` (``theta, dtheta``);
+            theta = 0 hangs down, pi is upright.
+        true_states: T+1 x dx noiseless states.
+        inputs: T x du inputs (drawn as an arrow scaled by ``u_max``).
+        dt: Sampling time (s).
+        length: Pole or rod length (m).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation
+    from matplotlib.patches import Rectangle
+
+    x = np.asarray(true_states, dtype=float)
+    n = x.shape[0]
+    if system == "cartpole":
+        p, th = x[:, 0], x[:, 1]
+    elif system == "pendulum":
+        p, th = np.zeros(n), x[:, 0]
+    else:
+        raise ValueError(f"cannot animate system {system!r}; known: cartpole, pendulum")
+    u = np.zeros(n)
+    if inputs is not None and len(inputs):
+        u[: len(inputs)] = np.asarray(inputs, dtype=float).reshape(len(inputs), -1)[:, 0]
+        u[len(inputs) :] = u[len(inputs) - 1]
+    tip_x, tip_y = p + length * np.sin(th), -length * np.cos(th)
+
+    fig, ax = plt.subplots(figsize=(5, 4) if system == "cartpole" else (4, 4))
+    pad = 1.3 * length
+    if system == "cartpole":
+        lo, hi = min(p.min(), tip_x.min()) - pad / 2, max(p.max(), tip_x.max()) + pad / 2
+        half = max(hi - lo, 4 * length) / 2
+        mid = (hi + lo) / 2
+        ax.set_xlim(mid - half, mid + half)
+        ax.axhline(0, color="0.6", lw=1)
+    else:
+        ax.set_xlim(-pad, pad)
+    ax.set_ylim(-pad, pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("position (m)")
+    ax.set_title(title, fontsize=9)
+    cart_w, cart_h = 0.3 * length * 2, 0.15 * length * 2
+    cart = Rectangle((0, 0), cart_w, cart_h, color="tab:blue", visible=system == "cartpole")
+    ax.add_patch(cart)
+    (pole,) = ax.plot([], [], lw=4, color="tab:orange", solid_capstyle="round")
+    (pivot,) = ax.plot([], [], "ko", ms=5)
+    (bob,) = ax.plot([], [], "o", color="tab:red", ms=10 if system == "pendulum" else 0)
+    (trace,) = ax.plot([], [], color="tab:red", lw=0.8, alpha=0.4)
+    (force,) = ax.plot([], [], color="tab:green", lw=2)
+    text = ax.text(0.02, 0.95, "", transform=ax.transAxes, va="top", fontsize=9)
+    arrow_scale = 0.5 * length / max(u_max, 1e-9)
+
+    def draw(i: int):
+        cart.set_xy((p[i] - cart_w / 2, -cart_h / 2))
+        pole.set_data([p[i], tip_x[i]], [0, tip_y[i]])
+        pivot.set_data([p[i]], [0])
+        bob.set_data([tip_x[i]], [tip_y[i]])
+        trace.set_data(tip_x[: i + 1], tip_y[: i + 1])
+        if system == "cartpole":
+            force.set_data([p[i], p[i] + arrow_scale * u[i] * 2], [-cart_h, -cart_h])
+        else:
+            a = np.linspace(0, arrow_scale * u[i] * 2, 12) / (0.3 * length) + np.pi / 2
+            force.set_data(0.3 * length * np.cos(a), 0.3 * length * np.sin(a))
+        text.set_text(f"t = {i * dt:.2f} s   u = {u[i]:+.2f}")
+        return cart, pole, pivot, bob, trace, force, text
+
+    anim = FuncAnimation(fig, draw, frames=n, interval=1000 * dt, blit=False)
+    return fig, anim
+
+
+def animate_run(run_dir: Path, trial: int, out: Path | None = None) -> Path:
+    """Write the GIF of ``trial``'s real trajectory (default ``RUN_DIR/figures/trial_KKK.gif``).
+
+    Raises:
+        FileNotFoundError: no run directory or no data for that trial (the message lists the
+            trials that have data).
+    """
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import PillowWriter
+
+    run = RunDir.open(Path(run_dir))
+    cfg = config_mod.load(run.path / "config.toml")
+    rel = f"trial_{trial:03d}/data.npz"
+    if not (run.path / rel).is_file():
+        have = sorted(int(p.parent.name[6:]) for p in run.path.glob("trial_*/data.npz"))
+        raise FileNotFoundError(
+            f"{run.path}: trial {trial} has no data ({rel}); trials with data: "
+            f"{', '.join(map(str, have)) or 'none'}"
+        )
+    data = run.read_npz(rel)
+    out = Path(out) if out else run.path / "figures" / f"trial_{trial:03d}.gif"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig, anim = make_animation(
+        cfg.system.name,
+        data["true_states"],
+        data["inputs"],
+        cfg.system.dt,
+        _length(cfg),
+        cfg.system.u_max,
+        title=f"{run.path.name}: trial {trial}",
+    )
+    tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
+    try:
+        anim.save(tmp, writer=PillowWriter(fps=max(1, round(1 / cfg.system.dt))))
+        tmp.replace(out)
+    finally:
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
+    return out

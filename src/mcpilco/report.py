@@ -1,0 +1,327 @@
+"""Figures, tables and one HTML page from sweep directories (reads only; never re-runs).
+
+A sweep directory holds one run directory per seed (``seed_000/`` ...; any sub-folder with a
+``config.toml`` counts). Per sweep and trial (trial 0 is the exploration) the report gives the
+success rate and the median real cumulative cost over runs, each with a 95 % percentile
+bootstrap confidence interval: :data:`BOOTSTRAP_SAMPLES` resamples of the runs, drawn from a fresh
+``numpy.random.default_rng(BOOTSTRAP_SEED)`` for every table cell, so a report is reproducible.
+
+Files written into the output folder: ``cost.png``, ``success.png``, ``table.md``, ``table.csv``,
+``report.html`` (self-contained: images embedded as base64, with one cost curve per run).
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import dataclasses
+import html
+import io
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from mcpilco.runs import atomic_write_bytes, read_jsonl
+
+BOOTSTRAP_SEED = 0
+BOOTSTRAP_SAMPLES = 2000
+LEVEL = 0.95
+
+
+@dataclasses.dataclass
+class RunRecord:
+    """One run of a sweep: real cost and success per finished trial (index = trial)."""
+
+    name: str
+    path: Path
+    cost: list[float]
+    success: list[bool]
+    error: str | None = None
+
+
+@dataclasses.dataclass
+class Sweep:
+    label: str
+    path: Path
+    runs: list[RunRecord]
+
+    @property
+    def trials(self) -> int:
+        return max((len(r.cost) for r in self.runs), default=0)
+
+
+def load_run(path: Path) -> RunRecord:
+    rows = read_jsonl(path / "metrics.jsonl")
+    real = sorted(
+        (m for m in rows if m["phase"] in ("explore", "execute")), key=lambda m: m["trial"]
+    )
+    cost, success = [], []
+    for k, m in enumerate(real):
+        if int(m["trial"]) != k:  # keep only the unbroken prefix 0 .. k
+            break
+        cost.append(float(m["cost"]))
+        success.append(bool(m.get("success")))
+    err = path / "error.txt"
+    error = err.read_text().strip().splitlines()[-1] if err.is_file() else None
+    return RunRecord(path.name, path, cost, success, error)
+
+
+def load_sweep(path: Path, label: str | None = None) -> Sweep:
+    """Read every run directory under ``path``.
+
+    Raises:
+        FileNotFoundError: ``path`` is not a folder.
+        ValueError: it holds no run directories.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: no such sweep directory")
+    runs = [load_run(p.parent) for p in sorted(path.glob("*/config.toml"))]
+    if not runs:
+        raise ValueError(
+            f"{path}: holds no runs (expected run directories such as {path}/seed_000 with a "
+            "config.toml; create them with 'mcpilco sweep')"
+        )
+    return Sweep(label or path.name, path, runs)
+
+
+def bootstrap_ci(
+    values: np.ndarray,
+    stat: Callable[..., np.ndarray],
+    rng: np.random.Generator,
+    samples: int = BOOTSTRAP_SAMPLES,
+    level: float = LEVEL,
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of ``stat`` over ``values`` [n].
+
+    Draws ``rng.integers(0, n, size=(samples, n))`` resample indices, evaluates
+    ``stat(values[idx], axis=1)`` and returns its ``(1 - level) / 2`` and ``(1 + level) / 2``
+    quantiles.
+    """
+    values = np.asarray(values, dtype=float)
+    idx = rng.integers(0, values.size, size=(samples, values.size))
+    stats = stat(values[idx], axis=1)
+    lo, hi = np.quantile(stats, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+def table_rows(sweeps: Sequence[Sweep]) -> list[dict[str, float | int | str]]:
+    """One row per sweep and trial: runs, success rate and median cost with their CIs."""
+    rows: list[dict[str, float | int | str]] = []
+    for sw in sweeps:
+        for k in range(sw.trials):
+            have = [r for r in sw.runs if len(r.cost) > k]
+            succ = np.array([r.success[k] for r in have], dtype=float)
+            cost = np.array([r.cost[k] for r in have], dtype=float)
+            s_lo, s_hi = bootstrap_ci(succ, np.mean, np.random.default_rng(BOOTSTRAP_SEED))
+            c_lo, c_hi = bootstrap_ci(cost, np.median, np.random.default_rng(BOOTSTRAP_SEED))
+            rows.append(
+                {
+                    "sweep": sw.label,
+                    "trial": k,
+                    "runs": len(have),
+                    "success_rate": float(succ.mean()),
+                    "success_lo": s_lo,
+                    "success_hi": s_hi,
+                    "median_cost": float(np.median(cost)),
+                    "cost_lo": c_lo,
+                    "cost_hi": c_hi,
+                }
+            )
+    return rows
+
+
+COLUMNS = [
+    "sweep",
+    "trial",
+    "runs",
+    "success_rate",
+    "success_lo",
+    "success_hi",
+    "median_cost",
+    "cost_lo",
+    "cost_hi",
+]
+
+
+def to_csv(rows: Sequence[dict]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    return buf.getvalue()
+
+
+def _md_cells(r: dict) -> list[str]:
+    return [
+        str(r["sweep"]),
+        str(r["trial"]),
+        str(r["runs"]),
+        f"{r['success_rate']:.2f} [{r['success_lo']:.2f}, {r['success_hi']:.2f}]",
+        f"{r['median_cost']:.2f} [{r['cost_lo']:.2f}, {r['cost_hi']:.2f}]",
+    ]
+
+
+MD_HEAD = ["sweep", "trial", "runs", "success rate [95 % CI]", "median cost [95 % CI]"]
+
+
+def to_markdown(rows: Sequence[dict]) -> str:
+    lines = ["| " + " | ".join(MD_HEAD) + " |", "|" + "---|" * len(MD_HEAD)]
+    lines += ["| " + " | ".join(_md_cells(r)) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _to_html_table(rows: Sequence[dict]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in MD_HEAD)
+    body = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in _md_cells(r)) + "</tr>" for r in rows
+    )
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _png(fig) -> bytes:
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def cost_figure(sweeps: Sequence[Sweep]) -> bytes:
+    """Median and 25-75 % band of the real cumulative cost per trial, one curve per sweep."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for sw in sweeps:
+        ks, med, q25, q75 = [], [], [], []
+        for k in range(sw.trials):
+            c = [r.cost[k] for r in sw.runs if len(r.cost) > k]
+            ks.append(k)
+            med.append(np.median(c))
+            q25.append(np.quantile(c, 0.25))
+            q75.append(np.quantile(c, 0.75))
+        (line,) = ax.plot(ks, med, marker="o", label=sw.label)
+        ax.fill_between(ks, q25, q75, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("trial")
+    ax.set_ylabel("real cumulative cost")
+    ax.set_title("cost per trial: median and 25-75 %")
+    ax.xaxis.get_major_locator().set_params(integer=True)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    return _png(fig)
+
+
+def success_figure(rows: Sequence[dict], sweeps: Sequence[Sweep]) -> bytes:
+    """Success rate per trial with its 95 % bootstrap interval, one curve per sweep."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for sw in sweeps:
+        rs = [r for r in rows if r["sweep"] == sw.label]
+        k = [r["trial"] for r in rs]
+        (line,) = ax.plot(k, [r["success_rate"] for r in rs], marker="o", label=sw.label)
+        ax.fill_between(
+            k,
+            [r["success_lo"] for r in rs],
+            [r["success_hi"] for r in rs],
+            color=line.get_color(),
+            alpha=0.15,
+        )
+    ax.set_xlabel("trial")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_title("success rate per trial (95 % bootstrap CI)")
+    ax.xaxis.get_major_locator().set_params(integer=True)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    return _png(fig)
+
+
+def run_figure(run: RunRecord) -> bytes:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(3, 2))
+    k = np.arange(len(run.cost))
+    ax.plot(k, run.cost, color="0.4")
+    ok = np.array(run.success, dtype=bool)
+    ax.scatter(k[ok], np.array(run.cost)[ok], color="tab:green", zorder=3, label="success")
+    ax.scatter(k[~ok], np.array(run.cost)[~ok], color="tab:red", zorder=3, label="no success")
+    ax.set_title(run.name, fontsize=9)
+    ax.set_xlabel("trial", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.xaxis.get_major_locator().set_params(integer=True)
+    return _png(fig)
+
+
+def _img(data: bytes, alt: str) -> str:
+    b64 = base64.b64encode(data).decode()
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{b64}">'
+
+
+def write_report(dirs: Sequence[Path], out: Path) -> list[Path]:
+    """Write figures, tables and ``report.html`` for the sweeps in ``dirs`` into ``out``.
+
+    Returns the paths written. Raises ValueError when a folder holds no runs.
+    """
+    labels = [Path(d).name or str(d) for d in dirs]
+    if len(set(labels)) < len(labels):
+        labels = [str(d) for d in dirs]
+    sweeps = [load_sweep(Path(d), lab) for d, lab in zip(dirs, labels)]
+    rows = table_rows(sweeps)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cost_png, succ_png = cost_figure(sweeps), success_figure(rows, sweeps)
+    files = {
+        "cost.png": cost_png,
+        "success.png": succ_png,
+        "table.md": to_markdown(rows).encode(),
+        "table.csv": to_csv(rows).encode(),
+    }
+    parts = [
+        "<!doctype html><html><head><meta charset='utf-8'><title>mcpilco report</title>",
+        "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}"
+        "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}"
+        ".runs img{margin:2px}</style></head><body>",
+        "<h1>mcpilco report</h1>",
+        "<p>Sweeps: "
+        + ", ".join(
+            f"{html.escape(s.label)} ({len(s.runs)} runs, {html.escape(str(s.path))})"
+            for s in sweeps
+        )
+        + "</p>",
+        _img(cost_png, "cost per trial"),
+        _img(succ_png, "success rate per trial"),
+        "<h2>Per trial</h2>",
+        f"<p>95 % percentile bootstrap intervals, {BOOTSTRAP_SAMPLES} resamples of the runs "
+        f"(numpy default_rng({BOOTSTRAP_SEED})). Trial 0 is the exploration.</p>",
+        _to_html_table(rows),
+    ]
+    for sw in sweeps:
+        parts.append(f"<h2>Runs of {html.escape(sw.label)}</h2><div class='runs'>")
+        for r in sw.runs:
+            if r.cost:
+                parts.append(_img(run_figure(r), r.name))
+            if r.error:
+                parts.append(f"<p>{html.escape(r.name)} failed: {html.escape(r.error)}</p>")
+        parts.append("</div>")
+    parts.append("</body></html>\n")
+    files["report.html"] = "\n".join(parts).encode()
+    files["report.json"] = (json.dumps({"rows": rows}, indent=1) + "\n").encode()
+    paths = []
+    for name, data in files.items():
+        atomic_write_bytes(out / name, data)
+        paths.append(out / name)
+    return paths

@@ -1,0 +1,47 @@
+import numpy as np
+import pytest
+from PIL import Image
+
+from mcpilco import config
+from mcpilco.animate import animate_run
+from mcpilco.cli import main
+from mcpilco.runs import RunDir
+
+
+def fake_run(path, preset, steps=12):
+    cfg = config.load(preset)
+    run = RunDir.create(path, config.to_toml(cfg))
+    t = np.arange(steps + 1) * cfg.system.dt
+    dim = 4 if preset == "cartpole" else 2
+    true = np.zeros((steps + 1, dim))
+    true[:, 0 if dim == 2 else 1] = np.linspace(0, np.pi, steps + 1)
+    if dim == 4:
+        true[:, 0] = np.linspace(0, 0.5, steps + 1)
+    run.write_npz(
+        "trial_001/data.npz",
+        states=true + 0.01,
+        true_states=true,
+        inputs=np.ones((steps, 1)),
+        times=t,
+    )
+    return run.path
+
+
+@pytest.mark.parametrize("preset", ["pendulum", "cartpole"])
+def test_gif_has_one_frame_per_time_step(tmp_path, preset):
+    path = fake_run(tmp_path / "run", preset)
+    out = animate_run(path, 1)
+    assert out == path / "figures" / "trial_001.gif"
+    with Image.open(out) as im:
+        assert im.n_frames == 13
+        assert im.size[0] > 100
+
+
+def test_cli_animate(tmp_path, capsys):
+    path = fake_run(tmp_path / "run", "pendulum", steps=5)
+    gif = tmp_path / "x.gif"
+    assert main(["animate", str(path), "--trial", "1", "--out", str(gif)]) == 0
+    with Image.open(gif) as im:
+        assert im.n_frames == 6
+    assert main(["animate", str(path), "--trial", "3"]) == 2
+    assert "trials with data: 1" in capsys.readouterr().err

@@ -1,0 +1,83 @@
+import csv
+import statistics
+
+import numpy as np
+import pytest
+
+from mcpilco import config, report
+from mcpilco.cli import main
+from mcpilco.runs import RunDir
+
+# Real cost and success per trial (trial 0 = exploration) of each synthetic seed.
+A = {
+    0: ([40.0, 30.0, 10.0], [False, False, True]),
+    1: ([42.0, 35.0, 20.0], [False, False, False]),
+    2: ([41.0, 12.0, 9.0], [False, True, True]),
+    3: ([39.0, 25.0, 11.0], [False, False, True]),
+}
+B = {0: ([50.0, 45.0], [False, False]), 1: ([48.0, 20.0], [False, True])}
+
+
+def make_sweep(path, seeds):
+    cfg = config.load("pendulum")
+    for s, (cost, succ) in seeds.items():
+        run = RunDir.create(path / f"seed_{s:03d}", config.to_toml(cfg))
+        for k, (c, ok) in enumerate(zip(cost, succ)):
+            if k > 0:
+                run.finish_phase({"trial": k, "phase": "model", "seconds": 0.1})
+            phase = "explore" if k == 0 else "execute"
+            run.finish_phase({"trial": k, "phase": phase, "seconds": 0.2, "cost": c, "success": ok})
+    return path
+
+
+def hand_ci(values, stat):
+    rng = np.random.default_rng(0)
+    v = np.array(values, dtype=float)
+    boots = []
+    idx = rng.integers(0, len(v), size=(2000, len(v)))
+    for row in idx:
+        boots.append(stat([v[i] for i in row]))
+    return np.quantile(boots, [0.025, 0.975])
+
+
+def test_report_files_and_table_numbers(tmp_path):
+    a = make_sweep(tmp_path / "a", A)
+    b = make_sweep(tmp_path / "b", B)
+    out = tmp_path / "rep"
+    assert main(["report", str(a), str(b), "--out", str(out)]) == 0
+    for name in ("cost.png", "success.png", "table.md", "table.csv", "report.html"):
+        assert (out / name).stat().st_size > 0, name
+    assert (out / "cost.png").read_bytes()[:4] == b"\x89PNG"
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 2 + len(A) + len(B)
+    assert 'src="cost.png"' not in page  # self-contained
+
+    rows = list(csv.DictReader((out / "table.csv").open()))
+    assert [(r["sweep"], int(r["trial"])) for r in rows] == [("a", k) for k in range(3)] + [
+        ("b", k) for k in range(2)
+    ]
+    for r in rows:
+        seeds = A if r["sweep"] == "a" else B
+        k = int(r["trial"])
+        cost = [seeds[s][0][k] for s in sorted(seeds)]
+        succ = [float(seeds[s][1][k]) for s in sorted(seeds)]
+        assert int(r["runs"]) == len(seeds)
+        assert float(r["success_rate"]) == pytest.approx(sum(succ) / len(succ), abs=1e-6)
+        assert float(r["median_cost"]) == pytest.approx(statistics.median(cost), rel=1e-5)
+        lo, hi = hand_ci(succ, lambda x: sum(x) / len(x))
+        assert (float(r["success_lo"]), float(r["success_hi"])) == pytest.approx((lo, hi), abs=1e-5)
+        lo, hi = hand_ci(cost, lambda x: float(np.median(x)))
+        assert (float(r["cost_lo"]), float(r["cost_hi"])) == pytest.approx((lo, hi), rel=1e-5)
+    # Trial 2 of sweep a: 3 of 4 runs succeeded, median cost of 9, 10, 11, 20 is 10.5.
+    md = (out / "table.md").read_text()
+    assert "| a | 2 | 4 | 0.75 [" in md and "| 10.50 [" in md
+
+
+def test_report_of_folder_without_runs(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert main(["report", str(tmp_path / "empty"), "--out", str(tmp_path / "rep")]) == 2
+    err = capsys.readouterr().err
+    assert "holds no runs" in err and "empty" in err
+    assert not (tmp_path / "rep").exists()
+    with pytest.raises(ValueError, match="holds no runs"):
+        report.write_report([tmp_path / "empty"], tmp_path / "rep")

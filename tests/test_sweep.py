@@ -1,0 +1,143 @@
+import re
+import socket
+import time
+
+import pytest
+
+from mcpilco import config
+from mcpilco import sweep as sweep_mod
+from mcpilco.algorithms.mcpilco import MCPILCO
+from mcpilco.cli import main
+from mcpilco.config import ConfigError
+from mcpilco.runs import RunDir, read_jsonl
+
+TINY = {
+    "trials": 1,
+    "episode_steps": 20,
+    "model": {"fit_iterations": 30},
+    "policy": {"num_basis": 10},
+    "optim": {"particles": 10, "max_steps_first": 10, "min_steps": 5, "particles_saved": 2},
+}
+
+
+def test_sweep_runs_seeds_in_parallel_and_resume_skips(tmp_path):
+    out = tmp_path / "sw"
+    events = []
+    res = sweep_mod.sweep("pendulum", 3, out, TINY, workers=2, events=lambda k, i: events.append(k))
+    assert [r.seed for r in res] == [0, 1, 2]
+    assert all(r.status == "done" for r in res)
+    assert all(len(r.success) == 2 and len(r.cost) == 2 for r in res)
+    assert events.count("seed_end") == 3
+    for s in range(3):
+        cfg = config.load(out / f"seed_{s:03d}" / "config.toml")
+        assert cfg.seed == s
+    assert "seed =" not in (out / "sweep.toml").read_text()
+    assert config.load(out / "sweep.toml").optim.particles == 10
+    rows = read_jsonl(out / "sweep.jsonl")
+    assert [r["seed"] for r in rows] == [0, 1, 2]
+    assert res[0].cost != res[1].cost  # seeds differ
+
+    # Resume: finished seeds are skipped, an added seed runs.
+    before = (out / "seed_000" / "metrics.jsonl").read_bytes()
+    res2 = sweep_mod.sweep("pendulum", 4, out, TINY, workers=2)
+    assert [r.status for r in res2] == ["skipped"] * 3 + ["done"]
+    assert [r.cost for r in res2[:3]] == [r.cost for r in res]
+    assert (out / "seed_000" / "metrics.jsonl").read_bytes() == before
+    assert len(read_jsonl(out / "sweep.jsonl")) == 4
+
+
+def test_interrupted_seed_resumes(tmp_path):
+    out = tmp_path / "sw"
+    cfg = config.load("pendulum", {**TINY, "seed": 1})
+
+    class Stop(Exception):
+        pass
+
+    def crash(kind, info):
+        if kind == "phase_end" and info["phase"] == "model":
+            raise Stop
+
+    run = RunDir.create(out / "seed_001", config.to_toml(cfg))
+    with pytest.raises(Stop):
+        MCPILCO(cfg, run, crash).run()
+    res = sweep_mod.sweep("pendulum", [1], out, TINY)
+    assert res[0].status == "done"
+    ref = MCPILCO(cfg, RunDir.create(tmp_path / "ref", config.to_toml(cfg))).run()
+    assert res[0].cost[-1] == [m["cost"] for m in ref if m["phase"] == "execute"][-1]
+
+
+def test_failing_seed_is_recorded_and_others_finish(tmp_path, monkeypatch):
+    real_run = MCPILCO.run
+
+    def flaky(self):
+        if self.cfg.seed == 1:
+            raise RuntimeError("boom on seed 1")
+        return real_run(self)
+
+    monkeypatch.setattr(MCPILCO, "run", flaky)  # fork-started workers inherit the patch
+    out = tmp_path / "sw"
+    res = sweep_mod.sweep("pendulum", 3, out, TINY, workers=2)
+    assert [r.status for r in res] == ["done", "failed", "done"]
+    assert "boom on seed 1" in res[1].error
+    assert "boom on seed 1" in (out / "seed_001" / "error.txt").read_text()
+    rows = {r["seed"]: r for r in read_jsonl(out / "sweep.jsonl")}
+    assert rows[1]["status"] == "failed" and "boom" in rows[1]["error"]
+
+    # Once fixed, the next call retries only the failed seed.
+    monkeypatch.setattr(MCPILCO, "run", real_run)
+    res2 = sweep_mod.sweep("pendulum", 3, out, TINY, workers=1)
+    assert [r.status for r in res2] == ["skipped", "done", "skipped"]
+    assert not (out / "seed_001" / "error.txt").exists()
+
+
+def test_sweep_of_another_config_is_refused(tmp_path):
+    out = tmp_path / "sw"
+    sweep_mod.sweep("pendulum", 1, out, TINY)
+    other = config._merge(TINY, {"optim": {"particles": 12}})
+    with pytest.raises(ConfigError) as e:
+        sweep_mod.sweep("pendulum", 2, out, other)
+    msg = str(e.value)
+    assert "another config" in msg and "optim.particles=10" in msg and "optim.particles=12" in msg
+    assert not (out / "seed_001").exists()
+    # The CLI turns it into exit code 2.
+    argv = ["sweep", "pendulum", "--seeds", "2", "--out", str(out), "-q"]
+    argv += ["--set", "optim.particles=12", "--set", "trials=1"]
+    assert main(argv) == 2
+
+
+def test_cli_sweep(tmp_path, capsys):
+    out = tmp_path / "sw"
+    argv = ["sweep", "pendulum", "--seeds", "2", "--workers", "2", "--out", str(out)]
+    for k, v in config._flatten(TINY).items():
+        argv += ["--set", f"{k}={v}"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "seeds succeeded:" in text and "solved by trial" in text
+    assert (out / "seed_001" / "metrics.jsonl").exists()
+
+
+def test_unreachable_ray_address_fails_fast(tmp_path):
+    pytest.importorskip("ray", reason="ray is an optional extra: pip install 'mcpilco[ray]'")
+    with socket.socket() as listener:  # accepts TCP connections but speaks no Ray
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        silent = f"127.0.0.1:{listener.getsockname()[1]}"
+        for address in ("127.0.0.1:1", silent):
+            t0 = time.perf_counter()
+            with pytest.raises(ConnectionError, match=re.escape(address)):
+                sweep_mod.sweep("pendulum", 1, tmp_path / "sw", TINY, ray=address)
+            assert time.perf_counter() - t0 < 15, address
+    assert not (tmp_path / "sw").exists()
+
+
+def test_local_ray_sweep(tmp_path):
+    ray = pytest.importorskip("ray", reason="ray is an optional extra: pip install 'mcpilco[ray]'")
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        res = sweep_mod.sweep("pendulum", 2, tmp_path / "sw", TINY, ray="local")
+    finally:
+        ray.shutdown()
+    assert [r.status for r in res] == ["done", "done"]
+    assert (tmp_path / "sw" / "seed_001" / "trial_001" / "data.npz").exists()
+    ref = sweep_mod.sweep("pendulum", 2, tmp_path / "local", TINY)
+    assert [r.cost for r in ref] == [r.cost for r in res]
