@@ -13,10 +13,18 @@ from mcpilco.runs import RunDir, RunExistsError
 
 SMALL = {
     "trials": 2,
+    "episode_steps": 60,
     "model": {"fit_iterations": 150, "fit_lr": 0.05},
     "policy": {"num_basis": 20},
-    "optim": {"particles": 30, "max_steps_first": 60, "max_steps": 60, "min_steps": 20,
-              "n_s": 20, "lr": 0.02, "particles_saved": 5},
+    "optim": {
+        "particles": 30,
+        "max_steps_first": 60,
+        "max_steps": 60,
+        "min_steps": 20,
+        "n_s": 20,
+        "lr": 0.02,
+        "particles_saved": 5,
+    },
 }
 
 
@@ -77,19 +85,30 @@ def test_resume_equals_uninterrupted(tmp_path, where):
     )
 
 
-def test_learning_lowers_real_cost(tmp_path):
-    over = {
-        "trials": 3,
-        "optim": {"particles": 100, "max_steps_first": 300, "max_steps": 300, "min_steps": 100,
-                  "n_s": 50, "lr": 0.02},
-        "policy": {"num_basis": 50},
-        "model": {"fit_iterations": 300},
-    }
-    run = run_small(tmp_path / "r", small(**over))
+LEARN = {
+    "trials": 3,
+    "episode_steps": 80,  # the preset's 4 s (SMALL cuts it to 3 s)
+    "optim": {
+        "particles": 20,
+        "max_steps_first": 100,
+        "max_steps": 100,
+        "min_steps": 100,
+        "lr": 0.03,
+    },
+    "policy": {"num_basis": 50},
+}
+
+
+def test_learning_lowers_real_cost(tmp_path, seed=0):
+    # The pendulum preset (6 N m, 4 s, SE + linear model, l_theta 2) cut to 20 particles and
+    # 100 optimisation steps per trial. Exploration costs about 72; holding a tilt with constant
+    # full torque (the local minimum) about 58; below 0.6x needs energy pumping towards the top.
+    # Seeds 0, 1, 2 give 0.53, 0.54, 0.55 of the exploration cost, in about 21 s.
+    run = run_small(tmp_path / "r", small(seed=seed, **LEARN))
     rows = [m for m in run.metrics() if m["phase"] in ("explore", "execute")]
     explore = rows[0]["cost"]
     best = min(r["cost"] for r in rows[1:])
-    assert best < 0.7 * explore, rows
+    assert best < 0.6 * explore, rows
 
 
 def test_existing_run_refused(tmp_path):
@@ -182,11 +201,11 @@ def test_cli_run_eval_export(tmp_path, capsys):
 def test_cli_rejects_bad_input(tmp_path, capsys):
     assert main(["run", "nope", "--out", str(tmp_path / "x")]) == 2
     assert "unknown preset 'nope'" in capsys.readouterr().err
-    assert main(["run", "pendulum", "--set", "optim.particles=-3",
-                 "--out", str(tmp_path / "y")]) == 2
+    assert (
+        main(["run", "pendulum", "--set", "optim.particles=-3", "--out", str(tmp_path / "y")]) == 2
+    )
     assert "optim.particles" in capsys.readouterr().err
-    assert main(["run", "pendulum", "--set", "optim.particle=3",
-                 "--out", str(tmp_path / "z")]) == 2
+    assert main(["run", "pendulum", "--set", "optim.particle=3", "--out", str(tmp_path / "z")]) == 2
     assert "unknown field" in capsys.readouterr().err
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
     with pytest.raises(SystemExit):
