@@ -333,6 +333,21 @@ def cmd_animate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _config_arguments(p: argparse.ArgumentParser) -> None:
+    """The options that choose and override a config, shared by ``run`` and ``sweep``."""
+    p.add_argument("preset", nargs="?", help=f"one of: {', '.join(config_mod.preset_names())}")
+    p.add_argument("--config", help="a TOML config file instead of a preset")
+    p.add_argument("--trials", type=int, help="number of learning trials after exploration")
+    p.add_argument("--particles", type=int)
+    p.add_argument("--threads", type=int, help="torch threads (per seed in a sweep; default 1)")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="FIELD=VALUE",
+        help="override any config field, e.g. --set optim.lr=0.005 (repeatable)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mcpilco",
@@ -342,21 +357,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("run", help="run a preset or a config file from scratch")
-    r.add_argument("preset", nargs="?", help=f"one of: {', '.join(config_mod.preset_names())}")
-    r.add_argument("--config", help="a TOML config file instead of a preset")
+    _config_arguments(r)
     r.add_argument("--seed", type=int)
-    r.add_argument("--trials", type=int, help="number of learning trials after exploration")
-    r.add_argument("--particles", type=int)
     r.add_argument("--out", help="run directory (must not exist or be empty)")
     r.add_argument("--device", help="cpu or cuda")
     r.add_argument("--dtype", choices=["float32", "float64"])
-    r.add_argument("--threads", type=int, help="torch threads")
-    r.add_argument(
-        "--set",
-        action="append",
-        metavar="FIELD=VALUE",
-        help="override any config field, e.g. --set optim.lr=0.005 (repeatable)",
-    )
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bars or table")
     r.set_defaults(func=cmd_run)
 
@@ -380,21 +385,11 @@ def build_parser() -> argparse.ArgumentParser:
     x.set_defaults(func=cmd_export)
 
     w = sub.add_parser("sweep", help="run one config over many seeds in parallel")
-    w.add_argument("preset", nargs="?", help=f"one of: {', '.join(config_mod.preset_names())}")
-    w.add_argument("--config", help="a TOML config file instead of a preset")
+    _config_arguments(w)
     w.add_argument("--seeds", type=int, default=10, help="number of seeds (default 10)")
     w.add_argument("--first-seed", type=int, default=0, help="seeds FIRST .. FIRST+N-1")
     w.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
     w.add_argument("--out", help="sweep directory (default runs/sweep-NAME); resumed if it exists")
-    w.add_argument("--trials", type=int, help="number of learning trials after exploration")
-    w.add_argument("--particles", type=int)
-    w.add_argument("--threads", type=int, help="torch threads per seed (default 1)")
-    w.add_argument(
-        "--set",
-        action="append",
-        metavar="FIELD=VALUE",
-        help="override any config field, e.g. --set optim.lr=0.005 (repeatable)",
-    )
     w.add_argument(
         "--ray",
         metavar="ADDRESS|local",
