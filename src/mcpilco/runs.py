@@ -127,14 +127,6 @@ class RunDir:
         return cls(path)
 
     # -- files ----------------------------------------------------------------------------
-    def trial_dir(self, trial: int) -> Path:
-        d = self.path / f"trial_{trial:03d}"
-        d.mkdir(exist_ok=True)
-        return d
-
-    def rel(self, path: Path) -> str:
-        return Path(path).relative_to(self.path).as_posix()
-
     def write_bytes(self, rel: str, data: bytes) -> Path:
         target = self.path / rel
         target.parent.mkdir(parents=True, exist_ok=True)
