@@ -6,11 +6,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from mcpilco import config as config_mod
 from mcpilco.algorithms.mcpilco import MCPILCO
 from mcpilco.runs import RunDir
+from mcpilco.systems import run_episode
 
 
 def _last_policy_trial(run: RunDir, trial: int | None) -> int:
@@ -47,19 +47,13 @@ def evaluate_run(
         raise ValueError(f"episodes: must be at least 1, got {episodes}")
     algo, k = load_run(run_dir, trial)
     rng = np.random.default_rng(seed)
-    sys, steps = algo.system, algo.cfg.episode_steps
     costs, wins = [], []
     for _ in range(episodes):
-        x = sys.reset(algo.initial.sample_np(rng), rng)
-        true = [sys.state]
-        for _t in range(steps):
-            x = sys.step(algo.policy.act(x), rng)
-            true.append(sys.state)
-        true = np.asarray(true)
-        with torch.no_grad():
-            c = algo.cost_fn(torch.as_tensor(true, dtype=torch.float64)[:, None, :])
-        costs.append(float(c.sum()))
-        wins.append(bool(algo.success(true, sys.dt)) if algo.success else False)
+        x0 = algo.initial.sample_np(rng)
+        traj = run_episode(algo.system, algo.policy.controller(), algo.cfg.episode_steps, rng, x0)
+        cost, ok = algo.score(traj.true_states)
+        costs.append(cost)
+        wins.append(bool(ok))
     return {
         "trial": k,
         "episodes": episodes,

@@ -183,10 +183,7 @@ class MCPILCO:
                 f"trial {trial}: measured state is not finite at time step {bad_step}; "
                 f"the trial's data are kept in {self.run_dir.path / rel}"
             )
-        with torch.no_grad():
-            c = self.cost_fn(torch.as_tensor(true, dtype=torch.float64)[:, None, :])
-        cost = float(c.sum())
-        ok = bool(self.success(true, sys.dt)) if self.success else None
+        cost, ok = self.score(true)
         self._finish(
             {
                 "trial": trial,
@@ -196,6 +193,14 @@ class MCPILCO:
                 "success": ok,
             }
         )
+
+    def score(self, true_states: np.ndarray) -> tuple[float, bool | None]:
+        """Real cumulative cost and success flag (None without a criterion) of a noiseless
+        trajectory ``[T+1, dx]``."""
+        with torch.no_grad():
+            c = self.cost_fn(torch.as_tensor(true_states, dtype=torch.float64)[:, None, :])
+        ok = bool(self.success(true_states, self.system.dt)) if self.success else None
+        return float(c.sum()), ok
 
     def _explore(self, trial: int) -> None:
         rng = np.random.default_rng(phase_seed(self.cfg.seed, trial, "init"))
