@@ -186,27 +186,27 @@ def _default_out(cfg: ExperimentConfig) -> Path:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from mcpilco.algorithms.mcpilco import MCPILCO
+    from mcpilco.algorithms import make_algorithm
     from mcpilco.runs import RunDir
 
     cfg = _load_config(args)
     _check_device(cfg)
     out = Path(args.out) if args.out else _default_out(cfg)
     run = RunDir.create(out, config_mod.to_toml(cfg))
-    algo = MCPILCO(cfg, run, _Progress(cfg, args.quiet))
+    algo = make_algorithm(cfg, run, _Progress(cfg, args.quiet))
     metrics = algo.run()
     _finish_run(out, metrics, args.quiet)
     return 0
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
-    from mcpilco.algorithms.mcpilco import MCPILCO
+    from mcpilco.algorithms import make_algorithm
     from mcpilco.runs import RunDir
 
     run = RunDir.open(Path(args.run_dir))
     cfg = config_mod.load(run.path / "config.toml")
     _check_device(cfg)
-    metrics = MCPILCO(cfg, run, _Progress(cfg, args.quiet)).run()
+    metrics = make_algorithm(cfg, run, _Progress(cfg, args.quiet)).run()
     _finish_run(run.path, metrics, args.quiet)
     return 0
 

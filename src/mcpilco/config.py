@@ -117,6 +117,7 @@ class ExperimentConfig:
     """A whole MC-PILCO experiment."""
 
     name: str = "cartpole"
+    algorithm: str = "mcpilco"
     seed: int = 0
     trials: int = 5
     exploration_trials: int = 1
@@ -141,14 +142,27 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "exploration": ("random", "sinusoids"),
     "device": ("cpu", "cuda", "cuda:0", "cuda:1", "mps"),
     "dtype": ("float32", "float64"),
-    "success": ("cartpole", "pendulum", "none"),
-    "system.name": ("cartpole", "pendulum"),
     "initial.kind": ("gaussian", "uniform", "mixture"),
     "model.kind": ("speed", "delta"),
     "model.kernel": ("se", "se+poly", "poly"),
     "model.fit_optimizer": ("adam", "lbfgs"),
-    "cost.name": ("cartpole", "pendulum", "saturating", "trajectory"),
 }
+
+
+def registry_choices() -> dict[str, tuple[str, ...]]:
+    """Choices read from the registries (systems, success criteria, costs, algorithms), so a
+    newly registered component is accepted by configs without editing this module."""
+    from mcpilco.algorithms import ALGORITHMS
+    from mcpilco.costs import COSTS
+    from mcpilco.systems import SUCCESS, SYSTEMS
+
+    return {
+        "algorithm": tuple(ALGORITHMS),
+        "success": (*SUCCESS, "none"),
+        "system.name": tuple(SYSTEMS),
+        "cost.name": tuple(COSTS),
+    }
+
 
 # (lower, upper, lower inclusive) for numeric fields; None means unbounded.
 RANGES: dict[str, tuple[float | None, float | None, bool]] = {
@@ -252,7 +266,7 @@ def _build(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
 
 def _check_ranges(cfg: ExperimentConfig) -> None:
     flat = _flatten(cfg.to_dict())
-    for path, allowed in CHOICES.items():
+    for path, allowed in {**CHOICES, **registry_choices()}.items():
         if flat[path] not in allowed:
             raise ConfigError(f"{path}: {flat[path]!r} is not allowed; choose one of {allowed}")
     for path, (lo, hi, lo_incl) in RANGES.items():

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from mcpilco import config as config_mod
-from mcpilco.algorithms.mcpilco import MCPILCO
+from mcpilco.algorithms import MCPILCO, make_algorithm
 from mcpilco.runs import RunDir
 from mcpilco.systems import run_episode
 
@@ -28,7 +28,7 @@ def load_run(run_dir: Path, trial: int | None = None) -> tuple[MCPILCO, int]:
     """The experiment of ``run_dir`` with the policy of ``trial`` (default: the last) loaded."""
     run = RunDir.open(run_dir)
     cfg = config_mod.load(run.path / "config.toml")
-    algo = MCPILCO(cfg, run)
+    algo = make_algorithm(cfg, run)
     k = _last_policy_trial(run, trial)
     algo.policy.load_state_dict(run.read_torch(f"trial_{k:03d}/policy.pt"))
     algo.policy.eval()

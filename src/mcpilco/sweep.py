@@ -173,7 +173,7 @@ def run_seed(out: str, seed: int, base: dict[str, Any]) -> dict[str, Any]:
     """
     import torch
 
-    from mcpilco.algorithms.mcpilco import MCPILCO
+    from mcpilco.algorithms import make_algorithm
     from mcpilco.runs import RunDir
 
     path = seed_dir(Path(out), seed)
@@ -188,7 +188,7 @@ def run_seed(out: str, seed: int, base: dict[str, Any]) -> dict[str, Any]:
             run = RunDir.open(path)
         else:
             run = RunDir.create(path, config_mod.to_toml(cfg))
-        metrics = MCPILCO(cfg, run).run()
+        metrics = make_algorithm(cfg, run).run()
         res = result_from_metrics(seed, metrics, "done")
     except Exception as e:
         path.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,24 @@
+"""Learning algorithms sharing one trial loop and run directory.
+
+``ALGORITHMS`` maps the config field ``algorithm`` to a class taking ``(cfg, run, events)``;
+:func:`make_algorithm` builds the one a config names.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from mcpilco.algorithms.mcpilco import MCPILCO, Events, MeasurementError, phase_seed
+from mcpilco.config import ExperimentConfig
+from mcpilco.runs import RunDir
+
+ALGORITHMS: dict[str, type[MCPILCO]] = {"mcpilco": MCPILCO}
+"""Name (the config's ``algorithm``) -> class with the :class:`MCPILCO` interface."""
+
+
+def make_algorithm(cfg: ExperimentConfig, run: RunDir, events: Events | None = None) -> Any:
+    """The algorithm ``cfg.algorithm`` bound to ``run`` (``events`` as for :class:`MCPILCO`)."""
+    return ALGORITHMS[cfg.algorithm](cfg, run, events)
+
+
+__all__ = ["ALGORITHMS", "MCPILCO", "Events", "MeasurementError", "make_algorithm", "phase_seed"]
