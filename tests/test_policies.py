@@ -220,7 +220,7 @@ def test_sinusoid_policy():
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-@pytest.mark.parametrize("masked", [False, True])
+@pytest.mark.parametrize("masked", ["none", "float", "bool"])
 def test_fused_forward_and_backward_equal_plain_autograd(dtype, masked):
     from mcpilco.spec import StateSpec
 
@@ -232,11 +232,14 @@ def test_fused_forward_and_backward_equal_plain_autograd(dtype, masked):
         spec, 2, u_max=[10.0, 3.0], num_basis=30, generator=g, dtype=dtype, weight_range=2.0
     )
     x = torch.randn(50, 4, generator=g, dtype=dtype, requires_grad=True)
-    mask = pol.sample_dropout_mask((50,), 0.25, g) if masked else None
+    mask = pol.sample_dropout_mask((50,), 0.25, g) if masked != "none" else None
     w = torch.randn(50, 2, generator=g, dtype=dtype)
     grads = []
     for fn in (pol.forward, pol.forward_reference):
-        out = fn(x, mask)
+        if masked == "bool" and fn == pol.forward:
+            out = fn(x, mask > 0, 4.0 / 3.0)  # keep mask + inverted-dropout scale, as rollouts do
+        else:
+            out = fn(x, mask)
         params = [x, *pol.parameters()]
         grads.append((out, torch.autograd.grad((out * w).sum(), params)))
     tol = {"rtol": 1e-10, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 1e-4, "atol": 1e-5}

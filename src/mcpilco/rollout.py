@@ -56,7 +56,9 @@ def rollout(
 
     Args:
         model: A fitted dynamics model.
-        policy: ``policy(x [M, dx], dropout_mask [M, num_basis] | None) -> u [M, du]``.
+        policy: ``policy(x [M, dx]) -> u [M, du]``; with dropout it is called as
+            ``policy(x, keep [M, num_basis] bool, scale)`` (inverted dropout, see
+            :meth:`mcpilco.policies.rbf.RBFPolicy.forward`).
         x0: ``[M, dx]`` initial particles.
         steps: Horizon T.
         generator: Source of the sampling noise and dropout masks.
@@ -79,8 +81,7 @@ def rollout(
     xs, us = [x0], []
     x = x0
     for t in range(steps):
-        mask = None if masks is None else masks[0][t].to(x0.dtype).mul_(masks[1])
-        u = policy(x, mask)
+        u = policy(x) if masks is None else policy(x, masks[0][t], masks[1])
         x = model.step(x, u, None if eps is None else eps[t])
         xs.append(x)
         us.append(u)

@@ -48,41 +48,61 @@ def default_centre_range(spec: StateSpec) -> list[float]:
 class _RBFFunction(torch.autograd.Function):
     """Fused forward and hand-written backward of the squashed RBF network on features.
 
-    Forward: ``z = f / lambda``, ``E = z c'^T - |z|^2/2 - |c'|^2/2`` (``c' = c / lambda``),
-    ``phi = exp(E) * mask``, ``u = u_max tanh(phi W / u_max)``. Backward with ``g_a = g_u (1 -
-    (u/u_max)^2)``: ``g_W = phi^T g_a`` and ``g_E = (g_a W^T) * phi``, from which
-    ``g_z = g_E c' - z rowsum(g_E)`` and ``g_c' = g_E^T z - c' colsum(g_E)``. This is four passes
-    over the ``M x nb`` activations instead of the dozen autograd takes, which matters because
-    the policy runs at every step of every particle rollout.
+    Forward: with ``z = f / lambda`` and ``c' = c / lambda`` the exponents
+    ``E = z c'^T - |z|^2/2 - |c'|^2/2`` come from one matmul of the augmented matrices
+    ``[z, 1, -|z|^2/2]`` and ``[c', -|c'|^2/2, 1]``; ``P = exp(E) * keep`` (``keep`` a boolean or
+    floating mask, or None) and ``u = u_max tanh(P W' / u_max)`` with ``W' = scale W`` (inverted
+    dropout folded into the weights).
+
+    Backward, with ``g_a = g_u (1 - (u/u_max)^2)`` and ``g_E = P * (g_a W'^T)``: ``g_z = g_E c' -
+    z rowsum(g_E)``, ``g_c' = g_E^T z - c' colsum(g_E)`` and ``g_W = scale P^T g_a``. ``g_E`` is
+    never formed: ``g_E [c', 1] = sum_k g_a[:, k] * (P (W'_k [c', 1]))`` and ``g_E^T [z, 1] =
+    sum_k W'_k * (P^T (g_a[:, k] [z, 1]))``, so the backward reads the ``M x nb`` activations in
+    exactly two matmuls (the forward makes three passes over them). The policy runs at every step
+    of every particle rollout, where these passes over ``M x nb`` dominate its cost.
     """
 
     @staticmethod
-    def forward(ctx, f, log_l, centres, weights, u_max, mask):  # type: ignore[override]
+    def forward(ctx, f, log_l, centres, weights, u_max, mask, scale):  # type: ignore[override]
         inv = torch.exp(-log_l)
         z = f * inv
         cz = centres * inv
-        e = torch.addmm((-0.5 * (cz * cz).sum(-1)).unsqueeze(0), z, cz.t()) - 0.5 * (z * z).sum(
-            -1, keepdim=True
-        )
-        phi = e.exp_()
+        ones_z = torch.ones_like(z[:, :1])
+        ones_c = torch.ones_like(cz[:, :1])
+        za = torch.cat([z, ones_z, -0.5 * (z * z).sum(-1, keepdim=True)], 1)
+        ca = torch.cat([cz, -0.5 * (cz * cz).sum(-1, keepdim=True), ones_c], 1)
+        p = torch.mm(za, ca.t()).exp_()
         if mask is not None:
-            phi.mul_(mask)
-        su = torch.tanh(phi @ weights / u_max)
-        ctx.save_for_backward(f, inv, z, cz, weights, u_max, phi, su)
+            p.mul_(mask)
+        w_eff = weights * scale
+        su = torch.tanh(torch.mm(p, w_eff) / u_max)
+        ctx.scale = scale
+        ctx.save_for_backward(
+            f, inv, torch.cat([z, ones_z], 1), torch.cat([cz, ones_c], 1), w_eff, p, su
+        )
         return u_max * su
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gu):  # type: ignore[override]
-        f, inv, z, cz, weights, _u_max, phi, su = ctx.saved_tensors
-        ga = gu * (1.0 - su * su)
-        gw = phi.t() @ ga
-        ge = (ga @ weights.t()).mul_(phi)
-        gz = torch.addmm(-z * ge.sum(-1, keepdim=True), ge, cz)
-        gcz = torch.addmm(-cz * ge.sum(0).unsqueeze(-1), ge.t(), z)
+        f, inv, z1, c1, w_eff, p, su = ctx.saved_tensors
+        m, k1 = z1.shape  # k1 = F + 1
+        du = w_eff.shape[1]
+        ga = gu * (1.0 - su * su)  # [M, du]
+        # R = [W'_k [c', 1] for k]: [nb, du (F+1)]; P R gives g_E [c', 1] per input k.
+        r = (w_eff.unsqueeze(-1) * c1.unsqueeze(1)).reshape(-1, du * k1)
+        s1 = (torch.mm(p, r).view(m, du, k1) * ga.unsqueeze(-1)).sum(1)  # [M, F+1]
+        # G = [g_a, g_a[:, k] [z, 1] for k]: [M, du + du (F+1)]; P^T G gives g_W' and the rest.
+        g = torch.cat([ga, (ga.unsqueeze(-1) * z1.unsqueeze(1)).reshape(m, du * k1)], 1)
+        v = torch.mm(p.t(), g)
+        gw = v[:, :du] * ctx.scale
+        s2 = (v[:, du:].view(-1, du, k1) * w_eff.unsqueeze(-1)).sum(1)  # [nb, F+1]
+        z, cz = z1[:, :-1], c1[:, :-1]
+        gz = s1[:, :-1] - z * s1[:, -1:]
+        gcz = s2[:, :-1] - cz * s2[:, -1:]
         gf = gz * inv
         ginv = (gz * f).sum(0) + (gcz * (cz / inv)).sum(0)
-        return gf, -ginv * inv, gcz * inv, gw, None, None
+        return gf, -ginv * inv, gcz * inv, gw, None, None, None
 
 
 class RBFPolicy(torch.nn.Module):
@@ -184,7 +204,12 @@ class RBFPolicy(torch.nn.Module):
         b = torch.cat([cz, torch.ones_like(cz[:, :1]), -0.5 * (cz * cz).sum(-1, keepdim=True)], -1)
         return torch.exp(torch.matmul(a, b.transpose(0, 1)))
 
-    def forward(self, x: torch.Tensor, dropout_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        dropout_mask: torch.Tensor | None = None,
+        dropout_scale: float = 1.0,
+    ) -> torch.Tensor:
         """Policy inputs for states.
 
         Args:
@@ -192,19 +217,32 @@ class RBFPolicy(torch.nn.Module):
             dropout_mask: Optional ``[..., nb]`` mask (broadcastable) multiplying the basis
                 activations. A floating mask is used as given (e.g. from
                 :meth:`sample_dropout_mask`, already scaled by ``1/(1-p)``); a boolean mask keeps
-                the activations where True and zeroes them elsewhere, without rescaling.
+                the activations where True and zeroes them elsewhere, and the kept ones are
+                multiplied by ``dropout_scale`` (inverted dropout: ``1 / (1 - p)``).
                 None: no dropout (the policy never applies dropout on its own).
+            dropout_scale: Scale of the kept activations for a boolean mask (ignored otherwise).
 
         Returns:
             ``[..., du]`` inputs in ``[-u_max, u_max]``.
         """
+        scale = 1.0
         if dropout_mask is not None and dropout_mask.dtype == torch.bool:
-            dropout_mask = dropout_mask.to(self.centres.dtype)
+            scale = float(dropout_scale)
         f = self.spec.features(x)
-        if f.dim() == 2:
+        if f.dim() == 2 and (
+            dropout_mask is None or dropout_mask.shape == (f.shape[0], self.num_basis)
+        ):
             return _RBFFunction.apply(
-                f, self.log_lengthscales, self.centres, self.weights, self.u_max, dropout_mask
+                f,
+                self.log_lengthscales,
+                self.centres,
+                self.weights,
+                self.u_max,
+                dropout_mask,
+                scale,
             )
+        if dropout_mask is not None and dropout_mask.dtype == torch.bool:
+            dropout_mask = dropout_mask.to(self.centres.dtype) * scale
         return self.forward_reference(x, dropout_mask)
 
     def forward_reference(
