@@ -282,3 +282,53 @@ def test_bad_inputs_named():
         gp.posterior([torch.arange(3), torch.tensor([0, 10])])
     with pytest.raises(ValueError, match="2 index tensors"):
         gp.posterior([torch.arange(3)])
+
+
+@pytest.mark.parametrize("kernel", ["se", "poly1", "poly2", "se+poly"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("include_noise", [False, True])
+def test_fused_prediction_equals_generic_path(kernel, dtype, include_noise):
+    """The fused prediction node (values and query gradients, through mean and variance
+    separately) agrees with the kernel-module path, with per-GP subsets."""
+    g = torch.Generator().manual_seed(5)
+    d, b, n = 4, 2, 30
+    X = torch.randn(n, d, generator=g, dtype=torch.float64)
+    Y = torch.randn(n, b, generator=g, dtype=torch.float64)
+    k = {
+        "se": lambda: SEKernel(d, b, lengthscale=0.8),
+        "poly1": lambda: PolynomialKernel(d, 1, b),
+        "poly2": lambda: PolynomialKernel(d, 2, b),
+        "se+poly": lambda: SEKernel(d, b) + PolynomialKernel(d, 2, b),
+    }[kernel]()
+    gp = ExactGP(k).double()
+    gp.set_data(X, Y)
+    post = gp.posterior([torch.arange(20), torch.arange(n)])
+    if dtype == torch.float32:
+        post = post.to(dtype=dtype)
+    assert post._fused is not None
+    xq = torch.randn(25, d, generator=g, dtype=dtype, requires_grad=True)
+    w = torch.randn(25, b, generator=g, dtype=dtype)
+    out = {}
+    for fused in (True, False):
+        post.fused = fused
+        mean, var = post.predict(xq, include_noise=include_noise)
+        (gm,) = torch.autograd.grad((mean * w).sum(), xq)
+        mean, var = post.predict(xq, include_noise=include_noise)
+        (gv,) = torch.autograd.grad((var * w).sum(), xq)
+        out[fused] = (mean, var, gm, gv)
+    tol = {"rtol": 1e-9, "atol": 1e-11} if dtype == torch.float64 else {"rtol": 1e-3, "atol": 1e-4}
+    for a, c in zip(out[True], out[False]):
+        torch.testing.assert_close(a, c, **tol)
+
+
+def test_fused_prediction_only_for_supported_kernels():
+    X = torch.randn(10, 3, dtype=torch.float64)
+    Y = torch.randn(10, 1, dtype=torch.float64)
+    for k, supported in [
+        (SEKernel(3, 1) * PolynomialKernel(3, 1, 1), False),
+        (SEKernel(3, 1) + SEKernel(3, 1), False),
+        (SEKernel(3, 1) + PolynomialKernel(3, 2, 1), True),
+    ]:
+        gp = ExactGP(k).double()
+        gp.set_data(X, Y)
+        assert (gp.posterior()._fused is not None) == supported

@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .fused import FusedPredictor
 from .kernels import Kernel, _inv_softplus
 
 __all__ = ["ExactGP", "GPNumericalError", "Posterior", "robust_cholesky"]
@@ -158,6 +159,10 @@ class Posterior:
         noise_var: ``B`` noise variance in standardised units.
     """
 
+    fused = True
+    """Use the fused prediction node (:mod:`mcpilco.gp.fused`) where the kernel allows; set
+    to False (on the class or an instance) to force the generic path."""
+
     def __init__(
         self,
         kernel: Kernel,
@@ -183,6 +188,7 @@ class Posterior:
         self.var_floor = float(var_floor)
         self._cross = self.kernel.precompute(self.train_x)
         self._alpha3 = self.alpha.unsqueeze(-1)
+        self._fused = FusedPredictor.build(self)
 
     @property
     def num_outputs(self) -> int:
@@ -214,6 +220,9 @@ class Posterior:
             are floored at a tiny positive value.
         """
         out_dtype = xq.dtype if xq.is_floating_point() else self.dtype
+        if self._fused is not None and not full_var and xq.dim() == 2 and self.fused:
+            mean, var = self._fused(xq, include_noise)
+            return mean.to(out_dtype), var.to(out_dtype)
         ks = self._cross(xq)  # [B, M, N]
         mean = torch.bmm(ks, self._alpha3).squeeze(-1)  # [B, M]
         mean = mean * self.y_std.unsqueeze(-1) + self.y_mean.unsqueeze(-1)
