@@ -293,10 +293,10 @@ def test_angular_distance():
 
 
 def test_registry():
-    assert set(SYSTEMS) == {"cartpole", "pendulum"}
+    assert {"cartpole", "pendulum"} <= set(SYSTEMS)
     s = make_system("cartpole", dt=0.02, u_max=5.0)
     assert isinstance(s, CartPole) and s.dt == 0.02 and s.u_max[0] == 5.0
-    with pytest.raises(ValueError, match="cartpole, pendulum"):
+    with pytest.raises(ValueError, match=", ".join(sorted(SYSTEMS))):
         make_system("acrobot")
     with pytest.raises(ValueError, match=r"'mass'.*allowed: params"):
         make_system("pendulum", mass=2.0)

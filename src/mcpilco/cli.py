@@ -12,6 +12,7 @@ from typing import Any
 
 from mcpilco import config as config_mod
 from mcpilco.config import ConfigError, ExperimentConfig
+from mcpilco.recovery import RunFailure
 
 log = logging.getLogger("mcpilco")
 
@@ -36,8 +37,13 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
             value = raw
         d = o
         parts = key.split(".")
-        for p in parts[:-1]:
+        for i, p in enumerate(parts[:-1]):
             d = d.setdefault(p, {})
+            if not isinstance(d, dict):
+                raise ConfigError(
+                    f"--set {item!r}: {'.'.join(parts[: i + 1])} is already set to a value, "
+                    "not a table"
+                )
         d[parts[-1]] = value
     return o
 
@@ -192,8 +198,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = _load_config(args)
     _check_device(cfg)
     out = Path(args.out) if args.out else _default_out(cfg)
+    created = not out.exists()
     run = RunDir.create(out, config_mod.to_toml(cfg))
-    algo = make_algorithm(cfg, run, _Progress(cfg, args.quiet))
+    try:
+        algo = make_algorithm(cfg, run, _Progress(cfg, args.quiet))
+    except Exception:
+        # The config was refused by a component: leave no run directory behind.
+        for name in ("config.toml", "checksums.json"):
+            (out / name).unlink(missing_ok=True)
+        if created and not any(out.iterdir()):
+            out.rmdir()
+        raise
     metrics = algo.run()
     _finish_run(out, metrics, args.quiet)
     return 0
@@ -325,6 +340,45 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    from mcpilco.runs import RunDir
+    from mcpilco.serve import make_served
+
+    out = Path(args.out)
+    if (out / "config.toml").is_file():
+        if args.preset or args.config:
+            raise ConfigError(
+                f"{out}: already holds a run; to continue it give only --out {out} "
+                "(no preset or --config)"
+            )
+        run = RunDir.open(out)
+        cfg = config_mod.load(run.path / "config.toml")
+    else:
+        cfg = _load_config(args)
+        _check_device(cfg)
+        run = RunDir.create(out, config_mod.to_toml(cfg))
+
+    def events(kind: str, info: dict[str, Any]) -> None:
+        if args.quiet:
+            return
+        if kind == "rejected":
+            print(f"refused: {info['reason']}", file=sys.stderr)
+        elif kind == "phase_start" and info["phase"] in ("explore", "execute"):
+            print(f"trial {info['trial']}: waiting for {out}/inbox/trial_{info['trial']:03d}.csv")
+        elif kind == "phase_end":
+            print("  " + _phase_line(info))
+
+    algo = make_served(cfg, run, events, poll_s=args.poll, timeout_s=args.timeout)
+    try:
+        metrics = algo.run()
+    except TimeoutError as e:
+        print(f"mcpilco: {e}", file=sys.stderr)
+        return 3
+    if not args.quiet:
+        print(format_table(summary_rows(metrics)))
+    return 0
+
+
 def cmd_animate(args: argparse.Namespace) -> int:
     from mcpilco.animate import animate_run
 
@@ -378,7 +432,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_eval)
 
-    x = sub.add_parser("export", help="write the learned policy in numpy/JSON deployment form")
+    x = sub.add_parser(
+        "export", help="write the learned policy as numpy/JSON and a C header (policy.h)"
+    )
     x.add_argument("run_dir")
     x.add_argument("--out", help="output folder (default: RUN_DIR/export)")
     x.add_argument("--trial", type=int, help="policy of this trial (default: the last)")
@@ -408,6 +464,23 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--trial", type=int, required=True)
     an.add_argument("--out", help="GIF file (default: RUN_DIR/figures/trial_KKK.gif)")
     an.set_defaults(func=cmd_animate)
+
+    sv = sub.add_parser(
+        "serve",
+        help="run the trial loop against a real rig through RUN_DIR/outbox and RUN_DIR/inbox",
+        description="Writes a request (and the policy) to RUN_DIR/outbox/ for every trial, waits "
+        "for the rig's data in RUN_DIR/inbox/trial_NNN.csv|npz, validates and filters it, and "
+        "continues. Run it again with only --out to resume. See docs/hardware.md.",
+    )
+    _config_arguments(sv)
+    sv.add_argument("--seed", type=int)
+    sv.add_argument(
+        "--out", required=True, help="run directory (created, or resumed if it holds one)"
+    )
+    sv.add_argument("--poll", type=float, default=0.5, help="seconds between inbox checks")
+    sv.add_argument("--timeout", type=float, help="give up after this many seconds per trial")
+    sv.add_argument("-q", "--quiet", action="store_true")
+    sv.set_defaults(func=cmd_serve)
     return p
 
 
@@ -426,6 +499,12 @@ def main(argv: list[str] | None = None) -> int:
     except (FileExistsError, FileNotFoundError, ValueError, ConnectionError) as e:
         print(f"mcpilco: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # disk full, read-only directory, ...: nothing was written half
+        print(f"mcpilco: error: {e}", file=sys.stderr)
+        return 1
+    except RunFailure as e:
+        print(f"mcpilco: run stopped: {e}; finished phases are kept", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("mcpilco: interrupted; continue with 'mcpilco resume RUN_DIR'", file=sys.stderr)
         return 130

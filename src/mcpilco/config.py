@@ -9,7 +9,9 @@ field (``model.kernel``) and what is allowed.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import re
 import tomllib
 import types
 import typing
@@ -59,12 +61,15 @@ class ModelConfig:
     """GP dynamics model.
 
     ``kind``: ``speed`` (speed integration: GPs predict velocity changes) or ``delta`` (GPs
-    predict the change of every state component). ``kernel``: ``se``, ``se+poly`` or ``poly``.
+    predict the change of every state component). ``kernel``: ``se``, ``se+poly``, ``poly`` or
+    ``se+features`` (semi-parametric: SE plus a linear kernel on the physics-derived feature map
+    named by ``features``, from :data:`mcpilco.gp.features.FEATURE_MAPS`; ``none`` otherwise).
     """
 
     kind: str = "speed"
     kernel: str = "se+poly"
     poly_degree: int = 2
+    features: str = "none"
     noise_std_init: float = 0.05
     noise_std_min: float = 1e-3
     fit_optimizer: str = "adam"
@@ -94,7 +99,11 @@ class CostConfig:
 
 @dataclass
 class OptimConfig:
-    """Policy optimisation: particles, Adam and the monitoring-signal schedule."""
+    """Policy optimisation: particles, Adam and the monitoring-signal schedule.
+
+    ``grad_clip``: clip the policy gradient to this global norm (0: off); every clipped step
+    is counted (``grad_clips`` in the policy phase's metrics line).
+    """
 
     particles: int = 400
     lr: float = 0.01
@@ -110,6 +119,60 @@ class OptimConfig:
     max_steps: int = 4000
     nan_retries: int = 5
     particles_saved: int = 50
+    grad_clip: float = 0.0
+
+
+@dataclass
+class MeasurementConfig:
+    """What the rig measures and how missing velocities are estimated (see mcpilco.measurement).
+
+    ``measured``: names of the measured state components; empty (the default) means every
+    component, measured with ``system.noise_std`` as before. Otherwise measured positions get
+    noise of std ``position_noise_std`` (other measured components ``system.noise_std``), and each
+    unmeasured velocity is estimated online by finite differences of its position followed by a
+    Butterworth low-pass filter (``velocity_filter_order``, ``velocity_cutoff_hz``); the policy
+    acts on that estimate. Training data of ``mcpilco4pms`` are filtered offline with a
+    zero-phase Butterworth filter (``offline_order``, ``offline_cutoff_hz``).
+    """
+
+    measured: list[str] = field(default_factory=list)
+    position_noise_std: float = 0.003
+    velocity_filter_order: int = 1
+    velocity_cutoff_hz: float = 5.0
+    offline_order: int = 2
+    offline_cutoff_hz: float = 5.0
+
+
+@dataclass
+class PILCOConfig:
+    """PILCO baseline (``algorithm = "pilco"``): L-BFGS on the moment-matched expected cost.
+
+    ``iterations``: L-BFGS iterations per start; ``restarts``: extra starts from a fresh random
+    policy in every policy phase (the lowest expected cost wins); ``history``: L-BFGS memory.
+    """
+
+    iterations: int = 150
+    restarts: int = 0
+    history: int = 50
+    lr: float = 1.0
+
+
+@dataclass
+class BlackDropsConfig:
+    """Black-DROPS baseline (``algorithm = "blackdrops"``): CMA-ES on the Monte Carlo cost.
+
+    ``population``: CMA-ES population (0: the ``cma`` default ``4 + 3 ln n``), doubled at every
+    restart; ``sigma0``: initial step size in parameter units scaled per group (centre range,
+    1 for log-lengthscales, ``u_max`` for weights); ``max_evals``: policy evaluations per start;
+    ``particles``: model rollouts per evaluation (shared by the whole population).
+    """
+
+    population: int = 0
+    sigma0: float = 0.5
+    restarts: int = 1
+    max_evals: int = 3000
+    particles: int = 20
+    tolfun: float = 1e-3
 
 
 @dataclass
@@ -122,6 +185,7 @@ class ExperimentConfig:
     trials: int = 5
     exploration_trials: int = 1
     exploration: str = "random"
+    exploration_params: dict[str, Any] = field(default_factory=dict)
     episode_steps: int = 60
     device: str = "cpu"
     dtype: str = "float64"
@@ -133,18 +197,21 @@ class ExperimentConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     cost: CostConfig = field(default_factory=CostConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
+    pilco: PILCOConfig = field(default_factory=PILCOConfig)
+    blackdrops: BlackDropsConfig = field(default_factory=BlackDropsConfig)
+    measurement: MeasurementConfig = field(default_factory=MeasurementConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
 CHOICES: dict[str, tuple[str, ...]] = {
-    "exploration": ("random", "sinusoids"),
+    "exploration": ("random", "sinusoids", "pd"),
     "device": ("cpu", "cuda", "cuda:0", "cuda:1", "mps"),
     "dtype": ("float32", "float64"),
     "initial.kind": ("gaussian", "uniform", "mixture"),
     "model.kind": ("speed", "delta"),
-    "model.kernel": ("se", "se+poly", "poly"),
+    "model.kernel": ("se", "se+poly", "poly", "se+features"),
     "model.fit_optimizer": ("adam", "lbfgs"),
 }
 
@@ -154,9 +221,11 @@ def registry_choices() -> dict[str, tuple[str, ...]]:
     newly registered component is accepted by configs without editing this module."""
     from mcpilco.algorithms import ALGORITHMS
     from mcpilco.costs import COSTS
+    from mcpilco.gp.features import FEATURE_MAPS
     from mcpilco.systems import SUCCESS, SYSTEMS
 
     return {
+        "model.features": ("none", *FEATURE_MAPS),
         "algorithm": tuple(ALGORITHMS),
         "success": (*SUCCESS, "none"),
         "system.name": tuple(SYSTEMS),
@@ -195,6 +264,22 @@ RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "optim.max_steps": (0, 10**7, True),
     "optim.nan_retries": (0, 1000, True),
     "optim.particles_saved": (0, 10**7, True),
+    "optim.grad_clip": (0, None, True),
+    "pilco.iterations": (1, 10**6, True),
+    "pilco.restarts": (0, 1000, True),
+    "pilco.history": (1, 10**4, True),
+    "pilco.lr": (0, 100, False),
+    "blackdrops.population": (0, 10**5, True),
+    "blackdrops.sigma0": (0, 100, False),
+    "blackdrops.restarts": (0, 100, True),
+    "blackdrops.max_evals": (1, 10**8, True),
+    "blackdrops.particles": (1, 10**6, True),
+    "blackdrops.tolfun": (0, None, True),
+    "measurement.position_noise_std": (0, None, True),
+    "measurement.velocity_filter_order": (1, 8, True),
+    "measurement.velocity_cutoff_hz": (0, None, False),
+    "measurement.offline_order": (1, 8, True),
+    "measurement.offline_cutoff_hz": (0, None, False),
 }
 
 
@@ -213,7 +298,9 @@ def _coerce(path: str, value: Any, tp: Any) -> Any:
     if origin is dict:
         if not isinstance(value, dict):
             raise ConfigError(f"{path}: expected a table, got {type(value).__name__} {value!r}")
-        return dict(value)
+        # Values are free-form here; system.params are typed by the system's parameter
+        # dataclass in _check_system_params.
+        return _plain(path, value)
     if isinstance(tp, types.UnionType):
         raise TypeError(f"unsupported annotation at {path}")
     if tp is Any:
@@ -236,8 +323,46 @@ def _coerce(path: str, value: Any, tp: Any) -> Any:
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{path}: expected a string, got {type(value).__name__} {value!r}")
+        _check_text(path, value)
         return value
     raise TypeError(f"unsupported annotation {_type_name(tp)} at {path}")
+
+
+def _key_text(key: Any) -> str:
+    """A field name as it appears in messages: plain when it is a word, else quoted."""
+    return key if isinstance(key, str) and re.fullmatch(r"[A-Za-z0-9_+-]+", key) else repr(key)
+
+
+def _check_text(path: str, text: str) -> None:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise ConfigError(f"{path}: {text!r} is not valid Unicode text") from None
+
+
+def _plain(path: str, value: Any) -> Any:
+    """A free-form parameter (``cost.params``): numbers (not NaN), booleans, strings, lists and
+    tables."""
+    if isinstance(value, bool | int | str):
+        return _coerce(path, value, str) if isinstance(value, str) else value
+    if isinstance(value, float):
+        if math.isnan(value):  # +-inf is meaningful here, e.g. a cost lengthscale that ignores x
+            raise ConfigError(f"{path}: expected a number, got nan")
+        return value
+    if isinstance(value, list):
+        return [_plain(f"{path}[{i}]", v) for i, v in enumerate(value)]
+    if isinstance(value, dict):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise ConfigError(f"{path}: keys must be strings, got {k!r}")
+            _check_text(path, k)
+            out[k] = _plain(f"{path}.{k}", v)
+        return out
+    raise ConfigError(
+        f"{path}: expected a number, string, boolean, list or table, got "
+        f"{type(value).__name__} {value!r}"
+    )
 
 
 def _build(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
@@ -247,7 +372,8 @@ def _build(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
     if unknown:
         where = f"[{prefix.rstrip('.')}]" if prefix else "the top level"
         raise ConfigError(
-            f"{prefix}{unknown[0]}: unknown field in {where}; allowed: {', '.join(names)}"
+            f"{prefix}{_key_text(unknown[0])}: unknown field in {where}; allowed: "
+            f"{', '.join(names)}"
         )
     kwargs = {}
     for name in names:
@@ -264,6 +390,27 @@ def _build(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
     return cls(**kwargs)
 
 
+def _check_system_params(cfg: ExperimentConfig) -> None:
+    """``system.params``: names and types from the system's parameter dataclass."""
+    from mcpilco.systems import SYSTEM_PARAMS
+
+    cls = SYSTEM_PARAMS.get(cfg.system.name)
+    if cls is None:
+        if cfg.system.params:
+            raise ConfigError(f"system.params: system {cfg.system.name!r} takes no parameters")
+        return
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls) if f.init]
+    for k, v in cfg.system.params.items():
+        if k not in names:
+            raise ConfigError(
+                f"system.params.{k}: unknown parameter of {cfg.system.name!r}; allowed: "
+                f"{', '.join(names)}"
+            )
+        if hints.get(k) in (bool, int, float, str):
+            cfg.system.params[k] = _coerce(f"system.params.{k}", v, hints[k])
+
+
 def _check_ranges(cfg: ExperimentConfig) -> None:
     flat = _flatten(cfg.to_dict())
     for path, allowed in {**CHOICES, **registry_choices()}.items():
@@ -276,12 +423,55 @@ def _check_ranges(cfg: ExperimentConfig) -> None:
             raise ConfigError(f"{path}: {v!r} is out of range; must be {op} {lo}")
         if hi is not None and v > hi:
             raise ConfigError(f"{path}: {v!r} is out of range; must be <= {hi}")
+    _check_system_params(cfg)
     if cfg.optim.lr_min > cfg.optim.lr:
         raise ConfigError(
             f"optim.lr_min: {cfg.optim.lr_min} must not exceed optim.lr {cfg.optim.lr}"
         )
     if cfg.optim.sigma_s_min > cfg.optim.sigma_s:
         raise ConfigError("optim.sigma_s_min: must not exceed optim.sigma_s")
+    if cfg.exploration == "pd" and cfg.algorithm != "mcpilco-tracking":
+        raise ConfigError(
+            "exploration: 'pd' follows the system's reference trajectory and needs "
+            f"algorithm = 'mcpilco-tracking', not {cfg.algorithm!r}"
+        )
+    if (cfg.model.kernel == "se+features") != (cfg.model.features != "none"):
+        raise ConfigError(
+            f"model.features: {cfg.model.features!r} with model.kernel {cfg.model.kernel!r}; "
+            "a feature map is used by (and needed for) kernel 'se+features' only"
+        )
+    if cfg.algorithm == "pilco":
+        _check_pilco(cfg)
+    from mcpilco.measurement import check_config as check_measurement
+    from mcpilco.policies.exploration import check_exploration_params
+
+    check_measurement(cfg)
+    check_exploration_params(cfg.exploration, cfg.exploration_params)
+
+
+PILCO_COSTS = ("cartpole", "pendulum", "saturating")
+"""Costs PILCO can take the expectation of under a Gaussian state (see mcpilco.moments)."""
+
+
+def _check_pilco(cfg: ExperimentConfig) -> None:
+    """PILCO's moment matching needs SE-kernel GPs on the delta-state model."""
+    bad = []
+    if cfg.model.kernel != "se":
+        bad.append(f"model.kernel = {cfg.model.kernel!r}")
+    if cfg.model.kind != "delta":
+        bad.append(f"model.kind = {cfg.model.kind!r}")
+    if bad:
+        raise ConfigError(
+            f"algorithm = 'pilco' does not support {' and '.join(bad)}: PILCO's analytic moment "
+            "matching supports only squared-exponential GPs (model.kernel = 'se') on the "
+            "delta-state model (model.kind = 'delta'); use algorithm 'mcpilco' or 'blackdrops' "
+            "for other kernels and the speed-integration model"
+        )
+    if cfg.cost.name not in PILCO_COSTS:
+        raise ConfigError(
+            f"cost.name: {cfg.cost.name!r} has no expected value under a Gaussian state; "
+            f"algorithm = 'pilco' supports the costs {PILCO_COSTS}"
+        )
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -306,6 +496,8 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 
 def from_dict(data: dict[str, Any]) -> ExperimentConfig:
     """Build and validate a config from a (possibly partial) nested dictionary."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"the config must be a table of fields, got {type(data).__name__}")
     cfg = _build(ExperimentConfig, data)
     _check_ranges(cfg)
     return cfg
@@ -321,6 +513,8 @@ def _read_toml(path: Path, seen: tuple[str, ...] = ()) -> dict[str, Any]:
             data = tomllib.load(f)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: not UTF-8 text (byte {e.start})") from None
     except OSError as e:
         raise ConfigError(f"{path}: cannot be read: {e.strerror}") from None
     parent = data.pop("extends", None)
@@ -355,17 +549,24 @@ def load(name_or_path: str | Path, overrides: dict[str, Any] | None = None) -> E
         raise ConfigError(f"{path.name}: {e}") from None
 
 
+def _toml_key(k: str) -> str:
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else _toml_value(k)
+
+
 def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
+    if isinstance(v, float) and math.isinf(v):
+        return "inf" if v > 0 else "-inf"
     if isinstance(v, int | float):
         return repr(v)
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        # JSON escapes are TOML basic-string escapes; TOML also wants DEL escaped.
+        return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
     if isinstance(v, list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 

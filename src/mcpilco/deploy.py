@@ -4,6 +4,7 @@ This module imports only numpy and the standard library. A policy exported with
 :meth:`mcpilco.policies.RBFPolicy.export` is written by :func:`save_policy` as an ``.npz`` (the
 arrays plus a JSON ``metadata`` entry) or by :meth:`DeployedPolicy.to_json` as plain JSON (every
 parameter as nested lists, for microcontroller code generators). :func:`load_policy` reads both.
+:meth:`DeployedPolicy.to_c_header` writes a self-contained C header (:mod:`mcpilco.deploy_c`).
 
 Example:
     >>> save_policy("policy.npz", rbf_policy.export())          # doctest: +SKIP
@@ -16,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import zipfile
 from collections.abc import Mapping
 from typing import Any
 
@@ -44,20 +46,19 @@ class DeployedPolicy:
         missing = [k for k in (*_ARRAYS, "spec") if k not in exported]
         if missing:
             raise ValueError(f"DeployedPolicy: missing entries {missing}")
-        spec = dict(exported["spec"])
-        self.spec = {
-            "names": [str(n) for n in spec["names"]],
-            "angles": [int(i) for i in spec.get("angles", ())],
-            "positions": [int(i) for i in spec.get("positions", ())],
-            "velocities": [int(i) for i in spec.get("velocities", ())],
-        }
+        self.spec = _check_spec(exported["spec"])
         self.state_dim = len(self.spec["names"])
         self._angles = self.spec["angles"]
         self._non_angles = [i for i in range(self.state_dim) if i not in set(self._angles)]
-        self.u_max = np.asarray(exported["u_max"], dtype=np.float64).reshape(-1)
-        self.centres = np.asarray(exported["centres"], dtype=np.float64)
-        self.lengthscales = np.asarray(exported["lengthscales"], dtype=np.float64).reshape(-1)
-        self.weights = np.asarray(exported["weights"], dtype=np.float64)
+        self.u_max = _finite_array(exported, "u_max", None).reshape(-1)
+        self.centres = _finite_array(exported, "centres", 2)
+        self.lengthscales = _finite_array(exported, "lengthscales", None).reshape(-1)
+        self.weights = _finite_array(exported, "weights", 2)
+        for key in ("u_max", "lengthscales"):
+            a = getattr(self, key)
+            if a.size and not (a > 0).all():
+                i = int(np.argmax(~(a > 0)))
+                raise ValueError(f"DeployedPolicy: {key}[{i}]: must be > 0, got {a[i]}")
         F = self.state_dim + len(self._angles)
         nb = self.centres.shape[0]
         du = self.u_max.shape[0]
@@ -118,6 +119,65 @@ class DeployedPolicy:
         d["format_version"] = FORMAT_VERSION
         _atomic_write_text(path, json.dumps(d, indent=1))
 
+    def to_c_header(
+        self, path: str | os.PathLike, prefix: str = "policy", real: str = "double"
+    ) -> None:
+        """Write a C header (parameters and a ``static inline`` evaluator) for a microcontroller.
+
+        See :mod:`mcpilco.deploy_c`; ``real`` is ``"double"`` or ``"float"``.
+        """
+        from mcpilco.deploy_c import write_c_header
+
+        write_c_header(path, self, prefix=prefix, real=real)
+
+
+def _check_spec(spec: Any) -> dict[str, list[Any]]:
+    """The ``spec`` entry: state ``names`` (strings) and index lists into them."""
+    if not isinstance(spec, Mapping) or "names" not in spec:
+        raise ValueError(
+            "DeployedPolicy: spec: expected a table with 'names' (and 'angles', 'positions', "
+            f"'velocities'), got {type(spec).__name__}"
+        )
+    names = spec["names"]
+    if isinstance(names, str) or not all(isinstance(n, str | np.str_) for n in np.ravel(names)):
+        raise ValueError(f"DeployedPolicy: spec.names: expected a list of strings, got {names!r}")
+    out: dict[str, list[Any]] = {"names": [str(n) for n in np.ravel(names)]}
+    for key in ("angles", "positions", "velocities"):
+        idx = spec.get(key, ())
+        if isinstance(idx, str):
+            idx = [idx]
+        idx = list(np.ravel(idx))
+        for j, i in enumerate(idx):
+            if (
+                isinstance(i, bool | np.bool_)
+                or not isinstance(i, int | np.integer)
+                or not 0 <= i < len(out["names"])
+            ):
+                raise ValueError(
+                    f"DeployedPolicy: spec.{key}[{j}]: {i!r} is not an index of a state "
+                    f"component (0..{len(out['names']) - 1})"
+                )
+        out[key] = [int(i) for i in idx]
+    return out
+
+
+def _finite_array(exported: Mapping[str, Any], key: str, ndim: int | None) -> np.ndarray:
+    """``exported[key]`` as a finite float64 array (of ``ndim`` dimensions when given)."""
+    try:
+        raw = np.asarray(exported[key])
+        if np.iscomplexobj(raw):
+            raise ValueError("complex values")
+        a = raw.astype(np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"DeployedPolicy: {key}: not an array of numbers ({e})") from None
+    if ndim is not None and a.ndim != ndim:
+        raise ValueError(f"DeployedPolicy: {key}: expected {ndim} dimensions, got shape {a.shape}")
+    bad = np.argwhere(~np.isfinite(a))
+    if bad.size:
+        i = tuple(int(j) for j in bad[0])
+        raise ValueError(f"DeployedPolicy: {key}{list(i)}: not a finite number ({a[i]})")
+    return a
+
 
 def _jsonable(v: Any) -> Any:
     """JSON-compatible form of ``v``, or None when it has none."""
@@ -166,16 +226,33 @@ def save_policy(path: str | os.PathLike, exported: Mapping[str, Any]) -> None:
 def load_policy(path: str | os.PathLike) -> DeployedPolicy:
     """Read a policy written by :func:`save_policy` (``.npz``) or ``to_json`` (``.json``)."""
     path = os.fspath(path)
-    if path.endswith(".json"):
-        with open(path, encoding="utf-8") as fh:
-            d = json.load(fh)
-    else:
-        with np.load(path, allow_pickle=False) as data:
-            d = json.loads(str(data["metadata"]))
-            d.update({k: data[k] for k in _ARRAYS})
+    try:
+        if path.endswith(".json"):
+            with open(path, encoding="utf-8") as fh:
+                d = json.load(fh)
+        else:
+            with np.load(path, allow_pickle=False) as data:
+                missing = [k for k in ("metadata", *_ARRAYS) if k not in data.files]
+                if missing:
+                    raise ValueError(f"missing entries {missing}")
+                d = json.loads(str(data["metadata"]))
+                if not isinstance(d, dict):
+                    raise ValueError("metadata is not a JSON object")
+                d.update({k: data[k] for k in _ARRAYS})
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError, EOFError, UnicodeDecodeError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path}: not a readable policy file ({e})") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(d).__name__}")
     version = d.get("format_version", FORMAT_VERSION)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise ValueError(f"{path}: format_version: expected an integer, got {version!r}")
     if version > FORMAT_VERSION:
         raise ValueError(
             f"{path}: policy format {version} is newer than supported {FORMAT_VERSION}"
         )
-    return DeployedPolicy(d)
+    try:
+        return DeployedPolicy(d)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None

@@ -30,7 +30,7 @@ def load_run(run_dir: Path, trial: int | None = None) -> tuple[MCPILCO, int]:
     cfg = config_mod.load(run.path / "config.toml")
     algo = make_algorithm(cfg, run)
     k = _last_policy_trial(run, trial)
-    algo.policy.load_state_dict(run.read_torch(f"trial_{k:03d}/policy.pt"))
+    algo._load_policy(k)  # verifies the checksum and the parameter shapes
     algo.policy.eval()
     return algo, k
 
@@ -64,7 +64,8 @@ def evaluate_run(
 
 
 def export_run(run_dir: Path, out: Path | None = None, trial: int | None = None) -> list[Path]:
-    """Write the learned policy as ``policy.npz`` (numpy loader) and ``policy.json``."""
+    """Write the learned policy as ``policy.npz`` (numpy loader), ``policy.json`` and
+    ``policy.h`` (C header with a ``policy_eval`` function, see :mod:`mcpilco.deploy_c`)."""
     from mcpilco.deploy import DeployedPolicy, save_policy
 
     algo, _k = load_run(run_dir, trial)
@@ -73,7 +74,9 @@ def export_run(run_dir: Path, out: Path | None = None, trial: int | None = None)
         raise FileExistsError(f"{out}: already exists and is not empty; choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     exported = algo.policy.export()
-    npz, js = out / "policy.npz", out / "policy.json"
+    npz, js, header = out / "policy.npz", out / "policy.json", out / "policy.h"
     save_policy(npz, exported)
-    DeployedPolicy(exported).to_json(js)
-    return [npz, js]
+    deployed = DeployedPolicy(exported)
+    deployed.to_json(js)
+    deployed.to_c_header(header)
+    return [npz, js, header]

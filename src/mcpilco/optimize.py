@@ -9,7 +9,8 @@ consecutive steps, and at least ``min_steps`` steps have been taken, the learnin
 
 A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries``
 times) and, when that does not help, by re-initialising the policy and Adam. Both are counted
-in the result.
+in the result. With ``grad_clip > 0`` the gradient is clipped to that global norm before each
+Adam step (exploding gradients); clipped steps are counted too.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,6 +45,7 @@ class OptimResult:
     stop_reason: str = ""
     nan_resamples: int = 0
     reinitialisations: int = 0
+    grad_clips: int = 0
     seconds: float = 0.0
 
     @property
@@ -73,7 +75,8 @@ class MonitoringSchedule:
         if self.prev is not None:
             d = cost - self.prev
             self.mean = a * self.mean + (1 - a) * d
-            self.var = a * self.var + (1 - a) * (d - self.mean) ** 2
+            e = d - self.mean  # e * e, not e ** 2: a float power raises OverflowError
+            self.var = a * self.var + (1 - a) * e * e
             self.signal = self.mean / math.sqrt(self.var) if self.var > 0 else 0.0
             self.count = self.count + 1 if abs(self.signal) < self.sigma_s else 0
         self.prev = cost
@@ -88,6 +91,27 @@ class MonitoringSchedule:
                 "schedule: lr %.4g, sigma_s %.4g, dropout %.3g", self.lr, self.sigma_s, self.dropout
             )
         return False
+
+
+def clip_gradient(params: Iterable[torch.Tensor], max_norm: float) -> bool:
+    """Scale finite gradients in place to global norm ``max_norm`` if it is exceeded.
+
+    Unlike ``torch.nn.utils.clip_grad_norm_``, the norm is computed on gradients divided by
+    their largest magnitude, so gradients whose squares overflow (above about 1e154 in float64)
+    are clipped to the right direction instead of to zero. Returns whether it clipped.
+    """
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return False
+    big = max(float(g.detach().abs().max()) for g in grads)
+    if big == 0.0:
+        return False
+    rel = math.sqrt(sum(float((g.detach() / big).square().sum()) for g in grads))  # norm / big
+    if big * rel <= max_norm:
+        return False
+    for g in grads:
+        g.div_(big).mul_(max_norm / rel)
+    return True
 
 
 def expected_cost(states: torch.Tensor, cost_fn: CostFn) -> torch.Tensor:
@@ -105,6 +129,7 @@ def optimize_policy(
     max_steps: int,
     generator: torch.Generator,
     callback: Callable[[dict[str, Any]], None] | None = None,
+    rollout_fn: Callable[..., tuple[torch.Tensor, torch.Tensor]] = rollout,
 ) -> OptimResult:
     """Optimise ``policy`` in place on the model's particle rollouts.
 
@@ -118,6 +143,9 @@ def optimize_policy(
         max_steps: Upper bound on the number of Adam steps.
         generator: Randomness of particles, model samples and dropout masks.
         callback: Called after every step with that step's trace entry.
+        rollout_fn: The particle rollout, called like :func:`mcpilco.rollout.rollout`
+            (``model, policy, x0, horizon, generator, dropout=``) and returning ``states
+            [T+1, M, dx]`` first; MC-PILCO4PMS passes one that simulates the measurement chain.
     """
     t0 = time.perf_counter()
     dtype = next(policy.parameters()).dtype
@@ -129,7 +157,7 @@ def optimize_policy(
     policy.train()
     while res.steps < max_steps:
         x0 = initial.sample(cfg.particles, generator, dtype=dtype, device=device)
-        states, _ = rollout(model, policy, x0, horizon, generator, dropout=sched.dropout)
+        states, _ = rollout_fn(model, policy, x0, horizon, generator, dropout=sched.dropout)
         J = expected_cost(states, cost_fn)
         ok = bool(torch.isfinite(J))
         if ok:
@@ -155,6 +183,8 @@ def optimize_policy(
                     break
             continue
         nan_streak = 0
+        if cfg.grad_clip > 0 and clip_gradient(policy.parameters(), cfg.grad_clip):
+            res.grad_clips += 1
         opt.step()
         cost = float(J.detach())
         entry = {

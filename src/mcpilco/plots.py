@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
 
-from mcpilco.runs import RunDir
+from mcpilco.runs import RunDir, atomic_write_bytes
 
 
 def _plt():
@@ -16,6 +17,13 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _save(fig, path: Path, dpi: int) -> None:
+    """PNG written atomically: a run killed while drawing leaves no half-written figure."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _spec_names(run: RunDir) -> list[str]:
@@ -53,7 +61,7 @@ def save_run_figures(run_dir: Path) -> list[Path]:
         ax.set_xticks(trials)
         fig.tight_layout()
         written.append(figdir / "cost_per_trial.png")
-        fig.savefig(written[-1], dpi=100)
+        _save(fig, written[-1], dpi=100)
         plt.close(fig)
 
     policy_trials = sorted(r["trial"] for r in metrics if r["phase"] == "policy")
@@ -69,7 +77,7 @@ def save_run_figures(run_dir: Path) -> list[Path]:
         ax.legend(fontsize=8)
         fig.tight_layout()
         written.append(figdir / "optim_trace.png")
-        fig.savefig(written[-1], dpi=100)
+        _save(fig, written[-1], dpi=100)
         plt.close(fig)
 
     names = _spec_names(run) if policy_trials else []
@@ -92,6 +100,6 @@ def save_run_figures(run_dir: Path) -> list[Path]:
         axes[-1].set_xlabel("time step")
         fig.tight_layout()
         written.append(figdir / f"particles_trial_{k:03d}.png")
-        fig.savefig(written[-1], dpi=90)
+        _save(fig, written[-1], dpi=90)
         plt.close(fig)
     return written

@@ -58,7 +58,9 @@ def rollout(
         model: A fitted dynamics model.
         policy: ``policy(x [M, dx]) -> u [M, du]``; with dropout it is called as
             ``policy(x, keep [M, num_basis] bool, scale)`` (inverted dropout, see
-            :meth:`mcpilco.policies.rbf.RBFPolicy.forward`).
+            :meth:`mcpilco.policies.rbf.RBFPolicy.forward`). A policy whose attribute
+            ``time_varying`` is true also gets the step as ``t=t`` (e.g.
+            :class:`mcpilco.tracking.TrackingPolicy`).
         x0: ``[M, dx]`` initial particles.
         steps: Horizon T.
         generator: Source of the sampling noise and dropout masks.
@@ -80,8 +82,10 @@ def rollout(
     masks = dropout_keep((steps, m, nb), dropout, generator, x0.device) if nb else None
     xs, us = [x0], []
     x = x0
+    timed = bool(getattr(policy, "time_varying", False))
     for t in range(steps):
-        u = policy(x) if masks is None else policy(x, masks[0][t], masks[1])
+        kw = {"t": t} if timed else {}
+        u = policy(x, **kw) if masks is None else policy(x, masks[0][t], masks[1], **kw)
         x = model.step(x, u, None if eps is None else eps[t])
         xs.append(x)
         us.append(u)

@@ -27,33 +27,83 @@ import json
 import math
 import os
 import tempfile
+import warnings
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from mcpilco import faults
+
 
 class RunExistsError(FileExistsError):
     """The run directory already holds a run."""
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that ``path`` is never seen half-written."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+class WriteError(OSError):
+    """A file could not be written (disk full, read-only directory, ...); nothing was written
+    half: the file at the target path, if any, still holds its previous content."""
+
+    def __str__(self) -> str:
+        return str(self.args[1]) if len(self.args) > 1 else super().__str__()
+
+
+TEMP_SUFFIX = ".tmp"
+
+
+def is_temporary(path: Path) -> bool:
+    """Whether ``path`` is a temporary file left by an interrupted :func:`atomic_write_bytes`."""
+    name = Path(path).name
+    return name.startswith(".") and name.endswith(TEMP_SUFFIX)
+
+
+def _unlink(path: str | None) -> None:
+    if path is None:
+        return
     try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that ``path`` is never seen half-written.
+
+    Raises:
+        WriteError: the data could not be written (its ``errno`` is the system's, e.g.
+            ``ENOSPC``); the temporary file is removed and ``path`` keeps its previous content.
+    """
+    path = Path(path)
+    n = faults.tick("write")
+    tmp = None
+    try:
+        faults.check("write", n, "open", path)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TEMP_SUFFIX, dir=path.parent)
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            if n:
+                half = len(data) // 2
+                f.write(data[:half])
+                f.flush()
+                faults.check("write", n, "partial", path)
+                f.write(data[half:])
+            else:
+                f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        faults.check("write", n, "before", path)
         os.replace(tmp, path)
+    except OSError as e:
+        _unlink(tmp)
+        raise WriteError(
+            e.errno,
+            f"{path}: cannot be written ({e.strerror or e}); nothing was written half, the "
+            "file keeps its previous content (if any)",
+        ) from e
     except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
+        _unlink(tmp)
         raise
+    faults.check("write", n, "after", path)
     try:
         dfd = os.open(path.parent, os.O_RDONLY)
         try:
@@ -109,6 +159,11 @@ class RunDir:
     @classmethod
     def create(cls, path: Path, config_toml: str) -> RunDir:
         path = Path(path)
+        if path.is_dir():
+            # Leftovers of a creation killed before config.toml was in place are not a run.
+            for p in path.iterdir():
+                if is_temporary(p) and p.is_file():
+                    p.unlink()
         if path.exists() and (not path.is_dir() or any(path.iterdir())):
             raise RunExistsError(
                 f"{path}: already exists and is not empty; a run is never overwritten. "
@@ -150,15 +205,49 @@ class RunDir:
         return self.write_bytes(rel, dumps_jsonl(rows).encode())
 
     def read_npz(self, rel: str) -> dict[str, np.ndarray]:
+        """Arrays of a recorded ``.npz`` file (checksum verified).
+
+        Raises:
+            FileNotFoundError: the file is missing. ValueError: altered, damaged or unreadable.
+        """
         self.verify(rel)
-        with np.load(self.path / rel) as z:
-            return {k: z[k] for k in z.files}
+        try:
+            with np.load(self.path / rel, allow_pickle=False) as z:
+                return {k: z[k] for k in z.files}
+        except Exception as e:  # zipfile, zlib and numpy raise many kinds on damaged bytes
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise ValueError(f"{self.path / rel}: not a readable .npz file ({msg})") from None
 
     def read_torch(self, rel: str) -> Any:
+        """Object of a recorded ``.pt`` file (checksum verified, tensors and containers only)."""
         import torch
 
         self.verify(rel)
-        return torch.load(self.path / rel, weights_only=True)
+        try:
+            with warnings.catch_warnings():  # damaged bytes make torch warn before it fails
+                warnings.simplefilter("ignore")
+                return torch.load(self.path / rel, weights_only=True)
+        except Exception as e:  # torch.load raises many kinds on damaged bytes
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise ValueError(f"{self.path / rel}: not a readable torch file ({msg})") from None
+
+    def complete_creation(self) -> bool:
+        """Record the checksum of ``config.toml`` when :meth:`create` was interrupted between
+        writing it (atomically, so it is complete) and recording it; only while no phase has
+        finished. Returns whether it recorded one."""
+        if "config.toml" in self.checksums() or self.metrics_path.exists():
+            return False
+        self._record_checksum("config.toml", (self.path / "config.toml").read_bytes())
+        return True
+
+    def remove_temporaries(self) -> list[Path]:
+        """Delete temporary files left by interrupted writes; returns the paths removed."""
+        gone = []
+        for p in sorted(self.path.rglob(f"*{TEMP_SUFFIX}")):
+            if is_temporary(p) and p.is_file():
+                p.unlink()
+                gone.append(p)
+        return gone
 
     # -- checksums ------------------------------------------------------------------------
     @property
@@ -168,7 +257,13 @@ class RunDir:
     def checksums(self) -> dict[str, str]:
         if not self._checksum_path.exists():
             return {}
-        return json.loads(self._checksum_path.read_text())
+        try:
+            sums = json.loads(self._checksum_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"{self._checksum_path}: not valid JSON ({e})") from None
+        if not isinstance(sums, dict) or not all(isinstance(v, str) for v in sums.values()):
+            raise ValueError(f"{self._checksum_path}: expected an object of file: SHA-256 entries")
+        return sums
 
     def _record_checksum(self, rel: str, data: bytes) -> None:
         sums = self.checksums()
@@ -176,10 +271,16 @@ class RunDir:
         atomic_write_bytes(self._checksum_path, json.dumps(sums, indent=1, sort_keys=True).encode())
 
     def verify(self, rel: str) -> None:
-        """Raise ValueError when a recorded file's content no longer matches its checksum."""
+        """Raise ValueError when a file's content does not match the checksum recorded when it
+        was written, or when none was recorded (FileNotFoundError when it is missing)."""
         want = self.checksums().get(rel)
+        if not (self.path / rel).is_file():
+            raise FileNotFoundError(f"{self.path / rel}: missing from the run directory")
         if want is None:
-            return
+            raise ValueError(
+                f"{self.path / rel}: no checksum recorded in {self._checksum_path.name}; the file "
+                "was not written by this run or the checksums were removed"
+            )
         got = hashlib.sha256((self.path / rel).read_bytes()).hexdigest()
         if got != want:
             raise ValueError(
@@ -193,7 +294,20 @@ class RunDir:
         return self.path / "metrics.jsonl"
 
     def metrics(self) -> list[dict[str, Any]]:
-        return read_jsonl(self.metrics_path)
+        """The finished-phase lines; each must hold an integer ``trial`` and a ``phase`` name."""
+        rows = read_jsonl(self.metrics_path)
+        for i, r in enumerate(rows):
+            trial = r.get("trial") if isinstance(r, dict) else None
+            if (
+                isinstance(trial, bool)
+                or not isinstance(trial, int)
+                or not isinstance(r.get("phase"), str)
+            ):
+                raise ValueError(
+                    f"{self.metrics_path}: line {i + 1} is not a finished-phase record "
+                    "(needs an integer 'trial' and a 'phase' name)"
+                )
+        return rows
 
     def finish_phase(self, row: dict[str, Any]) -> None:
         """Append one finished-phase line to ``metrics.jsonl`` (atomically rewritten)."""

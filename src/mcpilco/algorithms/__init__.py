@@ -8,12 +8,20 @@ from __future__ import annotations
 
 from typing import Any
 
+from mcpilco.algorithms.blackdrops import BlackDrops
 from mcpilco.algorithms.mcpilco import MCPILCO, Events, MeasurementError, phase_seed
+from mcpilco.algorithms.pilco import PILCO
+from mcpilco.algorithms.pms import MCPILCO4PMS
+from mcpilco.algorithms.tracking import TrackingMCPILCO
 from mcpilco.config import ExperimentConfig
 from mcpilco.runs import RunDir
 
 ALGORITHMS: dict[str, type[MCPILCO]] = {"mcpilco": MCPILCO}
 """Name (the config's ``algorithm``) -> class with the :class:`MCPILCO` interface."""
+ALGORITHMS["mcpilco4pms"] = MCPILCO4PMS
+ALGORITHMS["pilco"] = PILCO
+ALGORITHMS["blackdrops"] = BlackDrops
+ALGORITHMS["mcpilco-tracking"] = TrackingMCPILCO
 
 
 def make_algorithm(cfg: ExperimentConfig, run: RunDir, events: Events | None = None) -> Any:

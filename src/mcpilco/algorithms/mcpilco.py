@@ -16,13 +16,18 @@ from typing import Any
 import numpy as np
 import torch
 
-from mcpilco.config import ExperimentConfig
+from mcpilco.config import ConfigError, ExperimentConfig
 from mcpilco.costs import make_cost
 from mcpilco.distributions import InitialDistribution
+from mcpilco.faults import with_faults
+from mcpilco.gp.exact import GPNumericalError
+from mcpilco.gp.features import model_feature_map
+from mcpilco.measurement import measured_system
 from mcpilco.models.dynamics import MODELS, DynamicsModel, make_kernel_factory
 from mcpilco.optimize import OptimResult, optimize_policy
-from mcpilco.policies.exploration import RandomPolicy, SinusoidPolicy
+from mcpilco.policies.exploration import make_exploration
 from mcpilco.policies.rbf import RBFPolicy
+from mcpilco.recovery import ModelFitError, OptimisationError, counting, note
 from mcpilco.rollout import rollout
 from mcpilco.runs import RunDir
 from mcpilco.systems import build_system, success_fn
@@ -36,6 +41,32 @@ Events = Callable[[str, dict[str, Any]], None]
 
 class MeasurementError(ValueError):
     """Measured data of a trial hold NaN or Inf; the data stay on disk."""
+
+
+def check_trial_data(path: Any, data: dict[str, np.ndarray], dx: int, du: int) -> None:
+    """Check the arrays of a trial's ``data.npz``: ``states [T+1, dx]`` and ``inputs [T, du]``,
+    real-valued and finite.
+
+    Raises:
+        ValueError: naming the file, the array and the first offending index.
+    """
+    for key in ("states", "inputs"):
+        if key not in data:
+            raise ValueError(f"{path}: no array {key!r} (has {sorted(data)})")
+    s, u = data["states"], data["inputs"]
+    for key, a, w in (("states", s, dx), ("inputs", u, du)):
+        if a.ndim != 2 or a.shape[1] != w or not np.issubdtype(a.dtype, np.number):
+            raise ValueError(
+                f"{path}: {key} has shape {a.shape} dtype {a.dtype}, expected (T, {w}) numbers"
+            )
+        if np.iscomplexobj(a) or not np.isfinite(a).all():
+            r, c = np.argwhere(~np.isfinite(a))[0] if not np.iscomplexobj(a) else (0, 0)
+            raise ValueError(f"{path}: {key}[{r}, {c}] is {a[r, c]}, not a finite real number")
+    if s.shape[0] != u.shape[0] + 1 or u.shape[0] == 0:
+        raise ValueError(
+            f"{path}: {s.shape[0]} states need {s.shape[0] - 1} inputs (at least 1), got "
+            f"{u.shape[0]}"
+        )
 
 
 def phase_seed(seed: int, trial: int, phase: str) -> int:
@@ -65,17 +96,48 @@ class MCPILCO:
     def __init__(self, cfg: ExperimentConfig, run: RunDir, events: Events | None = None) -> None:
         self.cfg = cfg
         self.run_dir = run
-        self.events = events or (lambda kind, info: None)
+        self.events = with_faults(events or (lambda kind, info: None))
         self.device = torch.device(cfg.device)
         self.dtype = _dtype(cfg.dtype)
         sc = cfg.system
         self.system: System = build_system(sc.name, sc.dt, sc.u_max, sc.noise_std, sc.params)
+        # Partial measurements: reset/step then return the online estimate the policy acts on.
+        self.system = measured_system(self.system, cfg.measurement)
         self.spec = self.system.spec
         self.initial = InitialDistribution.from_config(cfg.initial, self.spec.dim)
         self.cost_fn = make_cost(cfg.cost.name, **cfg.cost.params)
         self.success = success_fn(cfg.success)
+        self._check_cost_and_success()
         self.model = self._new_model()
         self.policy = self._new_policy()
+
+    def _check_cost_and_success(self) -> None:
+        """Evaluate the cost and the success criterion once on a zero trajectory of the
+        configured length, so that bad parameters are refused before any work starts."""
+        zeros = np.zeros((self.cfg.episode_steps + 1, self.spec.dim))
+        x = torch.tensor(zeros, dtype=torch.float64)[:, None, :].requires_grad_(True)
+        try:
+            c = self.cost_fn(x)
+            ok = tuple(c.shape) == (zeros.shape[0], 1) and bool(torch.isfinite(c).all())
+            if ok and c.requires_grad:
+                (g,) = torch.autograd.grad(c.sum(), x, allow_unused=True)
+                ok = g is None or bool(torch.isfinite(g).all())
+        except (TypeError, ValueError, RuntimeError, IndexError) as e:
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise ConfigError(f"cost.params: cost {self.cfg.cost.name!r} fails: {msg}") from None
+        if not ok:
+            raise ConfigError(
+                f"cost.params: cost {self.cfg.cost.name!r} or its gradient is not finite (or "
+                f"the shape {tuple(c.shape)} is wrong) on a zero state"
+            )
+        if self.success is not None:
+            try:
+                self.success(zeros, self.system.dt)
+            except ValueError as e:
+                raise ConfigError(
+                    f"episode_steps: {self.cfg.episode_steps} steps do not suit success "
+                    f"criterion {self.cfg.success!r}: {e}"
+                ) from None
 
     # -- construction ---------------------------------------------------------------------
     def _new_model(self) -> DynamicsModel:
@@ -84,7 +146,11 @@ class MCPILCO:
             self.spec,
             self.system.input_dim,
             self.system.dt,
-            make_kernel_factory(m.kernel, m.poly_degree),
+            make_kernel_factory(
+                m.kernel,
+                m.poly_degree,
+                model_feature_map(m.kernel, m.features, self.spec, self.system.input_dim),
+            ),
             m,
             dtype=self.dtype,
             device=self.device,
@@ -114,6 +180,10 @@ class MCPILCO:
     def run(self) -> list[dict[str, Any]]:
         """Run (or resume) every phase not yet finished; returns all metrics rows."""
         torch.set_num_threads(self.cfg.threads)
+        for p in self.run_dir.remove_temporaries():
+            log.info("removed %s, left by an interrupted write", p)
+        if self.run_dir.complete_creation():
+            log.info("recorded the checksum of config.toml (creation was interrupted)")
         done = self.run_dir.finished()
         for trial in range(self.cfg.exploration_trials):
             if (trial, "explore") not in done:
@@ -144,7 +214,9 @@ class MCPILCO:
         """Measured (states, inputs) of trials ``0 .. upto-1``."""
         out = []
         for k in range(upto):
-            d = self.run_dir.read_npz(f"trial_{k:03d}/data.npz")
+            rel = f"trial_{k:03d}/data.npz"
+            d = self.run_dir.read_npz(rel)
+            check_trial_data(self.run_dir.path / rel, d, self.spec.dim, self.system.input_dim)
             out.append((d["states"], d["inputs"]))
         return out
 
@@ -204,10 +276,8 @@ class MCPILCO:
 
     def _explore(self, trial: int) -> None:
         rng = np.random.default_rng(phase_seed(self.cfg.seed, trial, "init"))
-        if self.cfg.exploration == "random":
-            act = RandomPolicy(self.system.u_max, rng)
-        else:
-            act = SinusoidPolicy(self.system.u_max, self.system.dt, rng)
+        sys, cfg = self.system, self.cfg
+        act = make_exploration(cfg.exploration, sys.u_max, sys.dt, rng, cfg.exploration_params)
         self._episode(trial, "explore", act)
 
     def _fit_model(self, trial: int) -> None:
@@ -216,12 +286,8 @@ class MCPILCO:
             # Warm start from the previous trial's hyper-parameters, as an uninterrupted run does.
             self._load_model(trial - 1)
         data = self.trajectories(trial)
-        trace = self.model.fit(
-            data,
-            callback=lambda i, loss: self.events(
-                "fit_step", {"trial": trial, "step": i, "loss": loss}
-            ),
-        )
+        with counting() as recovered:
+            trace = self._fit_or_restart(trial, data)
         self.run_dir.write_torch(f"trial_{trial:03d}/model.pt", self.model.state_dict())
         self._finish(
             {
@@ -231,15 +297,67 @@ class MCPILCO:
                 "transitions": int(sum(len(u) for _, u in data)),
                 "kept_points": self.model.num_points,
                 "loss": trace[-1] if trace else None,
+                "jitter_retries": recovered["jitter_retries"],
+                "fit_restarts": recovered["fit_restarts"],
             }
         )
 
+    def _fit_or_restart(self, trial: int, data: list[tuple[np.ndarray, np.ndarray]]) -> list[float]:
+        """Fit the model; a warm-started fit that fails numerically is redone once from the
+        initial hyper-parameters (counted as ``fit_restarts``)."""
+
+        def callback(i: int, loss: float) -> None:
+            self.events("fit_step", {"trial": trial, "step": i, "loss": loss})
+
+        warm = self.model.gp is not None
+        try:
+            return self.model.fit(data, callback=callback)
+        except GPNumericalError as e:
+            if not warm:
+                raise ModelFitError(f"trial {trial}: GP model fit failed: {e}") from e
+            log.warning("trial %d: warm-started model fit failed (%s); restarting cold", trial, e)
+        note("fit_restarts")
+        self.model = self._new_model()
+        try:
+            return self.model.fit(data, callback=callback)
+        except GPNumericalError as e:
+            raise ModelFitError(
+                f"trial {trial}: GP model fit failed, also from the initial hyper-parameters: {e}"
+            ) from e
+
     def _load_model(self, trial: int) -> None:
-        self.model.load_state_dict(self.run_dir.read_torch(f"trial_{trial:03d}/model.pt"))
+        rel = f"trial_{trial:03d}/model.pt"
+        state = self.run_dir.read_torch(rel)
+        try:
+            self.model.load_state_dict(state)
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            where = self.run_dir.path / rel
+            raise ValueError(f"{where}: not a model of this run ({msg})") from None
 
     def _load_policy(self, trial: int) -> None:
-        state = self.run_dir.read_torch(f"trial_{trial:03d}/policy.pt")
-        self.policy.load_state_dict(state)
+        rel = f"trial_{trial:03d}/policy.pt"
+        state = self.run_dir.read_torch(rel)
+        try:
+            self.policy.load_state_dict(state)
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            where = self.run_dir.path / rel
+            raise ValueError(f"{where}: not a policy of this run ({msg})") from None
+
+    def particle_rollout(
+        self,
+        model: DynamicsModel,
+        policy: torch.nn.Module,
+        x0: torch.Tensor,
+        steps: int,
+        generator: torch.Generator,
+        dropout: float = 0.0,
+        sample: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The particle rollout of policy optimisation (:func:`mcpilco.rollout.rollout`);
+        subclasses that simulate more of the loop (e.g. MC-PILCO4PMS) override it."""
+        return rollout(model, policy, x0, steps, generator, dropout=dropout, sample=sample)
 
     def _optimise(self, trial: int) -> None:
         t0 = self._start(trial, "policy")
@@ -258,11 +376,20 @@ class MCPILCO:
             oc.max_steps_first if first else oc.max_steps,
             g,
             callback=lambda e: self.events("optim_step", {"trial": trial, **e}),
+            rollout_fn=self.particle_rollout,
         )
+        if res.stop_reason.startswith("non-finite"):
+            raise OptimisationError(
+                f"trial {trial}: policy optimisation: {res.stop_reason} ({res.nan_resamples} "
+                f"particle resamples, {res.reinitialisations} re-initialisations); nothing of "
+                "this phase was written"
+            )
         td = f"trial_{trial:03d}"
         with torch.no_grad():
             x0 = self.initial.sample(oc.particles_saved, g, dtype=self.dtype, device=self.device)
-            states, inputs = rollout(self.model, self.policy, x0, self.cfg.episode_steps, g)
+            states, inputs = self.particle_rollout(
+                self.model, self.policy, x0, self.cfg.episode_steps, g
+            )
         self.run_dir.write_npz(
             f"{td}/particles.npz", states=states.cpu().numpy(), inputs=inputs.cpu().numpy()
         )
@@ -279,6 +406,7 @@ class MCPILCO:
                 "stop_reason": res.stop_reason,
                 "nan_resamples": res.nan_resamples,
                 "reinitialisations": res.reinitialisations,
+                "grad_clips": res.grad_clips,
             }
         )
 

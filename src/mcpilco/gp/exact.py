@@ -26,6 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mcpilco.recovery import note as note_recovery
+
 from .fused import FusedPredictor
 from .kernels import Kernel, _inv_softplus
 
@@ -78,6 +80,7 @@ def robust_cholesky(a: Tensor, what: str = "covariance") -> Tensor:
         if not bool(fail.any()):
             used = {int(b): float(jitter[b] / scale[b]) for b in torch.nonzero(jitter).flatten()}
             logger.debug("%s: Cholesky needed relative jitter %s (output: level)", what, used)
+            note_recovery("jitter_retries")
             return L
     b = int(torch.nonzero(fail).flatten()[0])
     raise GPNumericalError(

@@ -23,7 +23,7 @@ import torch
 
 from mcpilco.config import ModelConfig
 from mcpilco.gp.exact import ExactGP, Posterior
-from mcpilco.gp.kernels import Kernel, PolynomialKernel, SEKernel
+from mcpilco.gp.kernels import Kernel, LinearFeatureKernel, PolynomialKernel, SEKernel
 from mcpilco.gp.sod import select_subset
 from mcpilco.spec import StateSpec, take
 
@@ -33,11 +33,22 @@ KernelFactory = Callable[[int, int, torch.Tensor], Kernel]
 """``(input_dim, num_outputs, training_inputs [N, D]) -> Kernel``."""
 
 
-def make_kernel_factory(name: str, poly_degree: int = 2) -> KernelFactory:
-    """Kernel by name: ``se``, ``poly`` or ``se+poly``; SE lengthscales start at the data std."""
-    allowed = ("se", "poly", "se+poly")
+def make_kernel_factory(
+    name: str, poly_degree: int = 2, features: Callable[[torch.Tensor], torch.Tensor] | None = None
+) -> KernelFactory:
+    """Kernel by name: ``se``, ``poly``, ``se+poly`` or ``se+features``; SE lengthscales start at
+    the data std.
+
+    ``se+features`` adds a linear kernel on ``features`` (a callable on GP inputs with a
+    ``num_features`` attribute, e.g. :class:`mcpilco.gp.features.FeatureMap`): a semi-parametric
+    model. Its weights start at ``1 / (F * mean(phi^2))`` per feature (within 1e-5 .. 1e5), so
+    that every feature contributes about ``1 / F`` of the (standardised) target variance.
+    """
+    allowed = ("se", "poly", "se+poly", "se+features")
     if name not in allowed:
         raise ValueError(f"kernel {name!r} is not known; choose one of {allowed}")
+    if (name == "se+features") != (features is not None):
+        raise ValueError(f"kernel {name!r}: a feature map is needed exactly for 'se+features'")
 
     def factory(input_dim: int, num_outputs: int, X: torch.Tensor) -> Kernel:
         parts: list[Kernel] = []
@@ -46,6 +57,11 @@ def make_kernel_factory(name: str, poly_degree: int = 2) -> KernelFactory:
             parts.append(SEKernel(input_dim, num_outputs=num_outputs, lengthscale=ls))
         if "poly" in name:
             parts.append(PolynomialKernel(input_dim, degree=poly_degree, num_outputs=num_outputs))
+        if features is not None:
+            nf = int(features.num_features)  # type: ignore[attr-defined]
+            w = (1.0 / (nf * features(X).square().mean(0).clamp_min(1e-12))).clamp(1e-5, 1e5)
+            lin = LinearFeatureKernel(features, nf, num_outputs, weight=w, input_dim=input_dim)
+            parts.append(lin)
         k = parts[0]
         for p in parts[1:]:
             k = k + p

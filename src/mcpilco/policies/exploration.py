@@ -38,7 +38,9 @@ class SinusoidPolicy:
 
     ``u_j(t) = (A_j / K) * sum_k sin(2 pi f_kj t dt + phase_kj)`` with ``K = num_sines``
     frequencies ``f_kj`` drawn uniformly in ``[f_min, f_max]`` Hz and phases uniformly in
-    ``[0, 2 pi)``, independently per input ``j``. Hence ``|u_j| <= A_j``.
+    ``[0, 2 pi)``, independently per input ``j``. Hence ``|u_j| <= A_j``. With
+    ``per_sine=True`` every sinusoid has amplitude ``A_j`` instead (no division by ``K``); the
+    system clips the sum to its input bound.
 
     Args:
         amplitude: ``A``, scalar or ``[du]``.
@@ -47,6 +49,7 @@ class SinusoidPolicy:
         num_sines: ``K``.
         f_min: Lowest frequency (Hz).
         f_max: Highest frequency (Hz).
+        per_sine: ``A`` is the amplitude of each sinusoid rather than a bound on their sum.
     """
 
     def __init__(
@@ -57,6 +60,7 @@ class SinusoidPolicy:
         num_sines: int = 10,
         f_min: float = 0.1,
         f_max: float = 2.0,
+        per_sine: bool = False,
     ) -> None:
         self.amplitude = _bounds(amplitude, "amplitude")
         if not dt > 0:
@@ -68,6 +72,7 @@ class SinusoidPolicy:
         du = self.amplitude.shape[0]
         self.dt = float(dt)
         self.num_sines = int(num_sines)
+        self.per_sine = bool(per_sine)
         self.frequencies = rng.uniform(f_min, f_max, size=(num_sines, du))
         self.phases = rng.uniform(0.0, 2.0 * np.pi, size=(num_sines, du))
 
@@ -78,4 +83,58 @@ class SinusoidPolicy:
     def __call__(self, x: np.ndarray, t: int) -> np.ndarray:
         """``[du]`` input at time ``t * dt``; ``x`` is ignored."""
         s = np.sin(2.0 * np.pi * self.frequencies * (t * self.dt) + self.phases)
-        return self.amplitude / self.num_sines * s.sum(axis=0)
+        scale = self.amplitude if self.per_sine else self.amplitude / self.num_sines
+        return scale * s.sum(axis=0)
+
+
+EXPLORATION_PARAMS: dict[str, dict[str, type]] = {
+    "random": {"amplitude": float},
+    "sinusoids": {
+        "amplitude": float,
+        "num_sines": int,
+        "f_min": float,
+        "f_max": float,
+        "per_sine": bool,
+    },
+    # PD controller on the system's reference (gains from the system, e.g. UR5Params.pd_kp);
+    # built by mcpilco.algorithms.tracking, not by make_exploration
+    "pd": {},
+}
+"""Exploration name (the config's ``exploration``) -> its parameters (``exploration_params``)."""
+
+
+def check_exploration_params(name: str, params: dict) -> None:
+    """Raise :class:`~mcpilco.config.ConfigError` naming ``exploration_params.KEY`` for a key
+    the exploration ``name`` does not take or a value of the wrong type."""
+    from mcpilco.config import ConfigError
+
+    allowed = EXPLORATION_PARAMS.get(name, {})
+    for k, v in params.items():
+        if k not in allowed:
+            raise ConfigError(
+                f"exploration_params.{k}: not a parameter of exploration {name!r}; allowed: "
+                f"{', '.join(allowed) or 'none'}"
+            )
+        tp = allowed[k]
+        if tp is bool:
+            ok = isinstance(v, bool)
+        else:
+            ok = not isinstance(v, bool) and isinstance(v, int | float if tp is float else int)
+        if not ok:
+            raise ConfigError(f"exploration_params.{k}: expected {tp.__name__}, got {v!r}")
+        if k == "amplitude" and not v > 0:
+            raise ConfigError(f"exploration_params.amplitude: must be positive, got {v!r}")
+
+
+def make_exploration(
+    name: str, u_max: float | np.ndarray, dt: float, rng: np.random.Generator, params: dict
+) -> RandomPolicy | SinusoidPolicy:
+    """The exploration policy ``name`` (``random`` or ``sinusoids``); ``amplitude`` in
+    ``params`` defaults to ``u_max``, the other ``params`` go to the policy's constructor."""
+    kw = dict(params)
+    amplitude = kw.pop("amplitude", u_max)
+    if name == "random":
+        return RandomPolicy(amplitude, rng)
+    if name == "sinusoids":
+        return SinusoidPolicy(amplitude, dt, rng, **kw)
+    raise ValueError(f"unknown exploration {name!r}; known: {', '.join(EXPLORATION_PARAMS)}")

@@ -14,6 +14,14 @@ import dataclasses
 import inspect
 from typing import Any
 
+from mcpilco.systems.ball_plate import (
+    BALL_PLATE_SPEC,
+    BallPlate,
+    BallPlateParams,
+    ball_plate_dynamics,
+    ball_plate_energy,
+    ball_plate_success,
+)
 from mcpilco.systems.base import Controller, ODESystem, System, Trajectory, run_episode
 from mcpilco.systems.cartpole import (
     CARTPOLE_SPEC,
@@ -24,6 +32,22 @@ from mcpilco.systems.cartpole import (
     cartpole_energy,
     cartpole_success,
 )
+from mcpilco.systems.furuta import (
+    FURUTA_SPEC,
+    Furuta,
+    FurutaParams,
+    furuta_dynamics,
+    furuta_energy,
+    furuta_success,
+)
+from mcpilco.systems.gym import GymEnvSystem, GymParams, GymSystem
+from mcpilco.systems.mujoco_plants import (
+    MujocoCartPole,
+    MujocoCartPoleParams,
+    MujocoSystem,
+    UR5Arm,
+    UR5Params,
+)
 from mcpilco.systems.pendulum import (
     PENDULUM_SPEC,
     Pendulum,
@@ -33,14 +57,34 @@ from mcpilco.systems.pendulum import (
     pendulum_success,
 )
 
-SYSTEMS: dict[str, type[System]] = {"cartpole": CartPole, "pendulum": Pendulum}
+SYSTEMS: dict[str, type[System]] = {
+    "cartpole": CartPole,
+    "pendulum": Pendulum,
+    "furuta": Furuta,
+    "ball-plate": BallPlate,
+}
 """Name -> system class, used by configs."""
 
-SYSTEM_PARAMS: dict[str, type] = {"cartpole": CartPoleParams, "pendulum": PendulumParams}
+SYSTEM_PARAMS: dict[str, type] = {
+    "cartpole": CartPoleParams,
+    "pendulum": PendulumParams,
+    "furuta": FurutaParams,
+    "ball-plate": BallPlateParams,
+}
 """Name -> parameter dataclass of that system (fields settable from ``[system.params]``)."""
 
-SUCCESS = {"cartpole": cartpole_success, "pendulum": pendulum_success}
+SUCCESS = {
+    "cartpole": cartpole_success,
+    "pendulum": pendulum_success,
+    "furuta": furuta_success,
+    "ball-plate": ball_plate_success,
+}
 """Name -> ``success(true_states [T+1, dx], dt, ...) -> bool``."""
+
+# Simulator-backed plants: mujoco and gymnasium are optional and imported when one is built.
+SYSTEMS.update({"mujoco_cartpole": MujocoCartPole, "ur5": UR5Arm, "gym": GymEnvSystem})
+SYSTEM_PARAMS.update({"mujoco_cartpole": MujocoCartPoleParams, "ur5": UR5Params, "gym": GymParams})
+SUCCESS["mujoco_cartpole"] = cartpole_success
 
 
 def make_system(name: str, **kwargs: Any) -> System:
@@ -98,24 +142,44 @@ def success_fn(name: str):
 
 
 __all__ = [
+    "BALL_PLATE_SPEC",
     "CARTPOLE_SPEC",
+    "FURUTA_SPEC",
     "PENDULUM_SPEC",
     "SUCCESS",
     "SYSTEMS",
     "SYSTEM_PARAMS",
+    "BallPlate",
+    "BallPlateParams",
     "CartPole",
     "CartPoleParams",
     "Controller",
+    "Furuta",
+    "FurutaParams",
+    "GymEnvSystem",
+    "GymParams",
+    "GymSystem",
+    "MujocoCartPole",
+    "MujocoCartPoleParams",
+    "MujocoSystem",
     "ODESystem",
     "Pendulum",
     "PendulumParams",
     "System",
     "Trajectory",
+    "UR5Arm",
+    "UR5Params",
     "angular_distance",
+    "ball_plate_dynamics",
+    "ball_plate_energy",
+    "ball_plate_success",
     "build_system",
     "cartpole_dynamics",
     "cartpole_energy",
     "cartpole_success",
+    "furuta_dynamics",
+    "furuta_energy",
+    "furuta_success",
     "make_system",
     "pendulum_dynamics",
     "pendulum_energy",

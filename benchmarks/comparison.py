@@ -1,0 +1,142 @@
+"""Three-way comparison on the cart-pole swing-up: MC-PILCO, PILCO and Black-DROPS.
+
+    python benchmarks/comparison.py --seeds 20 --workers 2        # the full benchmark
+    python benchmarks/comparison.py --quick                       # a tiny check of the script
+
+Each preset (``cartpole``, ``cartpole-pilco``, ``cartpole-blackdrops``) runs over the seeds
+through :func:`mcpilco.sweep.sweep` (one process and one torch thread per seed, resumable: run
+it again after an interruption), into ``RUNS/PRESET``. Then ``OUT/comparison.md`` gets, per
+method and trial, the median and 25-75 % band of the real cumulative cost, the success rate
+(with its 95 % bootstrap interval from :func:`mcpilco.report.table_rows`) and the wall time of
+the trial (model + policy + execute phases; the exploration for trial 0), and
+``OUT/comparison.png`` the cost curves (:func:`mcpilco.report.cost_figure`) beside the success
+curves (:func:`mcpilco.report.success_figure`).
+
+``--quick`` runs 2 seeds of a tiny setting (1 trial, short optimisation, few particles) into
+``benchmarks/results/comparison_quick``; its numbers mean nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+from pathlib import Path
+
+import numpy as np
+
+from common import commit, machine
+from mcpilco import report
+from mcpilco.cli import _overrides
+from mcpilco.config import _merge
+from mcpilco.runs import RunDir, atomic_write_bytes
+from mcpilco.sweep import sweep
+
+HERE = Path(__file__).resolve().parent
+PRESETS = ("cartpole", "cartpole-pilco", "cartpole-blackdrops")
+QUICK = {
+    "trials": 1,
+    "episode_steps": 30,
+    "model": {"fit_iterations": 100},
+    "optim": {"particles": 20, "max_steps_first": 30, "max_steps": 30, "min_steps": 10},
+    "pilco": {"iterations": 3},
+    "blackdrops": {"max_evals": 60, "particles": 5, "restarts": 0},
+}
+
+
+def trial_seconds(run_path: Path) -> list[float]:
+    """Wall time per trial of one run: exploration for trial 0, else model + policy + execute."""
+    out: dict[int, float] = {}
+    for m in RunDir.open(run_path).metrics():
+        out[int(m["trial"])] = out.get(int(m["trial"]), 0.0) + float(m["seconds"])
+    return [out[k] for k in sorted(out)]
+
+
+def figure(sweeps: list[report.Sweep], rows: list[dict]) -> bytes:
+    """Cost curves and success curves side by side (one PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.image as mpimg
+    import matplotlib.pyplot as plt
+
+    imgs = [report.cost_figure(sweeps), report.success_figure(rows, sweeps)]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    for ax, png in zip(axes, imgs):
+        ax.imshow(mpimg.imread(io.BytesIO(png), format="png"))
+        ax.axis("off")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def markdown(sweeps: list[report.Sweep], rows: list[dict], seeds: list[int], quick: bool) -> str:
+    lines = [
+        "# Cart-pole swing-up: MC-PILCO, PILCO and Black-DROPS",
+        "",
+        f"Presets {', '.join(f'`{p}`' for p in PRESETS)}; seeds {seeds[0]}..{seeds[-1]} "
+        f"({len(seeds)} per method){' — QUICK SETTING, numbers are meaningless' if quick else ''}."
+        f" Commit {commit()}; {machine()}; one torch thread per seed. Trial 0 is the random "
+        "exploration. Cost: real cumulative cost of the noiseless trajectory under the "
+        "`cartpole` cost (all methods scored the same way). Success: the project's criterion "
+        "(last second within 0.1 rad and 0.1 m). Wall time: model fit + policy optimisation + "
+        "execution of the trial.",
+        "",
+        "![cost and success per trial](comparison.png)",
+        "",
+        "| method | trial | runs | median cost [25 %, 75 %] | success rate [95 % CI] | "
+        "wall time s, median [25 %, 75 %] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for sw in sweeps:
+        secs = [trial_seconds(r.path) for r in sw.runs]
+        for row in (r for r in rows if r["sweep"] == sw.label):
+            k = row["trial"]
+            c = np.array([r.cost[k] for r in sw.runs if len(r.cost) > k])
+            s = np.array([t[k] for t in secs if len(t) > k])
+            lines.append(
+                f"| {sw.label} | {k} | {row['runs']} | {np.median(c):.2f} "
+                f"[{np.quantile(c, 0.25):.2f}, {np.quantile(c, 0.75):.2f}] | "
+                f"{row['success_rate']:.2f} [{row['success_lo']:.2f}, {row['success_hi']:.2f}] | "
+                f"{np.median(s):.1f} [{np.quantile(s, 0.25):.1f}, {np.quantile(s, 0.75):.1f}] |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=20, help="seeds FIRST .. FIRST+N-1")
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--runs", default=None, help="default OUT/runs")
+    ap.add_argument("--out", default=None, help="default benchmarks/results")
+    ap.add_argument("--quick", action="store_true", help="2 seeds of a tiny setting")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    args = ap.parse_args()
+    if args.quick:
+        args.seeds = min(args.seeds, 2)
+    out = Path(args.out or HERE / "results" / ("comparison_quick" if args.quick else ""))
+    runs = Path(args.runs or out / "runs" / "comparison")
+    overrides = _overrides(argparse.Namespace(set=args.set))
+    if args.quick:
+        overrides = _merge(QUICK, overrides)
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+
+    def events(kind: str, info: dict) -> None:
+        if kind == "seed_end":
+            r = info["result"]
+            print(f"  seed {r.seed}: {r.status}, cost {np.round(r.cost, 1).tolist()}", flush=True)
+
+    for preset in PRESETS:
+        print(f"{preset}: {len(seeds)} seeds", flush=True)
+        sweep(preset, seeds, runs / preset, overrides, workers=args.workers, events=events)
+    sweeps = [report.load_sweep(runs / p, p) for p in PRESETS]
+    rows = report.table_rows(sweeps)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "comparison.png", figure(sweeps, rows))
+    atomic_write_bytes(out / "comparison.md", markdown(sweeps, rows, seeds, args.quick).encode())
+    print(f"wrote {out / 'comparison.md'} and {out / 'comparison.png'}")
+
+
+if __name__ == "__main__":
+    main()

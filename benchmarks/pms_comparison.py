@@ -1,0 +1,116 @@
+"""Plain MC-PILCO against MC-PILCO4PMS on the position-only cart-pole, over seeds.
+
+    python benchmarks/pms_comparison.py --seeds 10 --workers 2          # the full comparison
+    python benchmarks/pms_comparison.py --quick --seeds 2 --out /tmp/pms  # a tiny check only
+
+Both presets (``cartpole-pms-plain`` and ``cartpole-pms``) describe the same system: the
+simulated cart-pole at Ts = 1/30 s whose positions are measured with noise std 3e-3 and whose
+velocities are estimated online; they differ only in the algorithm. Each runs through
+:func:`mcpilco.sweep.sweep` (one process and one torch thread per seed, one run directory per
+seed under ``--out``/runs/PRESET), so an interrupted comparison resumes where it stopped. The
+table (success rate per trial, seeds solved by each trial, median real cost) is written to
+``--out``/pms_comparison.md and the raw per-seed results to ``--out``/pms_comparison.json after
+each preset. ``--quick`` shrinks every setting (it checks the script, its numbers mean nothing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from common import commit, machine
+from mcpilco import config
+from mcpilco.runs import atomic_write_bytes
+from mcpilco.sweep import SeedResult, summarise, sweep
+
+HERE = Path(__file__).resolve().parent
+PRESETS = {"cartpole-pms-plain": "MC-PILCO", "cartpole-pms": "MC-PILCO4PMS"}
+QUICK = {
+    "trials": 1,
+    "episode_steps": 30,
+    "model": {"fit_iterations": 20},
+    "policy": {"num_basis": 10},
+    "optim": {
+        "particles": 8,
+        "max_steps_first": 5,
+        "max_steps": 5,
+        "min_steps": 2,
+        "n_s": 2,
+        "particles_saved": 2,
+    },
+}
+
+
+def table(results: dict[str, list[SeedResult]]) -> str:
+    """Markdown: one row per trial, success rate and median cost of each algorithm."""
+    sums = {p: summarise(r) for p, r in results.items()}
+    n = max((len(s["success_rate_per_trial"]) for s in sums.values()), default=0)
+    head = ["trial"]
+    for p in results:
+        name = PRESETS[p]
+        head += [f"{name} success", f"{name} solved by", f"{name} median cost"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for k in range(n):
+        cells = ["0 (explore)" if k == 0 else str(k)]
+        for p in results:
+            s = sums[p]
+            if k < len(s["success_rate_per_trial"]):
+                seeds = s["seeds"]
+                ok = round(s["success_rate_per_trial"][k] * seeds)
+                solved = round(s["solved_by_trial_rate"][k] * seeds)
+                cells += [
+                    f"{ok}/{seeds}",
+                    f"{solved}/{seeds}",
+                    f"{s['median_cost_per_trial'][k]:.1f}",
+                ]
+            else:
+                cells += ["-", "-", "-"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write(out: Path, results: dict[str, list[SeedResult]], quick: bool, seconds: float) -> None:
+    cfg = config.load("cartpole-pms", QUICK if quick else None)
+    md = [
+        "# Plain MC-PILCO against MC-PILCO4PMS, cart-pole measured through positions only",
+        "",
+        f"Commit {commit()}, {machine()}, one torch thread per seed, {seconds / 60:.0f} min.",
+        f"System: Ts = {cfg.system.dt:.4g} s, {cfg.episode_steps} steps per trial, measured "
+        f"{cfg.measurement.measured} with noise std {cfg.measurement.position_noise_std}; "
+        f"online velocity filter order {cfg.measurement.velocity_filter_order} at "
+        f"{cfg.measurement.velocity_cutoff_hz} Hz; offline filter order "
+        f"{cfg.measurement.offline_order} at {cfg.measurement.offline_cutoff_hz} Hz. Success: "
+        "every sample of the last second within 0.1 rad and 0.1 m of the target (true state).",
+        "",
+    ]
+    if quick:
+        md += ["**QUICK SETTINGS: a check of the script only, not a result.**", ""]
+    md += [table(results), ""]
+    atomic_write_bytes(out / "pms_comparison.md", "\n".join(md).encode())
+    raw = {p: [r.to_dict() for r in res] for p, res in results.items()}
+    atomic_write_bytes(out / "pms_comparison.json", json.dumps(raw, indent=1).encode())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--out", default=str(HERE / "results"), help="results folder")
+    ap.add_argument("--quick", action="store_true", help="tiny settings, to check the script")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    over = QUICK if args.quick else None
+    t0 = time.perf_counter()
+    results: dict[str, list[SeedResult]] = {}
+    for preset in PRESETS:
+        runs = out / "runs" / (preset + ("-quick" if args.quick else ""))
+        results[preset] = sweep(preset, args.seeds, runs, overrides=over, workers=args.workers)
+        write(out, results, args.quick, time.perf_counter() - t0)
+    print((out / "pms_comparison.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

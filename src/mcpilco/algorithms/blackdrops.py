@@ -1,0 +1,305 @@
+"""Black-DROPS (Chatzilygeroudis et al., 2017) in the MC-PILCO trial loop.
+
+Only the policy phase differs from :class:`~mcpilco.algorithms.mcpilco.MCPILCO`: the RBF policy's
+parameters are searched by CMA-ES (the ``cma`` package) on the Monte Carlo estimate of the
+cumulative cost through the same GP model, without gradients. A whole CMA-ES population is
+evaluated as one batched rollout (:func:`population_cost`: ``P`` candidates x ``M`` particles
+in one tensor), and every candidate of a generation sees the same initial particles and model
+noise (common random numbers), so the ranking compares policies, not noise draws.
+
+Restarts follow IPOP-CMA-ES: start 0 begins at the current policy (the previous trial's), each
+restart at a freshly drawn policy with twice the population. The best mean of every start is
+re-evaluated on one fixed validation set of ``optim.particles`` particles, with the starting
+policy, and the lowest cost wins. All randomness (CMA-ES samples through the ``randn`` option,
+particles, model noise, re-initialisations) comes from the phase's seed, so a resumed run
+repeats an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from mcpilco.algorithms.mcpilco import MCPILCO, phase_seed, torch_generator
+from mcpilco.costs import Cost
+from mcpilco.models.dynamics import DynamicsModel
+from mcpilco.policies.rbf import RBFPolicy, default_centre_range
+
+log = logging.getLogger(__name__)
+
+
+def flatten(policy: RBFPolicy) -> torch.Tensor:
+    """Policy parameters as one vector ``[centres (nb*F), log_lengthscales (F), weights
+    (nb*du)]``."""
+    return torch.cat(
+        [
+            policy.centres.detach().reshape(-1),
+            policy.log_lengthscales.detach(),
+            policy.weights.detach().reshape(-1),
+        ]
+    )
+
+
+def unflatten(
+    policy: RBFPolicy, theta: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``theta [P, n]`` -> centres ``[P, nb, F]``, log-lengthscales ``[P, F]``, weights
+    ``[P, nb, du]`` (the layout of :func:`flatten`)."""
+    nb, f, du = policy.num_basis, policy.feature_dim, policy.input_dim
+    p = theta.shape[0]
+    c = theta[:, : nb * f].reshape(p, nb, f)
+    ll = theta[:, nb * f : nb * f + f]
+    w = theta[:, nb * f + f :].reshape(p, nb, du)
+    return c, ll, w
+
+
+def load_vector(policy: RBFPolicy, theta: torch.Tensor) -> None:
+    """Copy one parameter vector ``[n]`` into ``policy``."""
+    c, ll, w = unflatten(policy, theta[None].to(policy.centres.dtype))
+    with torch.no_grad():
+        policy.centres.copy_(c[0])
+        policy.log_lengthscales.copy_(ll[0])
+        policy.weights.copy_(w[0])
+
+
+def batched_policy(policy: RBFPolicy, theta: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """The squashed RBF policy with ``P`` parameter vectors at once.
+
+    Args:
+        policy: Supplies the structure (spec, sizes, ``u_max``).
+        theta: ``[P, n]`` parameter vectors (:func:`flatten` layout).
+        x: ``[P, M, dx]`` states, ``M`` per candidate.
+
+    Returns:
+        ``[P, M, du]`` inputs.
+    """
+    c, ll, w = unflatten(policy, theta)
+    inv = torch.exp(-ll)[:, None, :]  # [P, 1, F]
+    z = policy.spec.features(x) * inv  # [P, M, F]
+    cz = c * inv  # [P, nb, F]
+    e = z @ cz.transpose(-1, -2) - 0.5 * (z * z).sum(-1, keepdim=True)
+    e = e - 0.5 * (cz * cz).sum(-1)[:, None, :]
+    a = torch.exp(e) @ w  # [P, M, du]
+    return policy.u_max * torch.tanh(a / policy.u_max)
+
+
+@torch.no_grad()
+def population_cost(
+    model: DynamicsModel,
+    policy: RBFPolicy,
+    theta: torch.Tensor,
+    x0: torch.Tensor,
+    eps: torch.Tensor,
+    cost_fn: Cost,
+) -> torch.Tensor:
+    """Monte Carlo cumulative cost of every candidate, one batched rollout.
+
+    Args:
+        model: A fitted dynamics model.
+        policy: Structure of the candidates.
+        theta: ``[P, n]`` candidates.
+        x0: ``[M, dx]`` initial particles (shared by all candidates).
+        eps: ``[T, M, num_outputs]`` standard-normal model noise (shared).
+        cost_fn: ``[T+1, P, M, dx] -> [T+1, P, M]``.
+
+    Returns:
+        ``[P]``: sum over time of the particle mean of the cost.
+    """
+    p, (m, dx) = theta.shape[0], x0.shape
+    x = x0.expand(p, m, dx)
+    xs = [x]
+    for t in range(eps.shape[0]):
+        u = batched_policy(policy, theta, x)
+        e = eps[t].expand(p, -1, -1).reshape(p * m, -1)
+        x = model.step(x.reshape(p * m, dx), u.reshape(p * m, -1), e).reshape(p, m, dx)
+        xs.append(x)
+    return cost_fn(torch.stack(xs)).mean(-1).sum(0)
+
+
+def parameter_scale(policy: RBFPolicy, centre_range: list[float] | None) -> torch.Tensor:
+    """Per-parameter scale ``[n]`` of the CMA-ES search coordinates: the centre box half-width
+    for centres, 1 for log-lengthscales, ``u_max`` for weights."""
+    r = torch.as_tensor(centre_range or default_centre_range(policy.spec), dtype=torch.float64)
+    nb = policy.num_basis
+    return torch.cat(
+        [
+            r.expand(nb, -1).reshape(-1),
+            torch.ones(policy.feature_dim, dtype=torch.float64),
+            policy.u_max.detach().cpu().to(torch.float64).expand(nb, -1).reshape(-1),
+        ]
+    )
+
+
+@dataclass
+class CMAResult:
+    """What :func:`cmaes` did: the final distribution mean of every start, the trace (one entry
+    per generation: ``step, cost`` (best of the generation), ``mean_cost, lr`` (the step size
+    sigma), ``evaluations, start``), evaluations, penalised (non-finite) values, stop reason."""
+
+    means: list[np.ndarray] = field(default_factory=list)
+    trace: list[dict[str, Any]] = field(default_factory=list)
+    evaluations: int = 0
+    penalised: int = 0
+    stop_reason: str = ""
+
+
+def cmaes(
+    objective: Callable[[np.ndarray], np.ndarray],
+    start: Callable[[int], np.ndarray],
+    sigma0: float,
+    rng: np.random.Generator,
+    restarts: int = 0,
+    population: int = 0,
+    max_evals: int = 1000,
+    tolfun: float = 1e-11,
+    callback: Callable[[dict[str, Any]], None] | None = None,
+    penalty: float = 1e30,
+) -> CMAResult:
+    """Minimise a batched objective by CMA-ES with IPOP restarts (population doubled each time).
+
+    Args:
+        objective: ``[P, n]`` candidates -> ``[P]`` values (the whole population at once).
+        start: ``start(r)`` gives the initial mean ``[n]`` of start ``r``.
+        sigma0: Initial step size.
+        rng: Source of every CMA-ES sample (passed as the ``randn`` option; ``cma`` then never
+            touches numpy's global generator).
+        restarts: Starts after the first.
+        population: Population of the first start; 0 means ``4 + int(3 ln n)``.
+        max_evals: Objective evaluations per start.
+        tolfun: ``cma`` option ``tolfun``.
+        callback: Called with every trace entry.
+        penalty: Value given to non-finite objective values.
+    """
+    import cma
+
+    out = CMAResult()
+    for r in range(restarts + 1):
+        y0 = np.asarray(start(r), dtype=float)
+        pop = population or 4 + int(3 * np.log(y0.size))
+        opts = {
+            "seed": np.nan,
+            "randn": lambda *shape: rng.standard_normal(shape),
+            "popsize": pop * 2**r,
+            "maxfevals": max_evals,
+            "tolfun": tolfun,
+            "verbose": -9,
+            "verb_log": 0,
+            "verb_disp": 0,
+        }
+        es = cma.CMAEvolutionStrategy(y0, sigma0, opts)
+        while not es.stop():
+            ys = es.ask()
+            f = np.asarray(objective(np.asarray(ys)), dtype=float)
+            bad = ~np.isfinite(f)
+            out.penalised += int(bad.sum())
+            f = np.where(bad, penalty, f)
+            es.tell(ys, f.tolist())
+            out.evaluations += len(ys)
+            entry = {
+                "step": len(out.trace),
+                "cost": float(f.min()),
+                "mean_cost": float(f.mean()),
+                "lr": float(es.sigma),
+                "dropout": 0.0,
+                "evaluations": out.evaluations,
+                "start": r,
+            }
+            out.trace.append(entry)
+            if callback is not None:
+                callback(entry)
+        out.stop_reason = ",".join(sorted(es.stop()))
+        out.means.append(np.asarray(es.result.xfavorite, dtype=float))
+    return out
+
+
+class BlackDrops(MCPILCO):
+    """Black-DROPS bound to a run directory; same arguments as :class:`MCPILCO`."""
+
+    def _noise(self, m: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        x0 = self.initial.sample(m, g, dtype=self.dtype, device=self.device)
+        eps = torch.randn(
+            (self.cfg.episode_steps, m, self.model.num_outputs),
+            generator=g,
+            dtype=self.dtype,
+            device=self.device,
+        )
+        return x0, eps
+
+    def _optimise(self, trial: int) -> None:
+        t0 = self._start(trial, "policy")
+        first = trial == self.cfg.exploration_trials
+        if not first:
+            self._load_policy(trial - 1)
+        seed = phase_seed(self.cfg.seed, trial, "policy")
+        g = torch_generator(seed, self.device)
+        rng = np.random.default_rng(seed)
+        bc = self.cfg.blackdrops
+        horizon = self.cfg.episode_steps
+        scale = parameter_scale(self.policy, self.cfg.policy.centre_range)
+        scale_t = scale.to(self.dtype).to(self.device)
+        val_x0, val_eps = self._noise(self.cfg.optim.particles, g)
+
+        def evaluate(y: np.ndarray, x0: torch.Tensor, eps: torch.Tensor) -> np.ndarray:
+            theta = torch.as_tensor(y, dtype=self.dtype, device=self.device) * scale_t
+            c = population_cost(self.model, self.policy, theta, x0, eps, self.cost_fn)
+            return c.cpu().numpy()
+
+        def objective(ys: np.ndarray) -> np.ndarray:
+            x0, eps = self._noise(bc.particles, g)
+            return evaluate(ys, x0, eps)
+
+        def restart_point(r: int) -> np.ndarray:
+            if r > 0:
+                self.policy.reinitialize(g)
+            return (flatten(self.policy).cpu().to(torch.float64) / scale).numpy()
+
+        start_y = restart_point(0)
+        res = cmaes(
+            objective,
+            restart_point,
+            bc.sigma0,
+            rng,
+            restarts=bc.restarts,
+            population=bc.population,
+            max_evals=bc.max_evals,
+            tolfun=bc.tolfun,
+            callback=lambda e: self.events("optim_step", {"trial": trial, **e}),
+            penalty=float(horizon + 1),
+        )
+        candidates = [start_y, *res.means]
+        vals = evaluate(np.stack(candidates), val_x0, val_eps)
+        vals = np.where(np.isfinite(vals), vals, np.inf)
+        best = int(np.argmin(vals))
+        log.info("trial %d: CMA-ES candidates' validation costs %s", trial, vals.round(3))
+        load_vector(self.policy, torch.as_tensor(candidates[best]) * scale)
+        self.policy.eval()
+        td = f"trial_{trial:03d}"
+        with torch.no_grad():
+            oc = self.cfg.optim
+            x0 = self.initial.sample(oc.particles_saved, g, dtype=self.dtype, device=self.device)
+            states, inputs = self.particle_rollout(self.model, self.policy, x0, horizon, g)
+        self.run_dir.write_npz(
+            f"{td}/particles.npz", states=states.cpu().numpy(), inputs=inputs.cpu().numpy()
+        )
+        self.run_dir.write_jsonl(f"{td}/optim.jsonl", res.trace)
+        self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
+        self._finish(
+            {
+                "trial": trial,
+                "phase": "policy",
+                "seconds": time.perf_counter() - t0,
+                "steps": len(res.trace),
+                "cost": float(vals[best]),
+                "stop_reason": res.stop_reason,
+                "nan_resamples": res.penalised,
+                "reinitialisations": bc.restarts,
+                "evaluations": res.evaluations,
+                "chosen_start": best - 1,
+            }
+        )

@@ -1,0 +1,102 @@
+"""MC-PILCO for trajectory tracking (``algorithm = "mcpilco-tracking"``).
+
+The system provides a reference: ``system.reference(times [T+1]) -> [T+1, dx]`` (e.g.
+:class:`mcpilco.systems.UR5Arm`). Compared with :class:`~mcpilco.algorithms.MCPILCO`:
+
+* the cost is ``trajectory`` (:func:`mcpilco.costs.trajectory_cost`, the saturating distance
+  from the reference at every step); ``cost.params`` gives ``lengthscales`` (and ``angles``),
+  the reference comes from the system;
+* the policy is a :class:`mcpilco.tracking.TrackingPolicy`, which sees the state and the
+  tracking error ``r_t - x_t``;
+* ``exploration = "pd"`` runs the system's PD controller (``system.pd_controller(steps)``) on
+  the reference; the other explorations work as in MC-PILCO.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+
+from mcpilco.algorithms.mcpilco import MCPILCO, Events, phase_seed, torch_generator
+from mcpilco.config import ConfigError, ExperimentConfig
+from mcpilco.runs import RunDir
+from mcpilco.systems import build_system
+from mcpilco.tracking import TrackingPolicy
+
+log = logging.getLogger(__name__)
+
+
+class TrackingMCPILCO(MCPILCO):
+    """MC-PILCO tracking the system's reference trajectory (see the module docstring).
+
+    Args:
+        cfg: The validated config; ``cost.name`` must be ``trajectory`` without a
+            ``reference`` parameter.
+        run: The run directory.
+        events: Optional observer, as for :class:`MCPILCO`.
+
+    Attributes:
+        reference: ``[T+1, dx]`` reference states of one episode (``T = episode_steps``).
+
+    Raises:
+        ConfigError: for another cost, a ``cost.params.reference``, or a system without a
+            reference trajectory.
+    """
+
+    def __init__(self, cfg: ExperimentConfig, run: RunDir, events: Events | None = None) -> None:
+        sc = cfg.system
+        if cfg.cost.name != "trajectory":
+            raise ConfigError(
+                f"cost.name: algorithm 'mcpilco-tracking' uses cost 'trajectory', "
+                f"not {cfg.cost.name!r}"
+            )
+        if "reference" in cfg.cost.params:
+            raise ConfigError(
+                "cost.params.reference: the reference comes from the system; remove it"
+            )
+        system = build_system(sc.name, sc.dt, sc.u_max, sc.noise_std, sc.params)
+        if not callable(getattr(system, "reference", None)):
+            raise ConfigError(
+                f"system.name: {sc.name!r} has no reference trajectory (reference(times)); "
+                "algorithm 'mcpilco-tracking' needs one"
+            )
+        times = system.dt * np.arange(cfg.episode_steps + 1)
+        self.reference = np.asarray(system.reference(times), dtype=np.float64)
+        params = {**cfg.cost.params, "reference": self.reference.tolist()}
+        bound = dataclasses.replace(cfg, cost=dataclasses.replace(cfg.cost, params=params))
+        super().__init__(bound, run, events)
+        self.cfg = cfg  # the config as given; the cost is already bound to the reference
+
+    def _new_policy(self) -> TrackingPolicy:
+        p = self.cfg.policy
+        g = torch_generator(phase_seed(self.cfg.seed, 0, "init"), self.device)
+        policy = TrackingPolicy(
+            self.spec,
+            self.system.input_dim,
+            u_max=self.system.u_max,
+            reference=self.reference,
+            num_basis=p.num_basis,
+            lengthscale_init=p.lengthscale_init or 1.0,
+            centre_range=p.centre_range or None,
+            generator=g,
+            dtype=self.dtype,
+        )
+        return policy.to(self.device)
+
+    def _explore(self, trial: int) -> None:
+        if self.cfg.exploration != "pd":
+            super()._explore(trial)
+            return
+        make_pd = getattr(self.system, "pd_controller", None)
+        if make_pd is None:
+            raise ConfigError(
+                f"exploration: system {self.cfg.system.name!r} has no PD controller "
+                "(pd_controller(steps)); choose another exploration"
+            )
+        self._episode(trial, "explore", make_pd(self.cfg.episode_steps))
+
+    def _execute(self, trial: int) -> None:
+        self.policy.eval()
+        self._episode(trial, "execute", lambda x, t: self.policy.act(x, t))

@@ -1,0 +1,381 @@
+"""The trial loop against an external system (a real rig) through a folder of files.
+
+Layout, inside an ordinary run directory (see :mod:`mcpilco.runs`)::
+
+    RUN_DIR/
+      outbox/trial_NNN.json      request for trial NNN, written by mcpilco (atomically)
+      outbox/policy_NNN.npz      the policy to run in trial NNN (numpy form, mcpilco.deploy)
+      outbox/policy_NNN.json     the same policy as plain JSON
+      outbox/done.json           written when every trial is finished
+      inbox/trial_NNN.csv|.npz   the measured trial, written by the rig (write it under another
+                                 name, then rename it: mcpilco reads only complete files)
+      inbox/trial_NNN.csv.rejected, ...rejected.txt
+                                 a refused file, moved aside, and the reason (file, row, reason)
+
+A request (JSON) holds ``trial``, ``kind`` (``explore``: apply ``inputs`` open loop, one row
+per sample; ``policy``: run ``policy`` on the estimate), ``steps``, ``dt``, ``columns`` (the
+header of the data file), ``data_file`` (where to write it) and ``estimator`` (the online
+velocity estimator of :mod:`mcpilco.measurement`, or null when every component is measured).
+
+A data file holds ``steps + 1`` samples. CSV: a header line equal to ``columns`` (``time``, the
+measured components by name, then the inputs ``u`` or ``u0, u1, ...``), then one row per sample;
+the inputs of a row are those applied from that sample to the next (those of the last row are
+ignored and may be empty). NPZ: ``times [n]``, ``measurements [n, n_measured]`` and ``inputs
+[n-1, du]`` (or ``[n, du]``). A file with a wrong header or number of columns, a non-numeric or
+non-finite value, time stamps that do not increase, a sampling interval far from ``dt`` or fewer
+than ``min_fraction * steps`` steps is refused with its file, row and reason; nothing stored in
+the run is touched and mcpilco keeps waiting for a new file.
+
+Resuming is the ordinary resume: finished phases are skipped, a pending request is written
+again and its data waited for.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mcpilco.algorithms import ALGORITHMS, Events
+from mcpilco.algorithms.mcpilco import phase_seed
+from mcpilco.config import ExperimentConfig
+from mcpilco.measurement import MeasuredSystem, offline_process
+from mcpilco.policies.exploration import make_exploration
+from mcpilco.runs import RunDir, atomic_write_bytes
+
+log = logging.getLogger(__name__)
+
+INBOX = "inbox"
+OUTBOX = "outbox"
+DONE = "done.json"
+
+
+class DataError(ValueError):
+    """A data file from the rig is refused; the message names the file, the row and why."""
+
+    def __init__(self, path: Path, row: int | None, reason: str) -> None:
+        where = f"{path}" if row is None else f"{path}: row {row}"
+        super().__init__(f"{where}: {reason}")
+        self.path, self.row, self.reason = Path(path), row, reason
+
+
+def input_names(input_dim: int) -> list[str]:
+    """``["u"]`` for one input, else ``["u0", "u1", ...]``."""
+    return ["u"] if input_dim == 1 else [f"u{j}" for j in range(input_dim)]
+
+
+def read_trial_file(
+    path: Path,
+    measured: list[str],
+    input_dim: int,
+    steps: int,
+    dt: float,
+    min_fraction: float = 0.8,
+    dt_tolerance: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read and validate one trial written by the rig.
+
+    Args:
+        path: ``.csv`` or ``.npz`` file (format in the module docstring).
+        measured: Names of the measured components, in column order.
+        input_dim: ``du``.
+        steps: Expected number of steps T (T + 1 samples); extra samples are dropped.
+        dt: Expected sampling time (s).
+        min_fraction: Fewer than ``min_fraction * steps`` steps is refused.
+        dt_tolerance: The median sampling interval may differ from ``dt`` by this fraction.
+
+    Returns:
+        ``times [n]``, ``measurements [n, n_measured]``, ``inputs [n-1, du]`` with
+        ``n <= steps + 1``.
+
+    Raises:
+        DataError: naming the file, the row (data rows count from 1) and the reason.
+    """
+    path = Path(path)
+    nm = len(measured)
+    if path.suffix == ".csv":
+        times, meas, inputs = _read_csv(path, measured, input_dim)
+    elif path.suffix == ".npz":
+        times, meas, inputs = _read_npz(path, nm, input_dim)
+    else:
+        raise DataError(path, None, "unknown file type; expected .csv or .npz")
+    n = times.shape[0]
+    for r in range(n):
+        bad = [c for c in range(nm) if not np.isfinite(meas[r, c])]
+        if not np.isfinite(times[r]) or bad:
+            col = "time" if not np.isfinite(times[r]) else measured[bad[0]]
+            raise DataError(path, r + 1, f"non-finite value in column {col!r}")
+        if r < n - 1 and not np.isfinite(inputs[r]).all():
+            j = int(np.argmax(~np.isfinite(inputs[r])))
+            raise DataError(
+                path, r + 1, f"non-finite value in column {input_names(input_dim)[j]!r}"
+            )
+    d = np.diff(times)
+    if (d <= 0).any():
+        r = int(np.argmax(d <= 0)) + 2
+        raise DataError(
+            path, r, f"time stamp {times[r - 1]:g} does not increase (previous {times[r - 2]:g})"
+        )
+    need = int(np.ceil(min_fraction * steps))
+    if n - 1 < need:
+        raise DataError(
+            path,
+            n,
+            f"trial ends after {n - 1} steps; expected {steps}, at least {need} accepted",
+        )
+    if n > steps + 1:
+        log.warning("%s: %d samples, using the first %d", path, n, steps + 1)
+        times, meas, inputs, n = times[: steps + 1], meas[: steps + 1], inputs[:steps], steps + 1
+    med = float(np.median(np.diff(times)))
+    if abs(med - dt) > dt_tolerance * dt:
+        raise DataError(path, None, f"median sampling interval {med:g} s differs from dt {dt:g} s")
+    return times, meas, inputs[: n - 1]
+
+
+def _read_csv(path: Path, measured: list[str], du: int):
+    cols = ["time", *measured, *input_names(du)]
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise DataError(path, None, f"cannot be read: {e}") from None
+    if not lines:
+        raise DataError(path, None, "empty file")
+    head = [c.strip() for c in lines[0].split(",")]
+    if head != cols:
+        raise DataError(path, None, f"header {head} does not match the expected columns {cols}")
+    rows = []
+    for i, line in enumerate(lines[1:]):
+        if not line.strip():
+            continue
+        cells = [c.strip() for c in line.split(",")]
+        r = len(rows) + 1
+        if len(cells) != len(cols):
+            raise DataError(path, r, f"{len(cells)} columns, expected {len(cols)} ({cols})")
+        vals = []
+        for c, cell in enumerate(cells):
+            if cell == "" and c >= 1 + len(measured):
+                vals.append(float("nan"))  # input of the last row may be empty
+                continue
+            try:
+                vals.append(float(cell))
+            except ValueError:
+                raise DataError(
+                    path, r, f"column {cols[c]!r}: {cell!r} is not a number (line {i + 2})"
+                ) from None
+        rows.append(vals)
+    if not rows:
+        raise DataError(path, None, "no data rows")
+    a = np.asarray(rows, dtype=np.float64)
+    k = 1 + len(measured)
+    return a[:, 0], a[:, 1:k], a[:-1, k:]
+
+
+def _read_npz(path: Path, nm: int, du: int):
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in ("times", "measurements", "inputs") if k not in z.files]
+            if missing:
+                raise DataError(path, None, f"missing arrays {missing}")
+            times = np.asarray(z["times"], dtype=np.float64).reshape(-1)
+            meas = np.asarray(z["measurements"], dtype=np.float64)
+            inputs = np.asarray(z["inputs"], dtype=np.float64)
+    except (OSError, ValueError) as e:
+        if isinstance(e, DataError):
+            raise
+        raise DataError(path, None, f"cannot be read as .npz: {e}") from None
+    n = times.shape[0]
+    if meas.ndim != 2 or meas.shape != (n, nm):
+        raise DataError(path, None, f"measurements has shape {meas.shape}, expected ({n}, {nm})")
+    if inputs.ndim == 1 and du == 1:
+        inputs = inputs[:, None]
+    if inputs.ndim != 2 or inputs.shape[1] != du or inputs.shape[0] not in (n - 1, n):
+        raise DataError(
+            path, None, f"inputs has shape {inputs.shape}, expected ({n - 1}, {du}) or ({n}, {du})"
+        )
+    return times, meas, inputs[: n - 1]
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, json.dumps(obj, indent=1).encode())
+
+
+class _ServeMixin:
+    """Replaces the simulated episodes of an algorithm by requests to the rig and its data."""
+
+    poll_s: float = 0.2
+    timeout_s: float | None = None
+    min_fraction: float = 0.8
+
+    # -- layout ---------------------------------------------------------------------------
+    @property
+    def inbox(self) -> Path:
+        return self.run_dir.path / INBOX
+
+    @property
+    def outbox(self) -> Path:
+        return self.run_dir.path / OUTBOX
+
+    def measured_names(self) -> list[str]:
+        if isinstance(self.system, MeasuredSystem):
+            return self.system.measurement.measured_names
+        return list(self.spec.names)
+
+    def columns(self) -> list[str]:
+        return ["time", *self.measured_names(), *input_names(self.system.input_dim)]
+
+    # -- the loop -------------------------------------------------------------------------
+    def run(self) -> list[dict[str, Any]]:
+        self.inbox.mkdir(exist_ok=True)
+        self.outbox.mkdir(exist_ok=True)
+        rows = super().run()
+        last = self.cfg.exploration_trials + self.cfg.trials - 1
+        _write_json(self.outbox / DONE, {"finished": True, "last_trial": last})
+        return rows
+
+    def _request(self, trial: int, kind: str, **extra: Any) -> None:
+        est = self.system.measurement.to_dict() if isinstance(self.system, MeasuredSystem) else None
+        req = {
+            "trial": trial,
+            "kind": kind,
+            "steps": self.cfg.episode_steps,
+            "dt": self.system.dt,
+            "columns": self.columns(),
+            "data_file": f"{INBOX}/trial_{trial:03d}.csv",
+            "estimator": est,
+            **extra,
+        }
+        _write_json(self.outbox / f"trial_{trial:03d}.json", req)
+        log.info("trial %d: request written, waiting for %s", trial, req["data_file"])
+
+    def _explore(self, trial: int) -> None:
+        rng = np.random.default_rng(phase_seed(self.cfg.seed, trial, "init"))
+        sys = self.system
+        act = make_exploration(
+            self.cfg.exploration, sys.u_max, sys.dt, rng, self.cfg.exploration_params
+        )
+        u = np.stack(
+            [np.clip(act(None, t), -sys.u_max, sys.u_max) for t in range(self.cfg.episode_steps)]
+        )
+        self._serve_trial(trial, "explore", inputs=u.tolist())
+
+    def _execute(self, trial: int) -> None:
+        from mcpilco.deploy import DeployedPolicy, save_policy
+
+        self.policy.eval()
+        exported = self.policy.export()
+        npz = self.outbox / f"policy_{trial:03d}.npz"
+        save_policy(npz, exported)
+        DeployedPolicy(exported).to_json(npz.with_suffix(".json"))
+        self._serve_trial(
+            trial, "execute", policy=f"{OUTBOX}/{npz.name}", policy_json=f"{OUTBOX}/{npz.stem}.json"
+        )
+
+    def _serve_trial(self, trial: int, phase: str, **extra: Any) -> None:
+        t0 = self._start(trial, phase)
+        self._request(trial, "explore" if phase == "explore" else "policy", **extra)
+        waited = 0.0
+        while True:
+            for ext in (".csv", ".npz"):
+                path = self.inbox / f"trial_{trial:03d}{ext}"
+                if path.is_file():
+                    try:
+                        self.ingest(trial, phase, path, t0)
+                        return
+                    except DataError as e:
+                        self._reject(trial, path, e)
+            if self.timeout_s is not None and waited >= self.timeout_s:
+                raise TimeoutError(
+                    f"no data for trial {trial} in {self.inbox} after {self.timeout_s:g} s; "
+                    f"resume with 'mcpilco serve --out {self.run_dir.path}'"
+                )
+            time.sleep(self.poll_s)
+            waited += self.poll_s
+
+    def _reject(self, trial: int, path: Path, err: DataError) -> None:
+        bad = path.with_name(path.name + ".rejected")
+        os.replace(path, bad)
+        bad.with_name(bad.name + ".txt").write_text(str(err) + "\n")
+        log.error("refused %s", err)
+        self.events("rejected", {"trial": trial, "file": str(path), "reason": str(err)})
+
+    def score_cost(self, states: np.ndarray) -> float:
+        """Cumulative cost of a recorded trajectory ``[T+1, dx]``."""
+        import torch
+
+        with torch.no_grad():
+            c = self.cost_fn(torch.as_tensor(states, dtype=torch.float64)[:, None, :])
+        return float(c.sum())
+
+    def ingest(self, trial: int, phase: str, path: Path, t0: float | None = None) -> None:
+        """Validate one data file and store it as the trial's ``data.npz`` (then finish the
+        phase). Raises :class:`DataError` before anything is written when it is refused."""
+        t0 = time.perf_counter() if t0 is None else t0
+        times, meas, inputs = read_trial_file(
+            path,
+            self.measured_names(),
+            self.system.input_dim,
+            self.cfg.episode_steps,
+            self.system.dt,
+            self.min_fraction,
+        )
+        if isinstance(self.system, MeasuredSystem):
+            model = self.system.measurement
+            states = model.estimator().run(meas)
+            try:
+                offline_process(model, states, inputs)  # refuse now what model fitting would
+            except ValueError as e:
+                raise DataError(path, None, str(e)) from None
+        else:
+            states = meas
+        self.run_dir.write_npz(
+            f"trial_{trial:03d}/data.npz",
+            states=states,
+            true_states=np.full_like(states, np.nan),
+            inputs=inputs,
+            times=times,
+        )
+        try:
+            cost, ok = self.score(states)
+        except ValueError as e:  # e.g. a shortened trial too short for the success criterion
+            log.warning("%s: no success flag: %s", path, e)
+            cost, ok = self.score_cost(states), None
+        self._finish(
+            {
+                "trial": trial,
+                "phase": phase,
+                "seconds": time.perf_counter() - t0,
+                "cost": cost,
+                "success": ok,
+                "source": path.name,
+                "measured": True,
+            }
+        )
+
+
+def make_served(
+    cfg: ExperimentConfig,
+    run: RunDir,
+    events: Events | None = None,
+    poll_s: float = 0.2,
+    timeout_s: float | None = None,
+    min_fraction: float = 0.8,
+) -> Any:
+    """The algorithm of ``cfg`` with its episodes served by a rig through ``run``'s folders.
+
+    ``timeout_s`` bounds the wait for each trial's data (None: wait for ever); a trial with fewer
+    than ``min_fraction * episode_steps`` steps is refused. Call ``.run()`` on the result.
+    The cost and success of a served trial are computed on the recorded estimate (measured
+    positions, online velocity estimates): the true state of a rig is unknown.
+    """
+    base = ALGORITHMS[cfg.algorithm]
+    cls: Callable[..., Any] = type(f"Served{base.__name__}", (_ServeMixin, base), {})
+    algo = cls(cfg, run, events)
+    algo.poll_s, algo.timeout_s, algo.min_fraction = poll_s, timeout_s, min_fraction
+    return algo

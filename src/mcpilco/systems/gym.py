@@ -1,0 +1,298 @@
+"""Any Gymnasium environment with Box observation and action spaces, as a :class:`System`.
+
+The observation is the state. The user declares what its components are (a
+:class:`~mcpilco.spec.StateSpec`), or the adapter takes the description of a known environment
+(:data:`KNOWN_ENVS`); the sampling time is the environment's own ``dt`` when it has one; the
+input bound is the action space's. Episodes have the fixed length the learner asks for: the
+environment's ``terminated`` flag is ignored unless ``terminate=True`` (then the state stays
+where it was when the environment terminated, until the end of the episode). The rewards are
+not used: MC-PILCO learns with its own cost on the states.
+
+Setting the initial state: MC-PILCO draws x0 itself and needs the environment to start there.
+``set_state(env, x)`` does that; the default for MuJoCo environments whose observation is
+``[qpos, qvel]`` calls ``env.unwrapped.set_state``; known environments bring their own.
+
+Example:
+    >>> import gymnasium as gym
+    >>> system = GymSystem(gym.make("InvertedPendulum-v5"), noise_std=0.0)
+    >>> system.dt, system.state_dim, system.u_max.tolist()
+    (0.04, 4, [3.0])
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mcpilco.spec import StateSpec
+from mcpilco.systems.base import System
+
+logger = logging.getLogger(__name__)
+
+StateSetter = Callable[[Any, np.ndarray], None]
+"""``set_state(env, x [dx])``: put the (reset) environment into state ``x``."""
+
+
+def set_mujoco_state(env: Any, x: np.ndarray) -> None:
+    """For MuJoCo environments observing ``[qpos, qvel]``: ``env.unwrapped.set_state``."""
+    u = env.unwrapped
+    nq = u.model.nq
+    u.set_state(np.asarray(x[:nq], dtype=np.float64), np.asarray(x[nq:], dtype=np.float64))
+
+
+def _set_pendulum_state(env: Any, x: np.ndarray) -> None:
+    # Pendulum-v1 observes [cos theta, sin theta, dtheta] and keeps [theta, dtheta]
+    env.unwrapped.state = np.array([math.atan2(x[1], x[0]), x[2]], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class KnownEnv:
+    """What the adapter knows about an environment: its state description and state setter."""
+
+    spec: StateSpec
+    set_state: StateSetter | None = None
+
+
+_INVERTED_PENDULUM = KnownEnv(
+    StateSpec(names=("p", "theta", "dp", "dtheta"), positions=(0, 1), velocities=(2, 3)),
+    set_mujoco_state,
+)
+
+KNOWN_ENVS: dict[str, KnownEnv] = {
+    "InvertedPendulum-v5": _INVERTED_PENDULUM,
+    "InvertedPendulum-v4": _INVERTED_PENDULUM,
+    "Pendulum-v1": KnownEnv(
+        StateSpec(names=("cos_theta", "sin_theta", "dtheta")), _set_pendulum_state
+    ),
+}
+"""Environment id -> description. InvertedPendulum: cart position, pole angle (0 upright,
+limited to +-90 degrees, so kept raw) and their velocities. Pendulum-v1 observes ``cos``,
+``sin`` and the angular velocity: not a position/velocity layout, so use the delta model."""
+
+
+def _env_name(env: Any) -> str:
+    spec = getattr(env, "spec", None)
+    return getattr(spec, "id", None) or type(getattr(env, "unwrapped", env)).__name__
+
+
+class GymSystem(System):
+    """A Gymnasium environment as a plant (see the module docstring).
+
+    Args:
+        env: The environment (``gymnasium.Env``), Box observation and action spaces.
+        spec: State description; default: :data:`KNOWN_ENVS` for the environment's id.
+        dt: Sampling time (s); must equal the environment's ``dt`` when it has one.
+        u_max: Input bound(s); default and upper limit: the action space's (symmetric) bounds.
+        noise_std: Measurement noise std added to the observation, scalar or ``[dx]``.
+        set_state: How to put the environment into a given state; default: the known
+            environment's setter, or :func:`set_mujoco_state` for MuJoCo environments that
+            observe ``[qpos, qvel]``.
+        terminate: Honour the environment's ``terminated`` flag by freezing the state.
+
+    Raises:
+        ValueError: for a non-Box (e.g. Discrete) action or observation space, a state
+            description whose size differs from the observation's, a ``dt`` that differs from
+            the environment's, or asymmetric or infinite action bounds. The message names the
+            environment, the space and the expected size.
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        spec: StateSpec | None = None,
+        dt: float | None = None,
+        u_max: float | np.ndarray | None = None,
+        noise_std: float | np.ndarray = 0.0,
+        set_state: StateSetter | None = None,
+        terminate: bool = False,
+    ) -> None:
+        from gymnasium import spaces
+
+        name = _env_name(env)
+        self.env, self.env_name = env, name
+        act, obs = env.action_space, env.observation_space
+        if not isinstance(act, spaces.Box) or len(act.shape) != 1:
+            raise ValueError(
+                f"environment {name}: action space {act} is not a one-dimensional Box; "
+                "MC-PILCO needs continuous inputs (a Box of shape (du,))"
+            )
+        if not isinstance(obs, spaces.Box) or len(obs.shape) != 1:
+            raise ValueError(
+                f"environment {name}: observation space {obs} is not a one-dimensional Box; "
+                "the observation is the state and must be a Box of shape (dx,)"
+            )
+        n = obs.shape[0]
+        known = KNOWN_ENVS.get(name)
+        if spec is None:
+            if known is None:
+                raise ValueError(
+                    f"environment {name}: no known state description; declare one (a StateSpec "
+                    f"with {n} names, the size of observation space {obs})"
+                )
+            spec = known.spec
+        if spec.dim != n:
+            raise ValueError(
+                f"environment {name}: the state description has {spec.dim} components but "
+                f"observation space {obs} has {n}; expected {n} names"
+            )
+        low, high = np.asarray(act.low, np.float64), np.asarray(act.high, np.float64)
+        if not (np.all(np.isfinite(high)) and np.allclose(low, -high)):
+            raise ValueError(
+                f"environment {name}: action space {act} must have finite bounds symmetric about 0"
+            )
+        bound = high if u_max is None else np.minimum(np.broadcast_to(u_max, high.shape), high)
+        if u_max is not None and np.any(np.asarray(u_max) > high):
+            logger.warning(
+                "%s: u_max %s exceeds the action bound %s; using the action bound",
+                name,
+                u_max,
+                high,
+            )
+        env_dt = getattr(env.unwrapped, "dt", None)
+        if env_dt is None and dt is None:
+            raise ValueError(f"environment {name}: has no dt; declare the sampling time")
+        if env_dt is not None and dt is not None and not math.isclose(dt, env_dt, rel_tol=1e-9):
+            raise ValueError(
+                f"environment {name}: declared dt = {dt} s but the environment steps "
+                f"{env_dt} s; set system.dt = {env_dt}"
+            )
+        super().__init__(
+            spec,
+            float(env_dt if env_dt is not None else dt),
+            bound,
+            noise_std,
+            input_dim=act.shape[0],
+        )
+        if set_state is None:
+            set_state = known.set_state if known is not None else self._default_setter(env, n)
+        self.set_state = set_state
+        self.terminate = bool(terminate)
+        self._action_dtype = act.dtype
+        self._terminated = False
+
+    @staticmethod
+    def _default_setter(env: Any, n: int) -> StateSetter | None:
+        u = env.unwrapped
+        model = getattr(u, "model", None)
+        if hasattr(u, "set_state") and model is not None and model.nq + model.nv == n:
+            return set_mujoco_state
+        return None
+
+    def sample_initial(self, rng: np.random.Generator) -> np.ndarray:
+        """The environment's own initial observation (``env.reset`` seeded from ``rng``)."""
+        obs, _ = self.env.reset(seed=int(rng.integers(2**31)))
+        return np.asarray(obs, dtype=np.float64)
+
+    def reset(self, x0: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
+        """Reset the environment, then put it into ``x0`` (when given) with ``set_state``."""
+        self._terminated = False
+        if x0 is None:
+            x = self.sample_initial(rng)
+            self._state = x
+            return self.measure(x, rng)
+        if self.set_state is None:
+            raise ValueError(
+                f"environment {self.env_name}: cannot start from a given state; pass "
+                "set_state=(env, x) -> None to GymSystem"
+            )
+        x = np.asarray(x0, dtype=np.float64).reshape(-1)
+        if x.shape != (self.state_dim,):
+            raise ValueError(f"initial state has shape {x.shape}, expected ({self.state_dim},)")
+        self.env.reset(seed=int(rng.integers(2**31)))
+        self.set_state(self.env, x)
+        self._state = x.copy()
+        return self.measure(x, rng)
+
+    def transition(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One ``env.step(u)`` from ``x`` (set first when it is not the current state)."""
+        if self._state is None or not np.array_equal(x, self._state):
+            if self.set_state is None:
+                raise ValueError(
+                    f"environment {self.env_name}: can only step from its current state "
+                    "(no set_state)"
+                )
+            self.set_state(self.env, np.asarray(x, dtype=np.float64))
+        if self.terminate and self._terminated:
+            return np.asarray(x, dtype=np.float64).copy()
+        obs, _reward, terminated, _truncated, _info = self.env.step(
+            np.asarray(u).astype(self._action_dtype)
+        )
+        self._terminated = bool(terminated)
+        return np.asarray(obs, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class GymParams:
+    """The ``[system.params]`` of ``system.name = "gym"``.
+
+    Attributes:
+        env_id: Gymnasium id passed to ``gymnasium.make``.
+        names: State component names; empty: the known description of ``env_id``.
+        angles: Indices of angles (with ``names``).
+        positions: Indices of positions (with ``names``).
+        velocities: Indices of the velocities of ``positions`` (with ``names``).
+        terminate: Honour the environment's ``terminated`` flag.
+    """
+
+    env_id: str = "InvertedPendulum-v5"
+    names: tuple[str, ...] = ()
+    angles: tuple[int, ...] = ()
+    positions: tuple[int, ...] = ()
+    velocities: tuple[int, ...] = ()
+    terminate: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.env_id, str) or not self.env_id:
+            raise ValueError(f"system.params.env_id: expected a Gymnasium id, got {self.env_id!r}")
+        for f in ("names", "angles", "positions", "velocities"):
+            object.__setattr__(self, f, tuple(getattr(self, f)))
+        if not self.names and (self.angles or self.positions or self.velocities):
+            raise ValueError("system.params: angles/positions/velocities need names as well")
+
+    def state_spec(self) -> StateSpec | None:
+        if not self.names:
+            return None
+        return StateSpec(self.names, self.angles, self.positions, self.velocities)
+
+
+class GymEnvSystem(GymSystem):
+    """:class:`GymSystem` built from config values (``system.name = "gym"``).
+
+    Args:
+        params: Environment id and state description.
+        dt: Sampling time (s); must be the environment's.
+        u_max: Input bound (limited to the action space's).
+        noise_std: Measurement noise std.
+    """
+
+    def __init__(
+        self,
+        params: GymParams | None = None,
+        dt: float = 0.05,
+        u_max: float = 10.0,
+        noise_std: float | np.ndarray = 0.0,
+    ) -> None:
+        try:
+            import gymnasium as gym
+        except ImportError as e:
+            raise ImportError(
+                "system 'gym' needs the 'gymnasium' package: pip install 'mcpilco[mujoco]'"
+            ) from e
+        self.params = params if params is not None else GymParams()
+        try:
+            env = gym.make(self.params.env_id, disable_env_checker=True)
+        except gym.error.Error as e:
+            raise ValueError(f"system.params.env_id: {e}") from None
+        super().__init__(
+            env,
+            spec=self.params.state_spec(),
+            dt=dt,
+            u_max=u_max,
+            noise_std=noise_std,
+            terminate=self.params.terminate,
+        )

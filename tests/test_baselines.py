@@ -1,0 +1,212 @@
+"""PILCO and Black-DROPS baselines: CMA-ES, batched policies, tiny runs, resume, refusals."""
+
+import numpy as np
+import pytest
+import torch
+
+from mcpilco import config
+from mcpilco.algorithms import ALGORITHMS, make_algorithm
+from mcpilco.algorithms.blackdrops import (
+    BlackDrops,
+    batched_policy,
+    cmaes,
+    flatten,
+    load_vector,
+    population_cost,
+)
+from mcpilco.algorithms.pilco import PILCO
+from mcpilco.policies.rbf import RBFPolicy
+from mcpilco.runs import RunDir, read_jsonl
+from mcpilco.systems.cartpole import CARTPOLE_SPEC
+
+TINY = {
+    "trials": 1,
+    "episode_steps": 40,
+    "model": {"fit_iterations": 120, "fit_lr": 0.05},
+    "policy": {"num_basis": 10},
+    "optim": {"particles": 50, "particles_saved": 5},
+    "pilco": {"iterations": 6},
+    "blackdrops": {"max_evals": 300, "particles": 10, "restarts": 0},
+}
+
+
+def tiny(algorithm, **over):
+    base = config._merge(TINY, {"algorithm": algorithm})
+    if algorithm == "pilco":
+        base = config._merge(base, {"model": {"kind": "delta", "kernel": "se"}})
+    return config.load("pendulum", config._merge(base, over))
+
+
+def run(path, cfg, events=None):
+    rd = RunDir.create(path, config.to_toml(cfg))
+    make_algorithm(cfg, rd, events).run()
+    return RunDir.open(path)
+
+
+def test_registered():
+    assert ALGORITHMS["pilco"] is PILCO and ALGORITHMS["blackdrops"] is BlackDrops
+    for name in ("cartpole-pilco", "cartpole-blackdrops"):
+        cfg, ref = config.load(name), config.load("cartpole")
+        assert (cfg.system, cfg.episode_steps, cfg.trials, cfg.exploration, cfg.cost) == (
+            ref.system,
+            ref.episode_steps,
+            ref.trials,
+            ref.exploration,
+            ref.cost,
+        )
+
+
+@pytest.mark.parametrize(
+    "over, words",
+    [
+        ({"model": {"kernel": "se+poly", "kind": "delta"}}, ["model.kernel = 'se+poly'"]),
+        ({"model": {"kernel": "se", "kind": "speed"}}, ["model.kind = 'speed'"]),
+        ({"model": {"kernel": "poly"}}, ["model.kernel = 'poly'", "model.kind = 'speed'"]),
+    ],
+)
+def test_pilco_refuses_other_kernels_and_speed_integration(over, words):
+    with pytest.raises(config.ConfigError) as e:
+        config.load("cartpole", config._merge({"algorithm": "pilco"}, over))
+    msg = str(e.value)
+    for w in [*words, "supports only squared-exponential", "model.kind = 'delta'"]:
+        assert w in msg, msg
+
+
+def test_pilco_refuses_a_cost_without_gaussian_expectation():
+    with pytest.raises(config.ConfigError, match=r"cost.name: 'trajectory'.*supports the costs"):
+        config.load("cartpole-pilco", {"cost": {"name": "trajectory"}})
+
+
+def test_blackdrops_ranges():
+    with pytest.raises(config.ConfigError, match=r"blackdrops\.particles"):
+        config.load("cartpole-blackdrops", {"blackdrops": {"particles": 0}})
+
+
+def test_cmaes_finds_the_optimum_of_a_known_problem():
+    target = np.array([1.0, -2.0, 0.5, 3.0])
+    scales = np.array([1.0, 10.0, 0.1, 3.0])
+
+    def f(ys):  # ill-conditioned quadratic, whole population at once
+        return (((ys - target) * scales) ** 2).sum(-1)
+
+    res = cmaes(
+        f,
+        lambda r: np.zeros(4),
+        1.0,
+        np.random.default_rng(0),
+        restarts=1,
+        max_evals=3000,
+        tolfun=1e-14,
+    )
+    assert len(res.means) == 2 and res.evaluations > 0
+    for m in res.means:
+        np.testing.assert_allclose(m, target, atol=1e-4)
+    # reproducible from the generator alone, whatever numpy's global state
+    np.random.seed(123)  # noqa: NPY002
+    again = cmaes(
+        f,
+        lambda r: np.zeros(4),
+        1.0,
+        np.random.default_rng(0),
+        restarts=1,
+        max_evals=3000,
+        tolfun=1e-14,
+    )
+    np.testing.assert_array_equal(again.means[1], res.means[1])
+    assert [e["cost"] for e in again.trace] == [e["cost"] for e in res.trace]
+
+
+def test_cmaes_penalises_non_finite_values():
+    res = cmaes(
+        lambda ys: np.where(ys[:, 0] > 0, np.nan, (ys**2).sum(-1)),
+        lambda r: np.full(2, -1.0),
+        0.5,
+        np.random.default_rng(1),
+        max_evals=400,
+    )
+    assert res.penalised > 0 and res.means[0][0] <= 0.1
+
+
+def test_batched_policy_equals_each_policy():
+    g = torch.Generator().manual_seed(0)
+    pols = [RBFPolicy(CARTPOLE_SPEC, 1, 10.0, num_basis=7, generator=g) for _ in range(3)]
+    theta = torch.stack([flatten(p) for p in pols])
+    x = torch.randn(3, 11, 4, generator=g, dtype=torch.float64)
+    u = batched_policy(pols[0], theta, x)
+    for k, p in enumerate(pols):
+        torch.testing.assert_close(u[k], p(x[k]))
+    q = RBFPolicy(CARTPOLE_SPEC, 1, 10.0, num_basis=7)
+    load_vector(q, theta[2])
+    torch.testing.assert_close(q(x[0]), pols[2](x[0]))
+
+
+def test_population_cost_equals_separate_rollouts(tmp_path):
+    cfg = tiny("blackdrops", trials=0)
+    rd = run(tmp_path / "r", cfg)
+    alg = BlackDrops(cfg, rd)
+    alg._fit_model(1)
+    g = torch.Generator().manual_seed(3)
+    x0, eps = alg._noise(6, g)
+    pols = [alg.policy]
+    pols.append(RBFPolicy(alg.spec, 1, 6.0, num_basis=10, generator=g, weight_range=1.0))
+    theta = torch.stack([flatten(p) for p in pols])
+    both = population_cost(alg.model, alg.policy, theta, x0, eps, alg.cost_fn)
+    for k, p in enumerate(pols):
+        xs, x = [x0], x0
+        with torch.no_grad():
+            for t in range(cfg.episode_steps):
+                x = alg.model.step(x, p(x), eps[t])
+                xs.append(x)
+        single = alg.cost_fn(torch.stack(xs)).mean(-1).sum()
+        torch.testing.assert_close(both[k], single)
+
+
+def test_blackdrops_tiny_pendulum_beats_exploration(tmp_path):
+    torch.set_num_threads(1)
+    rd = run(tmp_path / "bd", tiny("blackdrops"))
+    rows = {(m["trial"], m["phase"]): m for m in rd.metrics()}
+    assert rows[(1, "execute")]["cost"] < rows[(0, "explore")]["cost"] - 5
+    pol = rows[(1, "policy")]
+    assert pol["evaluations"] >= 300 and pol["steps"] == len(
+        read_jsonl(rd.path / "trial_001/optim.jsonl")
+    )
+    assert rd.read_npz("trial_001/particles.npz")["states"].shape == (41, 5, 2)
+
+
+def test_blackdrops_resume_equals_uninterrupted(tmp_path):
+    cfg = tiny("blackdrops", blackdrops={"max_evals": 60, "restarts": 1})
+    ref = run(tmp_path / "ref", cfg)
+
+    class Stop(Exception):
+        pass
+
+    def crash(kind, info):
+        if kind == "optim_step" and info["step"] == 3:
+            raise Stop
+
+    rd = RunDir.create(tmp_path / "cut", config.to_toml(cfg))
+    with pytest.raises(Stop):
+        make_algorithm(cfg, rd, crash).run()
+    make_algorithm(config.load(rd.path / "config.toml"), RunDir.open(rd.path)).run()
+    a = ref.read_torch("trial_001/policy.pt")
+    b = RunDir.open(rd.path).read_torch("trial_001/policy.pt")
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_pilco_tiny_run_end_to_end(tmp_path):
+    torch.set_num_threads(1)
+    cfg = tiny("pilco", episode_steps=25, pilco={"iterations": 4, "restarts": 1})
+    rd = run(tmp_path / "p", cfg)
+    rows = {(m["trial"], m["phase"]): m for m in rd.metrics()}
+    pol = rows[(1, "policy")]
+    trace = read_jsonl(rd.path / "trial_001/optim.jsonl")
+    assert pol["steps"] == len(trace) > 0 and pol["reinitialisations"] == 1
+    assert {e["start"] for e in trace} == {0, 1}
+    # the chosen policy is the best start and not worse than where L-BFGS began
+    first = next(e["cost"] for e in trace if e["start"] == 0)
+    assert pol["cost"] <= first + 1e-9
+    p = rd.read_npz("trial_001/particles.npz")
+    assert p["mean"].shape == (26, 2) and p["cov"].shape == (26, 2, 2)
+    assert np.all(np.linalg.eigvalsh(p["cov"]) > -1e-9)
+    assert rows[(1, "execute")]["cost"] > 0

@@ -1,0 +1,156 @@
+import numpy as np
+import pytest
+import torch
+
+from mcpilco import config
+from mcpilco.algorithms import ALGORITHMS, make_algorithm
+from mcpilco.algorithms.pms import MCPILCO4PMS, pms_rollout
+from mcpilco.measurement import MeasuredSystem, offline_process
+from mcpilco.runs import RunDir
+
+TINY = {
+    "trials": 1,
+    "episode_steps": 30,
+    "model": {"fit_iterations": 30, "fit_lr": 0.05},
+    "policy": {"num_basis": 10},
+    "optim": {
+        "particles": 8,
+        "max_steps_first": 6,
+        "max_steps": 6,
+        "min_steps": 2,
+        "n_s": 2,
+        "particles_saved": 3,
+    },
+}
+
+
+def tiny(preset="cartpole-pms", **over):
+    return config.load(preset, config._merge(TINY, over))
+
+
+def run_tiny(path, cfg):
+    run = RunDir.create(path, config.to_toml(cfg))
+    algo = make_algorithm(cfg, run)
+    algo.run()
+    return algo, RunDir.open(path)
+
+
+@pytest.fixture(scope="module")
+def pms_run(tmp_path_factory):
+    torch.set_num_threads(1)
+    return run_tiny(tmp_path_factory.mktemp("pms") / "run", tiny())
+
+
+def test_registered_and_presets_load():
+    assert ALGORITHMS["mcpilco4pms"] is MCPILCO4PMS
+    plain = config.load("cartpole-pms-plain")
+    pms = config.load("cartpole-pms")
+    assert plain.algorithm == "mcpilco" and pms.algorithm == "mcpilco4pms"
+    assert plain.measurement == pms.measurement and plain.system == pms.system
+    assert abs(pms.system.dt - 1 / 30) < 1e-12 and pms.measurement.position_noise_std == 3e-3
+
+
+def test_pms_run_end_to_end(pms_run):
+    algo, run = pms_run
+    assert isinstance(algo.system, MeasuredSystem)
+    rows = run.metrics()
+    assert [(r["trial"], r["phase"]) for r in rows] == [
+        (0, "explore"),
+        (1, "model"),
+        (1, "policy"),
+        (1, "execute"),
+    ]
+    # The model saw the offline-processed data: first and last samples dropped per trial.
+    assert rows[1]["transitions"] == 30 - 2
+    d = run.read_npz("trial_000/data.npz")
+    # Recorded states are the online estimate: noisy positions, estimated velocities.
+    err = d["states"][:, :2] - d["true_states"][:, :2]
+    assert 5e-4 < err.std() < 1e-2
+    est = algo.measurement.estimator().run(d["states"][:, :2])
+    np.testing.assert_allclose(d["states"], est, atol=1e-12)
+    # Exploration: sum of sinusoids, 1 N each, so larger than 1 N at times.
+    assert np.abs(d["inputs"]).max() > 1.0
+    p = run.read_npz("trial_001/particles.npz")
+    assert p["states"].shape == (31, 3, 4)
+    X = algo.model.X
+    s, _ = offline_process(algo.measurement, d["states"], d["inputs"])
+    np.testing.assert_allclose(X[:, 0].numpy(), s[:-1, 0])
+
+
+def test_pms_resume_reaches_the_same_policy(pms_run, tmp_path):
+    _, ref = pms_run
+    cfg = config.load(ref.path / "config.toml")
+    run = RunDir.create(tmp_path / "cut", config.to_toml(cfg))
+    algo = make_algorithm(cfg, run)
+    algo._explore(0)
+    algo._fit_model(1)
+    make_algorithm(cfg, RunDir.open(run.path)).run()
+    a = ref.read_torch("trial_001/policy.pt")
+    b = RunDir.open(run.path).read_torch("trial_001/policy.pt")
+    for k, v in a.items():
+        assert torch.equal(v, b[k]), k
+
+
+def test_particle_chain_equals_numpy_chain_for_one_particle(pms_run):
+    algo, _ = pms_run
+    m, policy, meas = algo.model, algo.policy, algo.measurement
+    T = 12
+    x0 = torch.tensor([[0.01, -0.02, 0.0, 0.03]], dtype=torch.float64)
+    g = torch.Generator().manual_seed(7)
+    with torch.no_grad():
+        states, inputs, est = pms_rollout(m, policy, x0, T, g, meas, return_estimates=True)
+    # The same random numbers, drawn in the documented order.
+    g = torch.Generator().manual_seed(7)
+    eps = torch.randn((T, 1, m.num_outputs), generator=g, dtype=torch.float64)
+    noise = torch.randn((T + 1, 1, 2), generator=g, dtype=torch.float64).numpy()[:, 0]
+    noise = noise * meas.noise_std
+    ne = meas.estimator()
+    x = x0[0].numpy()
+    xh = ne.reset(x[:2] + noise[0])
+    for t in range(T):
+        np.testing.assert_allclose(est[t, 0].numpy(), xh, atol=1e-12)
+        u = policy.act(xh)
+        np.testing.assert_allclose(inputs[t, 0].numpy(), u, atol=1e-10)
+        with torch.no_grad():
+            xt = m.step(torch.tensor(x)[None], torch.tensor(u)[None], eps[t])[0].numpy()
+        x = xt
+        np.testing.assert_allclose(states[t + 1, 0].numpy(), x, atol=1e-10)
+        xh = ne.update(x[:2] + noise[t + 1])
+
+
+def test_policy_sees_estimate_and_gradient_flows_through_filter(pms_run):
+    algo, _ = pms_run
+    x0 = torch.zeros(4, 4, dtype=torch.float64)
+    g = torch.Generator().manual_seed(0)
+    states, inputs, est = pms_rollout(
+        algo.model, algo.policy, x0, 8, g, algo.measurement, return_estimates=True
+    )
+    assert states.shape == est.shape == (9, 4, 4) and inputs.shape == (8, 4, 1)
+    assert not torch.allclose(states[1:, :, 2:], est[1:, :, 2:])  # filtered, lagged, noisy
+    inputs.sum().backward()
+    assert algo.policy.weights.grad.abs().sum() > 0
+    g = torch.Generator().manual_seed(0)
+    s2, _, e2 = pms_rollout(
+        algo.model, algo.policy, x0, 8, g, algo.measurement, sample=False, return_estimates=True
+    )
+    np.testing.assert_allclose(e2[:, :, :2].detach(), s2[:, :, :2].detach())  # no noise
+
+
+def test_plain_mcpilco_on_the_position_only_system(tmp_path):
+    torch.set_num_threads(1)
+    algo, run = run_tiny(tmp_path / "plain", tiny("cartpole-pms-plain"))
+    assert type(algo).__name__ == "MCPILCO" and isinstance(algo.system, MeasuredSystem)
+    rows = run.metrics()
+    assert rows[1]["transitions"] == 30  # the online estimates, unfiltered
+    d = run.read_npz("trial_001/data.npz")
+    est = algo.system.measurement.estimator().run(d["states"][:, :2])
+    np.testing.assert_allclose(d["states"], est, atol=1e-12)
+
+
+def test_eval_runs_the_policy_behind_the_estimator(pms_run):
+    from mcpilco.evaluate import evaluate_run
+
+    _, run = pms_run
+    res = evaluate_run(run.path, episodes=2, seed=0)
+    assert res["episodes"] == 2 and len(res["costs"]) == 2
+    assert all(np.isfinite(res["costs"]))
