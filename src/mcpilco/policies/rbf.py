@@ -232,14 +232,13 @@ class RBFPolicy(torch.nn.Module):
         if f.dim() == 2 and (
             dropout_mask is None or dropout_mask.shape == (f.shape[0], self.num_basis)
         ):
+            # A boolean mask is multiplied in as its bytes (a zero-copy view): multiplying by a
+            # uint8 tensor is cheaper than by a bool one, which is first converted.
+            mask = dropout_mask
+            if mask is not None and mask.dtype == torch.bool:
+                mask = mask.view(torch.uint8)
             return _RBFFunction.apply(
-                f,
-                self.log_lengthscales,
-                self.centres,
-                self.weights,
-                self.u_max,
-                dropout_mask,
-                scale,
+                f, self.log_lengthscales, self.centres, self.weights, self.u_max, mask, scale
             )
         if dropout_mask is not None and dropout_mask.dtype == torch.bool:
             dropout_mask = dropout_mask.to(self.centres.dtype) * scale
