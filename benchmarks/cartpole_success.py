@@ -8,6 +8,12 @@ interrupted benchmark resumes where it stopped. After every finished seed the re
 (default ``benchmarks/results/PRESET_success.json``) is rewritten atomically with all finished
 seeds: per seed the success flag and real cumulative cost of every trial (trial 0 is the
 exploration), the summed phase times, the time of each phase, optimisation steps and kept points.
+
+    python benchmarks/cartpole_success.py --collect DIR [DIR ...]
+
+runs nothing: it gathers the finished seeds of the given sweep directories (for example sweeps
+of the same preset made by different versions of the code) into the results file, each record
+naming the directory it came from.
 """
 
 from __future__ import annotations
@@ -17,9 +23,10 @@ import json
 from pathlib import Path
 
 from common import commit, machine
+from mcpilco import config
 from mcpilco.cli import _overrides
 from mcpilco.runs import RunDir, atomic_write_bytes
-from mcpilco.sweep import SeedResult, seed_dir, summarise, sweep
+from mcpilco.sweep import SeedResult, is_finished, result_from_metrics, seed_dir, summarise, sweep
 
 HERE = Path(__file__).resolve().parent
 
@@ -37,6 +44,7 @@ def seed_record(runs: Path, res: SeedResult) -> dict:
         "phase_seconds": phases,
         "policy_steps": [m["steps"] for m in metrics if m["phase"] == "policy"],
         "kept_points": [m["kept_points"] for m in metrics if m["phase"] == "model"],
+        "runs": str(runs),
     }
 
 
@@ -57,6 +65,7 @@ def write(out: Path, preset: str, records: list[dict], results: list[SeedResult]
                 "phase_seconds",
                 "policy_steps",
                 "kept_points",
+                "runs",
             )
         },
         "summary": summarise(results),
@@ -74,11 +83,22 @@ def main() -> None:
     ap.add_argument("--runs", default=None)
     ap.add_argument("--out", default=None)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    ap.add_argument("--collect", nargs="+", metavar="DIR", help="gather finished seeds only")
     args = ap.parse_args()
     runs = Path(args.runs or HERE / "results" / "runs" / args.preset)
     out = Path(args.out or HERE / "results" / f"{args.preset.replace('-', '_')}_success.json")
     records: list[dict] = []
     results: list[SeedResult] = []
+    if args.collect:
+        for d in map(Path, args.collect):
+            for p in sorted(d.glob("seed_*")):
+                if is_finished(p, config.load(p / "config.toml")):
+                    res = result_from_metrics(int(p.name[5:]), RunDir.open(p).metrics(), "done")
+                    results.append(res)
+                    records.append(seed_record(d, res))
+        write(out, args.preset, records, results)
+        print("summary:", json.dumps(summarise(results)))
+        return
 
     def events(kind: str, info: dict) -> None:
         if kind != "seed_end" or info["result"].status == "failed":
