@@ -129,7 +129,7 @@ def assert_valid(run: Path) -> None:
     files = {
         p.relative_to(run).as_posix()
         for p in run.rglob("*")
-        if p.is_file() and p.relative_to(run).parts[0] != "figures"
+        if p.is_file() and p.relative_to(run).parts[0] != "figures" and p.name != ".lock"
     }
     assert not [f for f in files if is_temporary(Path(f))], files
     # metrics.jsonl is the commit record (rewritten atomically per phase): it must parse, with

@@ -49,3 +49,37 @@ def test_phases_and_nan_in_metrics(tmp_path):
 def test_open_requires_config(tmp_path):
     with pytest.raises(FileNotFoundError, match="not a run directory"):
         RunDir.open(tmp_path)
+
+
+def test_a_second_writer_is_refused_and_a_killed_writer_frees_the_run(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    from mcpilco.runs import RunInUseError
+
+    run = RunDir.create(tmp_path / "run", "seed = 1\n")
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from mcpilco.runs import RunDir\n"
+            "with RunDir.open(sys.argv[1]).lock():\n"
+            "    print('locked', flush=True); time.sleep(60)",
+            str(run.path),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(RunInUseError, match=f"pid {holder.pid}"):
+            with run.lock():
+                pass
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    with run.lock():  # the kernel released the dead writer's lock
+        pass
+    with run.lock():  # and the lock is free again after a with block
+        pass

@@ -13,14 +13,18 @@ Layout::
         particles.npz      a subsample of predicted particle trajectories
       metrics.jsonl        one line per finished phase
       checksums.json       SHA-256 of every file written, recorded when written
+      .lock                held (flock) by the process writing the run; no content to trust
 
 Every file is written to a temporary name in the same folder, flushed to disk and renamed into
 place, so a file is either absent or complete. A phase counts as finished only when its line is
-in ``metrics.jsonl``, which is written last.
+in ``metrics.jsonl``, which is written last. One process at a time writes a run: the writer
+holds an exclusive ``flock`` on ``RUN_DIR/.lock`` (released by the kernel when the process ends,
+however it ends), and a second writer is refused with the first one's process id.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -28,7 +32,7 @@ import math
 import os
 import tempfile
 import warnings
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -36,9 +40,20 @@ import numpy as np
 
 from mcpilco import faults
 
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not POSIX: runs are not locked
+    fcntl = None  # type: ignore[assignment]
+
+LOCK_NAME = ".lock"
+
 
 class RunExistsError(FileExistsError):
     """The run directory already holds a run."""
+
+
+class RunInUseError(FileExistsError):
+    """Another process is writing the run directory."""
 
 
 class WriteError(OSError):
@@ -180,6 +195,32 @@ class RunDir:
         if not (path / "config.toml").is_file():
             raise FileNotFoundError(f"{path}: not a run directory (no config.toml)")
         return cls(path)
+
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[RunDir]:
+        """Hold the run's writer lock for the ``with`` block.
+
+        Raises:
+            RunInUseError: another process holds it (the message gives its process id).
+        """
+        if fcntl is None:  # pragma: no cover
+            yield self
+            return
+        fd = os.open(self.path / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+                raise RunInUseError(
+                    f"{self.path}: another process (pid {pid}) is writing this run; wait for it "
+                    f"to finish or stop it, then 'mcpilco resume {self.path}'"
+                ) from None
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, str(os.getpid()).encode(), 0)
+            yield self
+        finally:
+            os.close(fd)  # releases the lock
 
     # -- files ----------------------------------------------------------------------------
     def write_bytes(self, rel: str, data: bytes) -> Path:

@@ -178,7 +178,15 @@ class MCPILCO:
         return range(e, e + self.cfg.trials)
 
     def run(self) -> list[dict[str, Any]]:
-        """Run (or resume) every phase not yet finished; returns all metrics rows."""
+        """Run (or resume) every phase not yet finished; returns all metrics rows.
+
+        Raises:
+            RunInUseError: another process is writing the same run directory.
+        """
+        with self.run_dir.lock():
+            return self._run()
+
+    def _run(self) -> list[dict[str, Any]]:
         torch.set_num_threads(self.cfg.threads)
         for p in self.run_dir.remove_temporaries():
             log.info("removed %s, left by an interrupted write", p)
