@@ -233,9 +233,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(res))
     else:
+        rate = res["success_rate"]
+        success = (
+            f"success rate {rate:.2f}"
+            if rate is not None
+            else "no success criterion defined (success = 'none')"
+        )
         print(
-            f"policy of trial {res['trial']}: {res['episodes']} episodes, success rate "
-            f"{res['success_rate']:.2f}, mean cost {res['mean_cost']:.2f}"
+            f"policy of trial {res['trial']}: {res['episodes']} episodes, {success}, "
+            f"mean cost {res['mean_cost']:.2f}"
         )
     return 0
 

@@ -14,11 +14,13 @@ Example:
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import os
 import zipfile
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,6 +29,8 @@ logger = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 _ARRAYS = ("u_max", "centres", "lengthscales", "weights")
+_TRACKING_ARRAYS = ("reference",)
+_KINDS = ("rbf", "rbf-tracking")
 
 
 class DeployedPolicy:
@@ -35,21 +39,42 @@ class DeployedPolicy:
     ``u = u_max * tanh(sum_i w_i exp(-0.5 ||(f(x) - c_i) / lambda||^2) / u_max)`` with features
     ``f(x)``: non-angle components in state order, then sin, then cos of each angle.
 
+    A tracking policy (kind ``rbf-tracking``, from ``TrackingPolicy.export()``) applies the same
+    network to ``z = [x, e]`` with the tracking error ``e = reference[min(t, T)][tracked] -
+    x[tracked]`` (errors of angles wrapped to ``(-pi, pi]``), so it is called as ``policy(x, t)``.
+
     Args:
-        exported: The dict from ``RBFPolicy.export()`` (or read back from a file).
+        exported: The dict from ``RBFPolicy.export()`` or ``TrackingPolicy.export()`` (or read
+            back from a file).
+
+    Attributes:
+        spec: Description of the network's input (for a tracking policy: the state, then one
+            error per tracked component).
+        state_dim: Width of the state ``x`` the policy is called with.
+        tracking: Whether this is a tracking policy; then ``state_spec``, ``tracked`` and
+            ``reference [T+1, state_dim]`` are set too.
     """
 
     def __init__(self, exported: Mapping[str, Any]) -> None:
         kind = exported.get("kind")
-        if kind != "rbf":
-            raise ValueError(f"DeployedPolicy: unsupported policy kind {kind!r}; supported: 'rbf'")
-        missing = [k for k in (*_ARRAYS, "spec") if k not in exported]
+        if kind not in _KINDS:
+            raise ValueError(
+                f"DeployedPolicy: unsupported policy kind {kind!r}; supported: "
+                f"{', '.join(repr(k) for k in _KINDS)}"
+            )
+        self.kind = str(kind)
+        self.tracking = kind == "rbf-tracking"
+        needed = (*_ARRAYS, "spec", *(("state_spec", "tracked", "reference") * self.tracking))
+        missing = [k for k in needed if k not in exported]
         if missing:
             raise ValueError(f"DeployedPolicy: missing entries {missing}")
         self.spec = _check_spec(exported["spec"])
-        self.state_dim = len(self.spec["names"])
+        width = len(self.spec["names"])  # of the network input
+        self.state_dim = width
         self._angles = self.spec["angles"]
-        self._non_angles = [i for i in range(self.state_dim) if i not in set(self._angles)]
+        self._non_angles = [i for i in range(width) if i not in set(self._angles)]
+        if self.tracking:
+            self._init_tracking(exported)
         self.u_max = _finite_array(exported, "u_max", None).reshape(-1)
         self.centres = _finite_array(exported, "centres", 2)
         self.lengthscales = _finite_array(exported, "lengthscales", None).reshape(-1)
@@ -59,7 +84,7 @@ class DeployedPolicy:
             if a.size and not (a > 0).all():
                 i = int(np.argmax(~(a > 0)))
                 raise ValueError(f"DeployedPolicy: {key}[{i}]: must be > 0, got {a[i]}")
-        F = self.state_dim + len(self._angles)
+        F = width + len(self._angles)
         nb = self.centres.shape[0]
         du = self.u_max.shape[0]
         if (
@@ -75,8 +100,61 @@ class DeployedPolicy:
         self.input_dim = du
         self.num_basis = nb
         self.metadata = {
-            k: v for k, v in exported.items() if k not in _ARRAYS and _jsonable(v) is not None
+            k: v
+            for k, v in exported.items()
+            if k not in (*_ARRAYS, *_TRACKING_ARRAYS) and _jsonable(v) is not None
         }
+
+    def _init_tracking(self, exported: Mapping[str, Any]) -> None:
+        """Check and store ``state_spec``, ``tracked`` and ``reference`` of a tracking policy."""
+        self.state_spec = _check_spec(exported["state_spec"], "state_spec")
+        dx = len(self.state_spec["names"])
+        tracked = exported["tracked"]
+        tracked = [tracked] if isinstance(tracked, str) else list(np.ravel(tracked))
+        for j, i in enumerate(tracked):
+            if (
+                isinstance(i, bool | np.bool_)
+                or not isinstance(i, int | np.integer)
+                or not (0 <= i < dx)
+            ):
+                raise ValueError(
+                    f"DeployedPolicy: tracked[{j}]: {i!r} is not an index of a state component "
+                    f"(0..{dx - 1})"
+                )
+        self.tracked = [int(i) for i in tracked]
+        if len(self.spec["names"]) != dx + len(self.tracked) or (
+            self.spec["angles"] != self.state_spec["angles"]
+        ):
+            raise ValueError(
+                f"DeployedPolicy: spec: expected the {dx} state components followed by "
+                f"{len(self.tracked)} tracking errors (same angles), got names "
+                f"{self.spec['names']} and angles {self.spec['angles']}"
+            )
+        self.reference = _finite_array(exported, "reference", 2)
+        if self.reference.shape[0] < 1 or self.reference.shape[1] != dx:
+            raise ValueError(
+                f"DeployedPolicy: reference: expected shape (T+1, {dx}), got {self.reference.shape}"
+            )
+        angles = set(self.state_spec["angles"])
+        self._wrap = [k for k, i in enumerate(self.tracked) if i in angles]
+        self.state_dim = dx
+
+    def augment(self, x: np.ndarray, t: int | None) -> np.ndarray:
+        """``[..., dx] -> [..., dx + k]``: the states followed by their tracking errors at step
+        ``t`` (tracking policies only)."""
+        if not self.tracking:
+            raise ValueError("DeployedPolicy.augment: not a tracking policy")
+        if t is None or isinstance(t, bool | np.bool_) or not isinstance(t, int | np.integer):
+            raise ValueError(
+                f"tracking policy: call it as policy(x, t) with the time step t, got t={t!r}"
+            )
+        if t < 0:
+            raise ValueError(f"tracking policy: time step t must be >= 0, got {t}")
+        r = self.reference[min(int(t), self.reference.shape[0] - 1)]
+        e = r[self.tracked] - x[..., self.tracked]
+        if self._wrap:
+            e[..., self._wrap] = np.pi - np.mod(np.pi - e[..., self._wrap], 2.0 * np.pi)
+        return np.concatenate([x, e], axis=-1)
 
     def features(self, x: np.ndarray) -> np.ndarray:
         """``[..., dx] -> [..., F]``: non-angles, then sin, then cos of the angles."""
@@ -90,7 +168,8 @@ class DeployedPolicy:
 
         Args:
             x: ``[dx]`` or ``[M, dx]`` (any leading dims) states.
-            t: Ignored; accepted so that the policy plugs into ``run_episode``.
+            t: Time step; needed by a tracking policy (row ``min(t, T)`` of its reference),
+                ignored otherwise (accepted so that the policy plugs into ``run_episode``).
 
         Returns:
             ``[du]`` or ``[M, du]`` inputs in ``[-u_max, u_max]``.
@@ -98,6 +177,8 @@ class DeployedPolicy:
         x = np.asarray(x, dtype=np.float64)
         if x.shape[-1] != self.state_dim:
             raise ValueError(f"state has width {x.shape[-1]}, policy expects {self.state_dim}")
+        if self.tracking:
+            x = self.augment(x, t)
         inv = 1.0 / self.lengthscales
         z = self.features(x) * inv
         cz = self.centres * inv
@@ -109,8 +190,10 @@ class DeployedPolicy:
     def to_dict(self) -> dict[str, Any]:
         """Metadata plus the parameter arrays (numpy)."""
         d = dict(self.metadata)
-        d.update(kind="rbf", spec=self.spec)
+        d.update(kind=self.kind, spec=self.spec)
         d.update({k: getattr(self, k) for k in _ARRAYS})
+        if self.tracking:
+            d.update(state_spec=self.state_spec, tracked=self.tracked, reference=self.reference)
         return d
 
     def to_json(self, path: str | os.PathLike) -> None:
@@ -131,16 +214,18 @@ class DeployedPolicy:
         write_c_header(path, self, prefix=prefix, real=real)
 
 
-def _check_spec(spec: Any) -> dict[str, list[Any]]:
-    """The ``spec`` entry: state ``names`` (strings) and index lists into them."""
+def _check_spec(spec: Any, field: str = "spec") -> dict[str, list[Any]]:
+    """The ``spec`` entry (or ``field``): state ``names`` (strings) and index lists into them."""
     if not isinstance(spec, Mapping) or "names" not in spec:
         raise ValueError(
-            "DeployedPolicy: spec: expected a table with 'names' (and 'angles', 'positions', "
+            f"DeployedPolicy: {field}: expected a table with 'names' (and 'angles', 'positions', "
             f"'velocities'), got {type(spec).__name__}"
         )
     names = spec["names"]
     if isinstance(names, str) or not all(isinstance(n, str | np.str_) for n in np.ravel(names)):
-        raise ValueError(f"DeployedPolicy: spec.names: expected a list of strings, got {names!r}")
+        raise ValueError(
+            f"DeployedPolicy: {field}.names: expected a list of strings, got {names!r}"
+        )
     out: dict[str, list[Any]] = {"names": [str(n) for n in np.ravel(names)]}
     for key in ("angles", "positions", "velocities"):
         idx = spec.get(key, ())
@@ -154,7 +239,7 @@ def _check_spec(spec: Any) -> dict[str, list[Any]]:
                 or not 0 <= i < len(out["names"])
             ):
                 raise ValueError(
-                    f"DeployedPolicy: spec.{key}[{j}]: {i!r} is not an index of a state "
+                    f"DeployedPolicy: {field}.{key}[{j}]: {i!r} is not an index of a state "
                     f"component (0..{len(out['names']) - 1})"
                 )
         out[key] = [int(i) for i in idx]
@@ -195,32 +280,56 @@ def _jsonable(v: Any) -> Any:
 
 
 def _atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    tmp = f"{os.fspath(path)}.tmp"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
+    """Write ``text`` (UTF-8) with :func:`mcpilco.runs.atomic_write_bytes`: a unique temporary
+    in the same folder, flushed and fsynced, then renamed into place."""
+    from mcpilco.runs import atomic_write_bytes  # numpy and the standard library only
+
+    atomic_write_bytes(Path(path), text.encode("utf-8"))
 
 
 def save_policy(path: str | os.PathLike, exported: Mapping[str, Any]) -> None:
     """Write an exported policy as ``.npz``: its arrays plus a JSON string ``metadata``.
 
-    The file is written to a temporary name and renamed into place. Readable with
-    ``np.load(path, allow_pickle=False)``.
+    The file is written atomically (:func:`mcpilco.runs.atomic_write_bytes`: a unique temporary
+    name, fsync, rename), so an interrupted or concurrent export never leaves a half file.
+    Readable with ``np.load(path, allow_pickle=False)``.
 
     Args:
         path: Target file (conventionally ``policy.npz``).
-        exported: ``RBFPolicy.export()``.
+        exported: ``RBFPolicy.export()`` or ``TrackingPolicy.export()``.
     """
     DeployedPolicy(exported)  # validate before writing
-    arrays = {k: np.asarray(exported[k], dtype=np.float64) for k in _ARRAYS}
-    meta = {k: _jsonable(v) for k, v in exported.items() if k not in _ARRAYS}
+    names = [k for k in (*_ARRAYS, *_TRACKING_ARRAYS) if k in exported]
+    arrays = {k: np.asarray(exported[k], dtype=np.float64) for k in names}
+    meta = {k: _jsonable(v) for k, v in exported.items() if k not in names}
     meta["format_version"] = FORMAT_VERSION
-    path = os.fspath(path)
-    tmp = path + ".tmp.npz"
-    with open(tmp, "wb") as fh:
-        np.savez(fh, metadata=np.array(json.dumps(meta)), **arrays)
-    os.replace(tmp, path)
+    from mcpilco.runs import atomic_write_bytes  # numpy and the standard library only
+
+    buf = io.BytesIO()
+    np.savez(buf, metadata=np.array(json.dumps(meta)), **arrays)
+    atomic_write_bytes(Path(path), buf.getvalue())
     logger.debug("saved policy to %s", path)
+
+
+def write_exports(
+    folder: str | os.PathLike, exported: Mapping[str, Any], stem: str = "policy"
+) -> list[Path]:
+    """Write every export form of a policy into ``folder`` (which must exist): ``STEM.npz``
+    (:func:`save_policy`), ``STEM.json`` (:meth:`DeployedPolicy.to_json`) and the C header
+    ``STEM.h`` (:meth:`DeployedPolicy.to_c_header`, C prefix ``policy``), each atomically.
+
+    ``mcpilco export`` and the outbox of ``mcpilco serve`` both write through this function.
+
+    Returns:
+        The paths written, in that order.
+    """
+    folder = Path(folder)
+    npz, js, header = (folder / f"{stem}{ext}" for ext in (".npz", ".json", ".h"))
+    deployed = DeployedPolicy(exported)  # validates before anything is written
+    save_policy(npz, exported)
+    deployed.to_json(js)
+    deployed.to_c_header(header)
+    return [npz, js, header]
 
 
 def load_policy(path: str | os.PathLike) -> DeployedPolicy:
@@ -238,7 +347,7 @@ def load_policy(path: str | os.PathLike) -> DeployedPolicy:
                 d = json.loads(str(data["metadata"]))
                 if not isinstance(d, dict):
                     raise ValueError("metadata is not a JSON object")
-                d.update({k: data[k] for k in _ARRAYS})
+                d.update({k: data[k] for k in (*_ARRAYS, *_TRACKING_ARRAYS) if k in data.files})
     except FileNotFoundError:
         raise
     except (OSError, ValueError, EOFError, UnicodeDecodeError, zipfile.BadZipFile) as e:

@@ -20,6 +20,11 @@ The generated C (for prefix ``policy``)::
     static inline void policy_features(const double x[4], double f[5]);
     static inline void policy_eval(const double x[4], double u[1]);
 
+A tracking policy (``rbf-tracking``) also gets ``policy_reference[T+1][dx]`` and
+``POLICY_HORIZON`` (T); its functions take the time step, ``policy_features(x, t, f)`` and
+``policy_eval(x, t, u)``, and form the tracking errors ``reference[min(t, T)][i] - x[i]`` (angle
+errors wrapped to ``(-pi, pi]``) as in :meth:`mcpilco.deploy.DeployedPolicy.augment`.
+
 Example:
     >>> from mcpilco.deploy import load_policy                  # doctest: +SKIP
     >>> write_c_header("policy.h", load_policy("policy.npz"))    # doctest: +SKIP
@@ -30,6 +35,7 @@ from __future__ import annotations
 import math
 import os
 import re
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -90,13 +96,33 @@ def c_header(policy: Any, prefix: str = "policy", real: str = "double") -> str:
     # state names only appear inside C comments; keep them from closing the comment
     names = [str(n).replace("*/", "* /") for n in policy.spec["names"]]
     angles = list(policy.spec["angles"])
-    non_angles = [i for i in range(policy.state_dim) if i not in set(angles)]
+    width = len(names)  # network input: the state, then (tracking) one error per tracked index
+    non_angles = [i for i in range(width) if i not in set(angles)]
     dx, du, nb = policy.state_dim, policy.input_dim, policy.num_basis
-    nf = dx + len(angles)
+    nf = width + len(angles)
     up = prefix.upper()
+    tracking = bool(getattr(policy, "tracking", False))
     feature_lines = []
+    if tracking:
+        horizon = policy.reference.shape[0] - 1
+        state_angles = set(policy.state_spec["angles"])
+        pi = _literal(math.pi, real, "pi")
+        two_pi = _literal(2.0 * math.pi, real, "2 pi")
+        row = f"t < 0 ? 0 : (t > {horizon} ? {horizon} : t)"
+        feature_lines.append(f"    const {real} *r = {prefix}_reference[{row}];")
+        feature_lines.append(f"    {real} e[{width - dx}];")
+        for k, i in enumerate(policy.tracked):
+            feature_lines.append(f"    e[{k}] = r[{i}] - x[{i}]; /* {names[dx + k]} */")
+            if i in state_angles:  # pi - ((pi - e) mod 2 pi), the remainder taken in [0, 2 pi)
+                ek = f"e[{k}]"
+                feature_lines.append(f"    {ek} = fmod{fn}({pi} - {ek}, {two_pi});")
+                feature_lines.append(f"    {ek} = {pi} - ({ek} < 0 ? {ek} + {two_pi} : {ek});")
+
+    def z(i: int) -> str:
+        return f"x[{i}]" if i < dx else f"e[{i - dx}]"
+
     for k, i in enumerate(non_angles):
-        feature_lines.append(f"    f[{k}] = x[{i}]; /* {names[i]} */")
+        feature_lines.append(f"    f[{k}] = {z(i)}; /* {names[i]} */")
     for k, i in enumerate(angles):
         feature_lines.append(
             f"    f[{len(non_angles) + k}] = sin{fn}(x[{i}]); /* sin({names[i]}) */"
@@ -106,12 +132,19 @@ def c_header(policy: Any, prefix: str = "policy", real: str = "double") -> str:
         feature_lines.append(f"    f[{j}] = cos{fn}(x[{i}]); /* cos({names[i]}) */")
     half = _literal(0.5, real, "0.5")
     zero = _literal(0.0, real, "0")
-    state_doc = ", ".join(f"{i}: {n}" for i, n in enumerate(names))
+    state_doc = ", ".join(f"{i}: {n}" for i, n in enumerate(names[:dx]))
+    t_arg, t_call, t_doc = ("", "", "")
+    if tracking:
+        t_arg, t_call = " int t,", " t,"
+        t_doc = (
+            f"\n * Tracking: f is taken of z = [x, e], e[k] = reference[min(t, {horizon})][i_k] - "
+            "x[i_k]\n * for the tracked components i_k (angle errors wrapped to (-pi, pi]); t >= 0."
+        )
     return f"""\
 /* Squashed RBF policy exported by mcpilco (generated file; do not edit).
  *
  * u = u_max * tanh(sum_i w_i exp(-0.5 ||(f(x) - c_i) / lambda||^2) / u_max)
- * f(x): non-angle state components in state order, then sin, then cos of each angle.
+ * f(x): non-angle state components in state order, then sin, then cos of each angle.{t_doc}
  * State x[{dx}] ({state_doc}).
  * Output u[{du}], inside [-u_max, u_max] by the tanh squashing.
  * Arithmetic: {real}. Link with -lm.
@@ -130,20 +163,20 @@ def c_header(policy: Any, prefix: str = "policy", real: str = "double") -> str:
 {_array(f"{prefix}_lengthscales", np.asarray(policy.lengthscales), real)}
 {_array(f"{prefix}_centres", np.asarray(policy.centres), real)}
 {_array(f"{prefix}_weights", np.asarray(policy.weights), real)}
-
+{_reference(prefix, up, policy, real) if tracking else ""}
 /* Policy features f[{nf}] of the state x[{dx}]. */
-static inline void {prefix}_features(const {real} x[{dx}], {real} f[{nf}])
+static inline void {prefix}_features(const {real} x[{dx}],{t_arg} {real} f[{nf}])
 {{
 {chr(10).join(feature_lines)}
 }}
 
 /* Policy input u[{du}] for the state x[{dx}]. */
-static inline void {prefix}_eval(const {real} x[{dx}], {real} u[{du}])
+static inline void {prefix}_eval(const {real} x[{dx}],{t_arg} {real} u[{du}])
 {{
     {real} f[{nf}];
     {real} acc[{du}];
     int i, j, k;
-    {prefix}_features(x, f);
+    {prefix}_features(x,{t_call} f);
     for (k = 0; k < {du}; ++k) {{
         acc[k] = {zero};
     }}
@@ -168,12 +201,19 @@ static inline void {prefix}_eval(const {real} x[{dx}], {real} u[{du}])
 """
 
 
+def _reference(prefix: str, up: str, policy: Any, real: str) -> str:
+    """The reference trajectory of a tracking policy and its horizon define."""
+    horizon = policy.reference.shape[0] - 1
+    table = _array(f"{prefix}_reference", np.asarray(policy.reference), real)
+    return f"#define {up}_HORIZON {horizon}\n{table}\n"
+
+
 def write_c_header(
     path: str | os.PathLike, policy: Any, prefix: str = "policy", real: str = "double"
 ) -> None:
-    """Write :func:`c_header` to ``path`` (via a temporary file renamed into place)."""
+    """Write :func:`c_header` to ``path`` atomically (:func:`mcpilco.runs.atomic_write_bytes`:
+    a unique temporary in the same folder, fsync, rename)."""
+    from mcpilco.runs import atomic_write_bytes  # numpy and the standard library only
+
     text = c_header(policy, prefix=prefix, real=real)
-    tmp = f"{os.fspath(path)}.tmp"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
+    atomic_write_bytes(Path(path), text.encode("utf-8"))

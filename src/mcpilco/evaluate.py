@@ -41,7 +41,8 @@ def evaluate_run(
     """Run the learned policy ``episodes`` times from p(x0) on the system (no dropout).
 
     Returns:
-        ``episodes``, ``success_rate``, ``mean_cost``, ``costs`` and ``trial``.
+        ``episodes``, ``success_rate`` (None when the config defines no success criterion,
+        ``success = "none"``), ``mean_cost``, ``costs`` and ``trial``.
     """
     if episodes < 1:
         raise ValueError(f"episodes: must be at least 1, got {episodes}")
@@ -57,7 +58,7 @@ def evaluate_run(
     return {
         "trial": k,
         "episodes": episodes,
-        "success_rate": float(np.mean(wins)),
+        "success_rate": float(np.mean(wins)) if algo.success is not None else None,
         "mean_cost": float(np.mean(costs)),
         "costs": costs,
     }
@@ -66,17 +67,12 @@ def evaluate_run(
 def export_run(run_dir: Path, out: Path | None = None, trial: int | None = None) -> list[Path]:
     """Write the learned policy as ``policy.npz`` (numpy loader), ``policy.json`` and
     ``policy.h`` (C header with a ``policy_eval`` function, see :mod:`mcpilco.deploy_c`)."""
-    from mcpilco.deploy import DeployedPolicy, save_policy
+    from mcpilco.deploy import write_exports
 
     algo, _k = load_run(run_dir, trial)
     out = Path(out) if out is not None else algo.run_dir.path / "export"
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out}: already exists and is not empty; choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
     exported = algo.policy.export()
-    npz, js, header = out / "policy.npz", out / "policy.json", out / "policy.h"
-    save_policy(npz, exported)
-    deployed = DeployedPolicy(exported)
-    deployed.to_json(js)
-    deployed.to_c_header(header)
-    return [npz, js, header]
+    out.mkdir(parents=True, exist_ok=True)
+    return write_exports(out, exported)

@@ -378,8 +378,9 @@ class MeasuredSystem:
 
     ``reset`` and ``step`` return the estimate ``[dx]`` the policy acts on (see the module
     docstring); :attr:`state` is the noiseless state, :attr:`last_measurement` the raw
-    measurement ``[n_measured]``. Every other attribute (``spec``, ``dt``, ``u_max``,
-    ``input_dim``, ``transition``, ...) is the wrapped system's.
+    measurement ``[n_measured]`` and :attr:`noise_std` the noise of the measurement model.
+    Every other attribute (``spec``, ``dt``, ``u_max``, ``input_dim``, ``transition``, ...) is
+    the wrapped system's.
 
     Args:
         system: A :class:`~mcpilco.systems.base.System`.
@@ -397,6 +398,17 @@ class MeasuredSystem:
         if name in ("system", "measurement", "_state", "_est"):
             raise AttributeError(name)
         return getattr(self.system, name)
+
+    @property
+    def noise_std(self) -> np.ndarray:
+        """``[dx]`` std of the additive Gaussian noise on each component of the returned state:
+        that of the measurement model (``measurement.noise_std``) on measured components, 0 on
+        estimated velocities, which get no additive noise (their error comes from the finite
+        difference of the noisy positions). The wrapped system's own ``noise_std`` is not
+        applied."""
+        std = np.zeros(self.system.spec.dim)
+        std[list(self.measurement.measured)] = self.measurement.noise_std
+        return std
 
     @property
     def state(self) -> np.ndarray:

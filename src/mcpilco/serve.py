@@ -6,6 +6,7 @@ Layout, inside an ordinary run directory (see :mod:`mcpilco.runs`)::
       outbox/trial_NNN.json      request for trial NNN, written by mcpilco (atomically)
       outbox/policy_NNN.npz      the policy to run in trial NNN (numpy form, mcpilco.deploy)
       outbox/policy_NNN.json     the same policy as plain JSON
+      outbox/policy_NNN.h        the same policy as a C header (mcpilco.deploy_c)
       outbox/done.json           written when every trial is finished
       inbox/trial_NNN.csv|.npz   the measured trial, written by the rig (write it under another
                                  name, then rename it: mcpilco reads only complete files)
@@ -266,15 +267,17 @@ class _ServeMixin:
         self._serve_trial(trial, "explore", inputs=u.tolist())
 
     def _execute(self, trial: int) -> None:
-        from mcpilco.deploy import DeployedPolicy, save_policy
+        from mcpilco.deploy import write_exports
 
         self.policy.eval()
-        exported = self.policy.export()
-        npz = self.outbox / f"policy_{trial:03d}.npz"
-        save_policy(npz, exported)
-        DeployedPolicy(exported).to_json(npz.with_suffix(".json"))
+        # The same files as `mcpilco export`: numpy form, plain JSON and the C header.
+        npz, js, header = write_exports(self.outbox, self.policy.export(), f"policy_{trial:03d}")
         self._serve_trial(
-            trial, "execute", policy=f"{OUTBOX}/{npz.name}", policy_json=f"{OUTBOX}/{npz.stem}.json"
+            trial,
+            "execute",
+            policy=f"{OUTBOX}/{npz.name}",
+            policy_json=f"{OUTBOX}/{js.name}",
+            policy_header=f"{OUTBOX}/{header.name}",
         )
 
     def _serve_trial(self, trial: int, phase: str, **extra: Any) -> None:

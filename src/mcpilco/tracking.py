@@ -255,15 +255,26 @@ class TrackingPolicy(torch.nn.Module):
         return lambda x, t: self.act(x, t)
 
     def export(self) -> dict:
-        """Not supported: :mod:`mcpilco.deploy` evaluates state-only policies.
+        """Everything needed to evaluate the policy without torch (see :mod:`mcpilco.deploy`).
 
-        Raises:
-            ValueError: always, saying so (``mcpilco export`` reports it).
+        Returns:
+            The dict of :meth:`RBFPolicy.export` of the inner RBF network (its ``spec`` is the
+            augmented :attr:`policy_spec`, state then errors), with ``kind`` "rbf-tracking",
+            ``state_spec`` (the plant's :meth:`StateSpec.to_dict`), ``tracked`` (state indices
+            whose error the policy sees; errors of angles are wrapped to ``(-pi, pi]``) and the
+            float64 array ``reference [T+1, dx]`` (step ``t`` uses row ``min(t, T)``).
         """
-        raise ValueError(
-            "a TrackingPolicy (state + tracking error at step t) cannot be exported: "
-            "mcpilco.deploy evaluates state-only RBF policies"
+        d = self.rbf.export()
+        d.update(
+            kind="rbf-tracking",
+            state_spec=self.spec.to_dict(),
+            tracked=list(self.tracked),
+            reference=self.reference.detach().cpu().numpy().astype(np.float64),
+            feature_layout="z = [x, e] with e = reference[min(t, T)][tracked] - x[tracked] "
+            "(angle errors wrapped to (-pi, pi]); features: non-angle components of z in order, "
+            "then sin of each angle, then cos of each angle",
         )
+        return d
 
 
 def tracking_errors_deg(

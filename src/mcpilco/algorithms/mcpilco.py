@@ -106,7 +106,8 @@ class MCPILCO:
         self.spec = self.system.spec
         self.initial = InitialDistribution.from_config(cfg.initial, self.spec.dim)
         self.cost_fn = make_cost(cfg.cost.name, **cfg.cost.params)
-        self.success = success_fn(cfg.success)
+        # Keyword arguments of the criterion named like system parameters follow the config.
+        self.success = success_fn(cfg.success, getattr(self.system, "params", None))
         self._check_cost_and_success()
         self.model = self._new_model()
         self.policy = self._new_policy()

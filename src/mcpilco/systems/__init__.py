@@ -11,6 +11,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 from typing import Any
 
@@ -129,16 +130,30 @@ def build_system(
     return make_system(name, **kwargs)
 
 
-def success_fn(name: str):
-    """``success(true_states, dt) -> bool`` by name; ``"none"`` gives ``None``."""
+def success_fn(name: str, params: Any = None):
+    """``success(true_states, dt) -> bool`` by name; ``"none"`` gives ``None``.
+
+    Args:
+        name: A key of :data:`SUCCESS`, or ``"none"``.
+        params: The system's parameter dataclass (e.g. ``system.params``), or None. Every
+            keyword argument of the criterion named like one of its fields is bound to the
+            field's value, so the criterion follows the configured plant (e.g. the ball-plate
+            criterion's ``half_width`` follows ``system.params.half_width``).
+    """
     if name == "none":
         return None
     try:
-        return SUCCESS[name]
+        fn = SUCCESS[name]
     except KeyError:
         raise ValueError(
             f"unknown success criterion {name!r}; known: none, {', '.join(sorted(SUCCESS))}"
         ) from None
+    if params is None or not dataclasses.is_dataclass(params):
+        return fn
+    fields = {f.name for f in dataclasses.fields(params)}
+    keywords = list(inspect.signature(fn).parameters)[2:]  # after (true_states, dt)
+    bound = {k: getattr(params, k) for k in keywords if k in fields}
+    return functools.partial(fn, **bound) if bound else fn
 
 
 __all__ = [

@@ -75,7 +75,7 @@ class BallPlateParams:
         inertia_ratio: Ball inertia over ``m r^2`` (0.4 for a solid sphere, 2/3 for a shell).
         friction: Viscous rolling resistance per unit mass c (1/s).
         tau: Servo velocity-loop time constant (s).
-        half_width: Half side of the square plate (m); used by the success criterion.
+        half_width: Half side of the square plate (m); the success criterion's plate edge.
         g: Gravity (m/s^2).
     """
 
@@ -193,8 +193,9 @@ def ball_plate_success(
         dt: Sampling time (s).
         last_seconds: Length of the final window (s).
         pos_tol: Distance to the centre allowed at the end (m).
-        half_width: Half side of the plate (m); the default is that of :class:`BallPlateParams`
-            (a config that changes ``system.params.half_width`` does not change this check).
+        half_width: Half side of the plate (m); the default is that of :class:`BallPlateParams`.
+            The trial loop passes the configured ``system.params.half_width`` (through
+            :func:`mcpilco.systems.success_fn`).
     """
     x = np.asarray(true_states, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != 8:
