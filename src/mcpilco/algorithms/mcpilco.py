@@ -334,25 +334,22 @@ class MCPILCO:
                 f"trial {trial}: GP model fit failed, also from the initial hyper-parameters: {e}"
             ) from e
 
-    def _load_model(self, trial: int) -> None:
-        rel = f"trial_{trial:03d}/model.pt"
+    def _load_state(self, rel: str, target: Any, what: str) -> None:
+        """``target.load_state_dict`` from the run file ``rel``; a file that does not fit is
+        a ValueError naming it."""
         state = self.run_dir.read_torch(rel)
         try:
-            self.model.load_state_dict(state)
+            target.load_state_dict(state)
         except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             where = self.run_dir.path / rel
-            raise ValueError(f"{where}: not a model of this run ({msg})") from None
+            raise ValueError(f"{where}: not a {what} of this run ({msg})") from None
+
+    def _load_model(self, trial: int) -> None:
+        self._load_state(f"trial_{trial:03d}/model.pt", self.model, "model")
 
     def _load_policy(self, trial: int) -> None:
-        rel = f"trial_{trial:03d}/policy.pt"
-        state = self.run_dir.read_torch(rel)
-        try:
-            self.policy.load_state_dict(state)
-        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
-            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-            where = self.run_dir.path / rel
-            raise ValueError(f"{where}: not a policy of this run ({msg})") from None
+        self._load_state(f"trial_{trial:03d}/policy.pt", self.policy, "policy")
 
     def particle_rollout(
         self,
