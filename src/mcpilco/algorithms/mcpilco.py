@@ -157,13 +157,17 @@ class MCPILCO:
             device=self.device,
         )
 
-    def _new_policy(self) -> RBFPolicy:
+    def _new_policy(self, cls: Callable[..., Any] = RBFPolicy, **extra: Any) -> Any:
+        """The configured RBF policy (or ``cls``, an RBF policy variant taking the same arguments
+        plus ``extra``),
+        initialised from the run's ``init`` seed."""
         p = self.cfg.policy
         g = torch_generator(phase_seed(self.cfg.seed, 0, "init"), self.device)
-        policy = RBFPolicy(
+        policy = cls(
             self.spec,
             self.system.input_dim,
             u_max=self.system.u_max,
+            **extra,
             num_basis=p.num_basis,
             lengthscale_init=p.lengthscale_init or 1.0,
             centre_range=p.centre_range or None,

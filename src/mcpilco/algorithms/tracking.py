@@ -19,7 +19,7 @@ import logging
 
 import numpy as np
 
-from mcpilco.algorithms.mcpilco import MCPILCO, Events, phase_seed, torch_generator
+from mcpilco.algorithms.mcpilco import MCPILCO, Events
 from mcpilco.config import ConfigError, ExperimentConfig
 from mcpilco.runs import RunDir
 from mcpilco.systems import build_system
@@ -69,21 +69,8 @@ class TrackingMCPILCO(MCPILCO):
         super().__init__(bound, run, events)
         self.cfg = cfg  # the config as given; the cost is already bound to the reference
 
-    def _new_policy(self) -> TrackingPolicy:
-        p = self.cfg.policy
-        g = torch_generator(phase_seed(self.cfg.seed, 0, "init"), self.device)
-        policy = TrackingPolicy(
-            self.spec,
-            self.system.input_dim,
-            u_max=self.system.u_max,
-            reference=self.reference,
-            num_basis=p.num_basis,
-            lengthscale_init=p.lengthscale_init or 1.0,
-            centre_range=p.centre_range or None,
-            generator=g,
-            dtype=self.dtype,
-        )
-        return policy.to(self.device)
+    def _new_policy(self) -> TrackingPolicy:  # type: ignore[override]
+        return super()._new_policy(TrackingPolicy, reference=self.reference)
 
     def _explore(self, trial: int) -> None:
         if self.cfg.exploration != "pd":
