@@ -158,9 +158,8 @@ class MCPILCO:
         )
 
     def _new_policy(self, cls: Callable[..., Any] = RBFPolicy, **extra: Any) -> Any:
-        """The configured RBF policy (or ``cls``, an RBF policy variant taking the same arguments
-        plus ``extra``),
-        initialised from the run's ``init`` seed."""
+        """The configured RBF policy (or ``cls``, a variant taking the same arguments plus
+        ``extra``), initialised from the run's ``init`` seed."""
         p = self.cfg.policy
         g = torch_generator(phase_seed(self.cfg.seed, 0, "init"), self.device)
         policy = cls(
