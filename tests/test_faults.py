@@ -30,26 +30,12 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import TINY
 from mcpilco import config, faults
 from mcpilco.runs import RunDir, is_temporary
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
 
-TINY = {
-    "trials": 2,
-    "episode_steps": 10,
-    "success": "none",
-    "model": {"fit_iterations": 8, "fit_lr": 0.05},
-    "policy": {"num_basis": 4},
-    "optim": {
-        "particles": 4,
-        "max_steps_first": 5,
-        "max_steps": 5,
-        "min_steps": 2,
-        "n_s": 2,
-        "particles_saved": 2,
-    },
-}
 FIT_ITERS = TINY["model"]["fit_iterations"]
 OPTIM_STEPS = TINY["optim"]["max_steps"]
 PHASE_FILES = {

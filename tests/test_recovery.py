@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import TINY
 from mcpilco import config, faults
 from mcpilco.algorithms import ALGORITHMS, MCPILCO
 from mcpilco.cli import main
@@ -20,22 +21,6 @@ from mcpilco.gp.exact import GPNumericalError, robust_cholesky
 from mcpilco.gp.kernels import SEKernel
 from mcpilco.recovery import ModelFitError, OptimisationError, counting
 from mcpilco.runs import RunDir, WriteError, atomic_write_bytes
-
-TINY = {
-    "trials": 2,
-    "episode_steps": 10,
-    "success": "none",
-    "model": {"fit_iterations": 8, "fit_lr": 0.05},
-    "policy": {"num_basis": 4},
-    "optim": {
-        "particles": 4,
-        "max_steps_first": 5,
-        "max_steps": 5,
-        "min_steps": 2,
-        "n_s": 2,
-        "particles_saved": 2,
-    },
-}
 
 
 def tiny(**over):
