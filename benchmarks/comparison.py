@@ -1,19 +1,23 @@
-"""Three-way comparison on the cart-pole swing-up: MC-PILCO, PILCO and Black-DROPS.
+"""Presets compared over seeds; by default the three-way comparison on the cart-pole swing-up:
+MC-PILCO, PILCO and Black-DROPS.
 
     python benchmarks/comparison.py --seeds 20 --workers 2        # the full benchmark
     python benchmarks/comparison.py --quick                       # a tiny check of the script
+    python benchmarks/comparison.py --name ablations --seeds 20 \
+        --presets cartpole cartpole-se cartpole-delta cartpole-nodropout cartpole-narrow-cost
 
-Each preset (``cartpole``, ``cartpole-pilco``, ``cartpole-blackdrops``) runs over the seeds
-through :func:`mcpilco.sweep.sweep` (one process and one torch thread per seed, resumable: run
-it again after an interruption), into ``RUNS/PRESET``. Then ``OUT/comparison.md`` gets, per
-method and trial, the median and 25-75 % band of the real cumulative cost, the success rate
-(with its 95 % bootstrap interval from :func:`mcpilco.report.table_rows`) and the wall time of
-the trial (model + policy + execute phases; the exploration for trial 0), and
-``OUT/comparison.png`` the cost curves (:func:`mcpilco.report.cost_figure`) beside the success
-curves (:func:`mcpilco.report.success_figure`).
+Each preset (``--presets``; default ``cartpole``, ``cartpole-pilco``, ``cartpole-blackdrops``)
+runs over the seeds through :func:`mcpilco.sweep.sweep` (one process and one torch thread per
+seed, resumable: run it again after an interruption), into ``RUNS/PRESET``. Then ``OUT/NAME.md``
+(``NAME`` from ``--name``, default ``comparison``) gets, per preset and trial, the median and
+25-75 % band of the real cumulative cost, the success rate (with its 95 % bootstrap interval from
+:func:`mcpilco.report.table_rows`) and the wall time of the trial (model + policy + execute
+phases; the exploration for trial 0), and ``OUT/NAME.png`` the cost curves
+(:func:`mcpilco.report.cost_figure`) beside the success curves
+(:func:`mcpilco.report.success_figure`).
 
 ``--quick`` runs 2 seeds of a tiny setting (1 trial, short optimisation, few particles) into
-``benchmarks/results/comparison_quick``; its numbers mean nothing.
+``benchmarks/results/NAME_quick``; its numbers mean nothing.
 """
 
 from __future__ import annotations
@@ -32,7 +36,11 @@ from mcpilco.runs import RunDir, atomic_write_bytes
 from mcpilco.sweep import sweep
 
 HERE = Path(__file__).resolve().parent
-PRESETS = ("cartpole", "cartpole-pilco", "cartpole-blackdrops")
+PRESETS = ["cartpole", "cartpole-pilco", "cartpole-blackdrops"]
+TITLES = {
+    "comparison": "Cart-pole swing-up: MC-PILCO, PILCO and Black-DROPS",
+    "ablations": "Cart-pole swing-up: ablations of MC-PILCO",
+}
 QUICK = {
     "trials": 1,
     "episode_steps": 30,
@@ -70,19 +78,23 @@ def figure(sweeps: list[report.Sweep], rows: list[dict]) -> bytes:
     return buf.getvalue()
 
 
-def markdown(sweeps: list[report.Sweep], rows: list[dict], seeds: list[int], quick: bool) -> str:
+def markdown(
+    sweeps: list[report.Sweep], rows: list[dict], seeds: list[int], quick: bool, name: str
+) -> str:
     lines = [
-        "# Cart-pole swing-up: MC-PILCO, PILCO and Black-DROPS",
+        f"# {TITLES.get(name, name)}",
         "",
-        f"Presets {', '.join(f'`{p}`' for p in PRESETS)}; seeds {seeds[0]}..{seeds[-1]} "
+        f"Presets {', '.join(f'`{sw.label}`' for sw in sweeps)}; seeds {seeds[0]}..{seeds[-1]} "
         f"({len(seeds)} per method){' — QUICK SETTING, numbers are meaningless' if quick else ''}."
         f" Commit {commit()}; {machine()}; one torch thread per seed. Trial 0 is the random "
-        "exploration. Cost: real cumulative cost of the noiseless trajectory under the "
-        "`cartpole` cost (all methods scored the same way). Success: the project's criterion "
+        "exploration. Cost: real cumulative cost of the noiseless trajectory under each preset's "
+        "configured cost (the same `cartpole` cost unless a preset changes it, as "
+        "`cartpole-narrow-cost` does: compare its success, not its cost). Success: the project's "
+        "criterion "
         "(last second within 0.1 rad and 0.1 m). Wall time: model fit + policy optimisation + "
         "execution of the trial.",
         "",
-        "![cost and success per trial](comparison.png)",
+        f"![cost and success per trial]({name}.png)",
         "",
         "| method | trial | runs | median cost [25 %, 75 %] | success rate [95 % CI] | "
         "wall time s, median [25 %, 75 %] |",
@@ -111,12 +123,14 @@ def main() -> None:
     ap.add_argument("--runs", default=None, help="default OUT/runs")
     ap.add_argument("--out", default=None, help="default benchmarks/results")
     ap.add_argument("--quick", action="store_true", help="2 seeds of a tiny setting")
+    ap.add_argument("--presets", nargs="+", default=PRESETS, help="presets to compare")
+    ap.add_argument("--name", default="comparison", help="stem of the output files")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     args = ap.parse_args()
     if args.quick:
         args.seeds = min(args.seeds, 2)
-    out = Path(args.out or HERE / "results" / ("comparison_quick" if args.quick else ""))
-    runs = Path(args.runs or out / "runs" / "comparison")
+    out = Path(args.out or HERE / "results" / (f"{args.name}_quick" if args.quick else ""))
+    runs = Path(args.runs or out / "runs" / args.name)
     overrides = _overrides(argparse.Namespace(set=args.set))
     if args.quick:
         overrides = _merge(QUICK, overrides)
@@ -127,15 +141,16 @@ def main() -> None:
             r = info["result"]
             print(f"  seed {r.seed}: {r.status}, cost {np.round(r.cost, 1).tolist()}", flush=True)
 
-    for preset in PRESETS:
+    for preset in args.presets:
         print(f"{preset}: {len(seeds)} seeds", flush=True)
         sweep(preset, seeds, runs / preset, overrides, workers=args.workers, events=events)
-    sweeps = [report.load_sweep(runs / p, p) for p in PRESETS]
+    sweeps = [report.load_sweep(runs / p, p) for p in args.presets]
     rows = report.table_rows(sweeps)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out / "comparison.png", figure(sweeps, rows))
-    atomic_write_bytes(out / "comparison.md", markdown(sweeps, rows, seeds, args.quick).encode())
-    print(f"wrote {out / 'comparison.md'} and {out / 'comparison.png'}")
+    md = markdown(sweeps, rows, seeds, args.quick, args.name)
+    atomic_write_bytes(out / f"{args.name}.png", figure(sweeps, rows))
+    atomic_write_bytes(out / f"{args.name}.md", md.encode())
+    print(f"wrote {out / (args.name + '.md')} and {out / (args.name + '.png')}")
 
 
 if __name__ == "__main__":
