@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch
+from scipy.integrate import solve_ivp
 
 from mcpilco.policies.exploration import RandomPolicy
 from mcpilco.systems import Pendulum, run_episode
@@ -37,3 +38,37 @@ def pendulum_data(episodes: int, steps: int = 60, seed: int = 0):
         run_episode(system, RandomPolicy(system.u_max, rng), steps, rng) for _ in range(episodes)
     ]
     return system, trajs
+
+
+def reference_trajectory(system, x0, inputs, rtol: float, atol: float) -> np.ndarray:
+    """Tight-tolerance DOP853 solution of an ODE plant, restarted at every zero-order-hold
+    interval: ``[T+1, dx]``."""
+    xs = [np.asarray(x0, dtype=float)]
+    for u in inputs:
+        sol = solve_ivp(
+            lambda t, y, u=u: system.dynamics(y, u, system.params),
+            (0.0, system.dt),
+            xs[-1],
+            method="DOP853",
+            rtol=rtol,
+            atol=atol,
+        )
+        xs.append(sol.y[:, -1])
+    return np.array(xs)
+
+
+# A cart-pole MC-PILCO4PMS run of a few seconds, for the PMS and serve tests.
+TINY_PMS = {
+    "trials": 1,
+    "episode_steps": 30,
+    "model": {"fit_iterations": 30, "fit_lr": 0.05},
+    "policy": {"num_basis": 10},
+    "optim": {
+        "particles": 8,
+        "max_steps_first": 6,
+        "max_steps": 6,
+        "min_steps": 2,
+        "n_s": 2,
+        "particles_saved": 3,
+    },
+}

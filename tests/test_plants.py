@@ -6,8 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
 
+from conftest import reference_trajectory
 from mcpilco.systems import (
     BALL_PLATE_SPEC,
     FURUTA_SPEC,
@@ -31,22 +31,6 @@ from mcpilco.systems import (
 PLANTS = [Furuta, BallPlate]
 
 
-def _reference(system, x0, inputs):
-    """Tight-tolerance DOP853 solution restarted at every zero-order-hold interval: [T+1, dx]."""
-    xs = [np.asarray(x0, dtype=float)]
-    for u in inputs:
-        sol = solve_ivp(
-            lambda t, y, u=u: system.dynamics(y, u, system.params),
-            (0.0, system.dt),
-            xs[-1],
-            method="DOP853",
-            rtol=1e-11,
-            atol=1e-13,
-        )
-        xs.append(sol.y[:, -1])
-    return np.array(xs)
-
-
 @pytest.mark.parametrize("cls", PLANTS)
 def test_rk4_matches_solve_ivp(cls):
     system = cls(noise_std=0.0)
@@ -55,7 +39,7 @@ def test_rk4_matches_solve_ivp(cls):
     inputs = rng.uniform(-system.u_max, system.u_max, size=(steps, system.input_dim))
     x0 = system.sample_initial(rng)
     traj = run_episode(system, lambda x, t: inputs[t], steps, rng, x0=x0)
-    ref = _reference(system, x0, inputs)
+    ref = reference_trajectory(system, x0, inputs, rtol=1e-11, atol=1e-13)
     # relative to the size of the state (random tilts throw the ball metres off the plate)
     assert np.max(np.abs(traj.true_states - ref) / (1.0 + np.abs(ref))) < 3e-7
     # the inputs moved the plant substantially (the comparison is not between two rest states)

@@ -2,30 +2,16 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import TINY_PMS
 from mcpilco import config
 from mcpilco.algorithms import ALGORITHMS, make_algorithm
 from mcpilco.algorithms.pms import MCPILCO4PMS, pms_rollout
 from mcpilco.measurement import MeasuredSystem, offline_process
 from mcpilco.runs import RunDir
 
-TINY = {
-    "trials": 1,
-    "episode_steps": 30,
-    "model": {"fit_iterations": 30, "fit_lr": 0.05},
-    "policy": {"num_basis": 10},
-    "optim": {
-        "particles": 8,
-        "max_steps_first": 6,
-        "max_steps": 6,
-        "min_steps": 2,
-        "n_s": 2,
-        "particles_saved": 3,
-    },
-}
-
 
 def tiny(preset="cartpole-pms", **over):
-    return config.load(preset, config._merge(TINY, over))
+    return config.load(preset, config._merge(TINY_PMS, over))
 
 
 def run_tiny(path, cfg):

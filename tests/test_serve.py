@@ -9,26 +9,12 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import TINY_PMS
 from mcpilco import config
 from mcpilco.cli import main
 from mcpilco.deploy import load_policy
 from mcpilco.runs import RunDir
 from mcpilco.serve import DataError, make_served, read_trial_file
-
-TINY = {
-    "trials": 1,
-    "episode_steps": 30,
-    "model": {"fit_iterations": 30, "fit_lr": 0.05},
-    "policy": {"num_basis": 10},
-    "optim": {
-        "particles": 8,
-        "max_steps_first": 6,
-        "max_steps": 6,
-        "min_steps": 2,
-        "n_s": 2,
-        "particles_saved": 3,
-    },
-}
 
 # A simulated rig in its own process: it reads requests from RUN_DIR/outbox, runs the cart-pole
 # (positions measured with noise, the policy fed by the online estimator it was sent), and writes
@@ -99,7 +85,7 @@ def start_rig(tmp_path: Path, run_dir: Path, mode: str) -> subprocess.Popen:
 
 
 def tiny_cfg(**over):
-    return config.load("cartpole-pms", config._merge(TINY, over))
+    return config.load("cartpole-pms", config._merge(TINY_PMS, over))
 
 
 def test_serve_loop_with_a_simulated_rig_in_another_process(tmp_path):

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from conftest import reference_trajectory
 from mcpilco.systems import (
     SYSTEMS,
     CartPole,
@@ -25,22 +26,6 @@ from mcpilco.systems import (
 )
 
 
-def _reference_trajectory(system, x0, inputs):
-    """Tight-tolerance DOP853 solution, restarted at every ZOH interval: [T+1, dx]."""
-    xs = [np.asarray(x0, dtype=float)]
-    for u in inputs:
-        sol = solve_ivp(
-            lambda t, y, u=u: system.dynamics(y, u, system.params),
-            (0.0, system.dt),
-            xs[-1],
-            method="DOP853",
-            rtol=1e-10,
-            atol=1e-12,
-        )
-        xs.append(sol.y[:, -1])
-    return np.array(xs)
-
-
 @pytest.mark.parametrize("cls", [CartPole, Pendulum])
 def test_rk4_matches_solve_ivp(cls):
     system = cls(noise_std=0.0)
@@ -49,7 +34,7 @@ def test_rk4_matches_solve_ivp(cls):
     inputs = rng.uniform(-system.u_max, system.u_max, size=(steps, 1))
     x0 = system.sample_initial(rng)
     traj = run_episode(system, lambda x, t: inputs[t], steps, rng, x0=x0)
-    ref = _reference_trajectory(system, x0, inputs)
+    ref = reference_trajectory(system, x0, inputs, rtol=1e-10, atol=1e-12)
     assert np.max(np.abs(traj.true_states - ref)) < 1e-6
     # the inputs were large enough to move the system substantially
     assert np.max(np.abs(ref[:, system.spec.velocities])) > 0.5
