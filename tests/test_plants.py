@@ -173,6 +173,10 @@ def test_registered_and_built_from_config_values():
         build_system("furuta", 0.02, 4.0, 0.0, {"mass": 1.0})
     with pytest.raises(ValueError, match=r"FurutaParams\.l_pend must be positive"):
         FurutaParams(l_pend=0.0)
+    s = build_system("furuta", 0.02, 4.0, 0.0, {"arm_inertia": 5.7e-5})
+    assert s.params.j_arm == 5.7e-5 and FurutaParams().j_arm == pytest.approx(0.095 * 0.085**2 / 3)
+    with pytest.raises(ValueError, match=r"FurutaParams\.arm_inertia must be positive"):
+        FurutaParams(arm_inertia=-1.0)
     with pytest.raises(ValueError, match=r"BallPlateParams\.friction must be >= 0"):
         BallPlateParams(friction=-1.0)
 

@@ -34,11 +34,12 @@ field             symbol  meaning                                        default
 ``k_t``           k_t     motor torque constant                          0.042 N m/A
 ``k_m``           k_m     motor back-EMF constant                        0.042 V s/rad
 ``g``             g       gravity                                        9.81 m/s^2
+``arm_inertia``   J_r     arm inertia about the motor axis (optional)    m_r L_r^2 / 3
 ================  ======  =============================================  ============
 
-Derived: ``J_r = m_r L_r^2 / 3`` (arm about the motor axis), ``J_p = m_p L_p^2 / 3`` (pendulum
-about its pivot), ``l = L_p / 2`` (pendulum centre of mass). With ``s = sin alpha``,
-``c = cos alpha`` the equations of motion (Lagrange) are::
+Derived: ``J_r = m_r L_r^2 / 3`` (arm about the motor axis, unless ``arm_inertia`` is given),
+``J_p = m_p L_p^2 / 3`` (pendulum about its pivot), ``l = L_p / 2`` (pendulum centre of mass).
+With ``s = sin alpha``, ``c = cos alpha`` the equations of motion (Lagrange) are::
 
     (J_r + m_p L_r^2 + J_p s^2) ddtheta + m_p L_r l c ddalpha
         = tau - b_r dtheta - 2 J_p s c dtheta dalpha + m_p L_r l s dalpha^2
@@ -92,7 +93,10 @@ class FurutaParams:
         k_m: Motor back-EMF constant (V s/rad); 0 turns the input into a pure torque source
             scaled by ``k_t / R``.
         g: Gravity (m/s^2).
-        j_arm: Derived, ``m_r L_r^2 / 3``.
+        arm_inertia: The arm's own moment of inertia about the motor axis (kg m^2); ``None``
+            (default) takes the thin rod turning about one end, ``m_r L_r^2 / 3``. Quanser's
+            QUBE-Servo 2 scripts use ``m_r L_r^2 / 12``.
+        j_arm: Derived, ``arm_inertia`` or ``m_r L_r^2 / 3``.
         j_pend: Derived, ``m_p L_p^2 / 3``.
         l_com: Derived, ``L_p / 2``.
     """
@@ -107,6 +111,7 @@ class FurutaParams:
     k_t: float = 0.042
     k_m: float = 0.042
     g: float = 9.81
+    arm_inertia: float | None = None
     j_arm: float = field(init=False, repr=False)
     j_pend: float = field(init=False, repr=False)
     l_com: float = field(init=False, repr=False)
@@ -118,7 +123,10 @@ class FurutaParams:
         for name in ("b_arm", "b_pend", "k_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"FurutaParams.{name} must be >= 0, got {getattr(self, name)}")
-        object.__setattr__(self, "j_arm", self.m_arm * self.l_arm**2 / 3.0)
+        if self.arm_inertia is not None and not self.arm_inertia > 0:
+            raise ValueError(f"FurutaParams.arm_inertia must be positive, got {self.arm_inertia}")
+        j_arm = self.m_arm * self.l_arm**2 / 3.0 if self.arm_inertia is None else self.arm_inertia
+        object.__setattr__(self, "j_arm", float(j_arm))
         object.__setattr__(self, "j_pend", self.m_pend * self.l_pend**2 / 3.0)
         object.__setattr__(self, "l_com", self.l_pend / 2.0)
 
