@@ -41,6 +41,29 @@ def test_schedule_keeps_going_while_cost_falls():
     assert s.lr == cfg.lr and s.signal < -1
 
 
+def test_floor_stop_tol_stops_a_slow_plateau_at_the_floor_only():
+    # lr starts at its floor; the cost falls steadily by 0.01 % per step, so the paper's signal
+    # (|mean / std| of the differences) never lets it stop, but the relative fall over n_s = 40
+    # steps (0.4 %) is below a 1 % tolerance
+    cfg = OptimConfig(lr=0.0025, lr_min=0.0025, n_s=40, min_steps=0, floor_stop_tol=0.01)
+    s = MonitoringSchedule(cfg)
+    cost, steps = 100.0, 0
+    while not s.update(cost) and steps < 1000:
+        cost *= 0.9999
+        steps += 1
+    assert s.stop_reason == "plateau" and steps == cfg.n_s + cfg.n_s // 4 - 1
+    # a 2 % fall per n_s steps keeps going; so does the same slow fall above the floor or with
+    # the option off (the paper's schedule)
+    for tol, lr, rate in ((0.01, 0.0025, 0.9995), (0.01, 0.01, 0.9999), (0.0, 0.0025, 0.9999)):
+        s = MonitoringSchedule(
+            OptimConfig(lr=lr, lr_min=0.0025, n_s=40, min_steps=0, floor_stop_tol=tol)
+        )
+        cost = 100.0
+        for _ in range(500):
+            assert not s.update(cost)
+            cost *= rate
+
+
 def test_dropout_keep_rate_and_scale():
     g = torch.Generator().manual_seed(0)
     keep, scale = dropout_keep((200, 500), 0.25, g, torch.device("cpu"))

@@ -103,6 +103,8 @@ class OptimConfig:
 
     ``grad_clip``: clip the policy gradient to this global norm (0: off); every clipped step
     is counted (``grad_clips`` in the policy phase's metrics line).
+    ``floor_stop_tol``: at the learning-rate floor, stop when the cost fell by less than this
+    fraction over ``n_s`` steps (0: off, the paper's schedule; see :mod:`mcpilco.optimize`).
     """
 
     particles: int = 400
@@ -120,6 +122,7 @@ class OptimConfig:
     nan_retries: int = 5
     particles_saved: int = 50
     grad_clip: float = 0.0
+    floor_stop_tol: float = 0.0
 
 
 @dataclass
@@ -265,6 +268,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "optim.nan_retries": (0, 1000, True),
     "optim.particles_saved": (0, 10**7, True),
     "optim.grad_clip": (0, None, True),
+    "optim.floor_stop_tol": (0, 1, True),
     "pilco.iterations": (1, 10**6, True),
     "pilco.restarts": (0, 1000, True),
     "pilco.history": (1, 10**4, True),

@@ -7,6 +7,12 @@ consecutive steps, and at least ``min_steps`` steps have been taken, the learnin
 (floor ``lr_min``), ``sigma_s`` halved (floor ``sigma_s_min``) and dropout lowered by
 ``dropout_step``; when the learning rate already sits at its floor, optimisation stops.
 
+``floor_stop_tol > 0`` (off by default) adds a second stop at the floor: once the learning rate
+has sat there for ``n_s`` steps, stop as soon as the mean cost of the last ``n_s // 4`` steps is
+less than ``floor_stop_tol`` (relative) below the mean of the same number of steps ``n_s`` steps
+earlier. On the reference cart-pole the last stage (floor learning rate, no dropout) took 60 % of
+all optimisation steps for a median 0.9 % lower predicted cost (see benchmarks/README.md).
+
 A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries``
 times) and, when that does not help, by re-initialising the policy and Adam. Both are counted
 in the result. With ``grad_clip > 0`` the gradient is clipped to that global norm before each
@@ -18,6 +24,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -67,6 +74,9 @@ class MonitoringSchedule:
         self.count = 0
         self.steps = 0
         self.signal = 0.0
+        self.stop_reason = ""
+        self._window = max(1, cfg.n_s // 4)
+        self._floor_costs: deque[float] = deque(maxlen=cfg.n_s + self._window)
 
     def update(self, cost: float) -> bool:
         """Feed one cost estimate; returns True when optimisation should stop."""
@@ -80,8 +90,18 @@ class MonitoringSchedule:
             self.signal = self.mean / math.sqrt(self.var) if self.var > 0 else 0.0
             self.count = self.count + 1 if abs(self.signal) < self.sigma_s else 0
         self.prev = cost
+        if self.cfg.floor_stop_tol > 0 and self.lr <= self.cfg.lr_min:
+            self._floor_costs.append(cost)
+            if len(self._floor_costs) == self._floor_costs.maxlen:
+                w = self._window
+                old = sum(list(self._floor_costs)[:w]) / w
+                new = sum(list(self._floor_costs)[-w:]) / w
+                if old - new < self.cfg.floor_stop_tol * abs(old):
+                    self.stop_reason = "plateau"
+                    return True
         if self.steps >= self.cfg.min_steps and self.count >= self.cfg.n_s:
             if self.lr <= self.cfg.lr_min:
+                self.stop_reason = "converged"
                 return True
             self.lr = max(self.lr / 2, self.cfg.lr_min)
             self.sigma_s = max(self.sigma_s / 2, self.cfg.sigma_s_min)
@@ -198,7 +218,7 @@ def optimize_policy(
         if callback is not None:
             callback(entry)
         if sched.update(cost):
-            res.stop_reason = "converged"
+            res.stop_reason = sched.stop_reason
             break
         for g in opt.param_groups:
             g["lr"] = sched.lr
