@@ -10,7 +10,7 @@ consecutive steps, and at least ``min_steps`` steps have been taken, the learnin
 ``floor_stop_tol > 0`` (off by default) adds a second stop at the floor: once the learning rate
 has sat there for ``n_s`` steps, stop as soon as the mean cost of the last ``n_s // 4`` steps is
 less than ``floor_stop_tol`` (relative) below the mean of the same number of steps ``n_s`` steps
-earlier. On the reference cart-pole the last stage (floor learning rate, no dropout) took 60 % of
+earlier. On the reference cart-pole the last stage (floor learning rate, no dropout) took 59 % of
 all optimisation steps for a median 0.9 % lower predicted cost (see benchmarks/README.md).
 
 A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries``
