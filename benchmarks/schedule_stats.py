@@ -3,7 +3,8 @@
     python benchmarks/schedule_stats.py [--tol 0.002 0.005 0.01] [RUNS_DIR ...]
 
 Reads the ``trial_*/optim.jsonl`` traces of every run under the given directories (default: the
-cart-pole sweeps under ``benchmarks/results/runs/``) and reports, per schedule stage (learning
+cart-pole sweeps under ``benchmarks/results/runs/``) made with the paper's schedule
+(``floor_stop_tol = 0``), and reports, per schedule stage (learning
 rate and dropout), the share of all steps and the fall of the predicted cost within the stage.
 
 For each tolerance it then replays every trace through :class:`mcpilco.optimize.MonitoringSchedule`
@@ -36,6 +37,8 @@ def traces(dirs: list[Path]) -> list[tuple[Path, config.OptimConfig, list[dict]]
             if not (run / "metrics.jsonl").exists():
                 continue
             optim = config.load(run / "config.toml").optim
+            if optim.floor_stop_tol > 0:  # already stopped by the rule: nothing to replay
+                continue
             for f in sorted(run.glob("trial_*/optim.jsonl")):
                 rows = read_jsonl(f)
                 if rows and "lr" in rows[0]:

@@ -10,8 +10,9 @@ consecutive steps, and at least ``min_steps`` steps have been taken, the learnin
 ``floor_stop_tol > 0`` (off by default) adds a second stop at the floor: once the learning rate
 has sat there for ``n_s`` steps, stop as soon as the mean cost of the last ``n_s // 4`` steps is
 less than ``floor_stop_tol`` (relative) below the mean of the same number of steps ``n_s`` steps
-earlier. On the reference cart-pole the last stage (floor learning rate, no dropout) took 59 % of
-all optimisation steps for a median 0.9 % lower predicted cost (see benchmarks/README.md).
+earlier. On the reference cart-pole the last stage (floor learning rate, no dropout) took 61 % of
+all optimisation steps for a median 0.9 % lower predicted cost, but in 4 of 49 optimisations
+the cost kept falling late (see benchmarks/README.md).
 
 A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries``
 times) and, when that does not help, by re-initialising the policy and Adam. Both are counted
@@ -93,9 +94,8 @@ class MonitoringSchedule:
         if self.cfg.floor_stop_tol > 0 and self.lr <= self.cfg.lr_min:
             self._floor_costs.append(cost)
             if len(self._floor_costs) == self._floor_costs.maxlen:
-                w = self._window
-                old = sum(list(self._floor_costs)[:w]) / w
-                new = sum(list(self._floor_costs)[-w:]) / w
+                w, costs = self._window, list(self._floor_costs)
+                old, new = sum(costs[:w]) / w, sum(costs[-w:]) / w
                 if old - new < self.cfg.floor_stop_tol * abs(old):
                     self.stop_reason = "plateau"
                     return True
