@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import tempfile
 import time
 from pathlib import Path
@@ -25,26 +26,31 @@ from mcpilco.rollout import rollout
 
 
 def step_flops(m: int, n: int, t: int, d: int, b: int, nb: int, f: int, poly_degree: int) -> float:
-    """FLOPs of one optimisation step, counting matmuls only (elementwise work is ignored).
+    """FLOPs of one optimisation step, counting the matmuls of the fused GP node and the RBF
+    policy (elementwise work is ignored).
 
-    Per time step and GP: SE cross-kernel 2MND, polynomial factors poly_degree * 2MND, mean
-    2MN, variance K @ Kinv 2MN^2. Policy: basis 2 M nb (F+2), output 2 M nb. Backward: the
-    variance reuses K @ Kinv (elementwise), every other matmul costs twice its forward.
+    Per time step and GP (``mcpilco.gp.fused``, SE + MPK with ``S = C(D + p, p)`` monomials):
+    SE exponents ``2MN(D+2)``, the one product ``[K_se, phi] [W1; W2]`` of width
+    ``W = N + 1 + S + D + 1`` (``2M(N + S)W``), ``(K_se * A) [c, 1]`` (``2MN(D+1)``); its
+    backward has no N-sized matmul. Policy: exponents ``2 M nb (F+2)``, output ``2 M nb``;
+    backward ``2 M nb (F+1)`` and ``2 M nb (F+2)``.
     """
-    gp_fwd = b * (2 * m * n * d * (1 + poly_degree) + 2 * m * n)
-    var = b * 2 * m * n * n
-    pol = 2 * m * nb * (f + 2) + 2 * m * nb
-    return t * (3 * (gp_fwd + pol) + var)
+    s = math.comb(d + poly_degree, poly_degree) if poly_degree else 0
+    w = n + 1 + s + d + 1
+    gp = b * (2 * m * n * (d + 2) + 2 * m * (n + s) * w + 2 * m * n * (d + 1))
+    pol = 2 * m * nb * (f + 2) + 2 * m * nb + 2 * m * nb * (f + 1) + 2 * m * nb * (f + 2)
+    return t * (gp + pol)
 
 
-def time_step(algo, repeats: int, warmup: int = 2) -> list[float]:
+def stepper(algo):
+    """A function running one optimisation step on ``algo``'s rollout and returning seconds."""
     cfg = algo.cfg
     policy = algo.policy
     policy.train()
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.optim.lr)
     g = torch.Generator().manual_seed(0)
-    times = []
-    for i in range(warmup + repeats):
+
+    def step() -> float:
         t0 = time.perf_counter()
         x0 = algo.initial.sample(cfg.optim.particles, g, dtype=algo.dtype)
         states, _ = rollout(algo.model, policy, x0, cfg.episode_steps, g, dropout=cfg.optim.dropout)
@@ -52,9 +58,14 @@ def time_step(algo, repeats: int, warmup: int = 2) -> list[float]:
         opt.zero_grad()
         J.backward()
         opt.step()
-        if i >= warmup:
-            times.append(time.perf_counter() - t0)
-    return times
+        return time.perf_counter() - t0
+
+    return step
+
+
+def time_step(algo, repeats: int, warmup: int = 2) -> list[float]:
+    step = stepper(algo)
+    return [t for i, t in enumerate(step() for _ in range(warmup + repeats)) if i >= warmup]
 
 
 def main() -> None:
@@ -73,19 +84,32 @@ def main() -> None:
     rates = {}
     for dname in args.dtypes:
         dtype = getattr(torch, dname)
-        rates[dname] = gemm_rate(dtype)
-        for n in points:
-            with tempfile.TemporaryDirectory() as tmp:
-                algo = cartpole_setup(n, dtype, tmp + "/run")
-                times = time_step(algo, repeats)
-                if args.profile:
-                    from torch.profiler import ProfilerActivity, profile
+        with tempfile.TemporaryDirectory() as tmp:
+            algos = {n: cartpole_setup(n, dtype, f"{tmp}/run{n}") for n in points}
+            steps = {n: stepper(a) for n, a in algos.items()}
+            times: dict[int, list[float]] = {n: [] for n in points}
+            # Round robin over N, so that the wandering speed of this shared machine (the GEMM
+            # rate alone moved between 50 and 80 GFLOP/s float64 within minutes) affects every
+            # N alike; the GEMM rate is measured between rounds and its best figure is the bound.
+            rate = gemm_rate(dtype)
+            for r in range(2 + repeats):
+                for n in points:
+                    t = steps[n]()
+                    if r >= 2:
+                        times[n].append(t)
+                if r % 4 == 3:
+                    rate = max(rate, gemm_rate(dtype))
+            rates[dname] = rate = max(rate, gemm_rate(dtype))
+            if args.profile:
+                from torch.profiler import ProfilerActivity, profile
 
+                for n in points:
                     with profile(activities=[ProfilerActivity.CPU]) as prof:
-                        time_step(algo, 1, warmup=0)
+                        steps[n]()
                     print(f"--- N={n} {dname}")
                     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=18))
-            cfg = algo.cfg
+        for n in points:
+            cfg, algo = algos[n].cfg, algos[n]
             flops = step_flops(
                 cfg.optim.particles,
                 n,
@@ -102,12 +126,12 @@ def main() -> None:
                 "T": cfg.episode_steps,
                 "dtype": dname,
                 "threads": torch.get_num_threads(),
-                "median_s": float(np.median(times)),
-                "min_s": float(np.min(times)),
+                "median_s": float(np.median(times[n])),
+                "min_s": float(np.min(times[n])),
                 "repeats": repeats,
                 "flops": flops,
-                "gemm_gflops": rates[dname] / 1e9,
-                "gemm_bound_s": flops / rates[dname],
+                "gemm_gflops": rate / 1e9,
+                "gemm_bound_s": flops / rate,
             }
             row["ratio_to_gemm_bound"] = row["median_s"] / row["gemm_bound_s"]
             results.append(row)

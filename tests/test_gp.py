@@ -284,12 +284,14 @@ def test_bad_inputs_named():
         gp.posterior([torch.arange(3)])
 
 
-@pytest.mark.parametrize("kernel", ["se", "poly1", "poly2", "se+poly"])
+@pytest.mark.parametrize("kernel", ["se", "poly1", "poly2", "poly3", "se+poly"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("include_noise", [False, True])
 def test_fused_prediction_equals_generic_path(kernel, dtype, include_noise):
     """The fused prediction node (values and query gradients, through mean and variance
-    separately) agrees with the kernel-module path, with per-GP subsets."""
+    separately) agrees with the kernel-module path in float64, with per-GP subsets and
+    different weights per polynomial factor; in float32 it stays within float32 accuracy of
+    the float64 result (closer than the generic float32 path, whose variance loses about 1e-4)."""
     g = torch.Generator().manual_seed(5)
     d, b, n = 4, 2, 30
     X = torch.randn(n, d, generator=g, dtype=torch.float64)
@@ -298,24 +300,30 @@ def test_fused_prediction_equals_generic_path(kernel, dtype, include_noise):
         "se": lambda: SEKernel(d, b, lengthscale=0.8),
         "poly1": lambda: PolynomialKernel(d, 1, b),
         "poly2": lambda: PolynomialKernel(d, 2, b),
+        "poly3": lambda: PolynomialKernel(d, 3, b),
         "se+poly": lambda: SEKernel(d, b) + PolynomialKernel(d, 2, b),
     }[kernel]()
     gp = ExactGP(k).double()
+    with torch.no_grad():
+        for name, p in gp.named_parameters():
+            if "kernel" in name and p.dim() >= 2:  # per-factor, per-GP polynomial weights
+                p.add_(0.5 * torch.randn(p.shape, generator=g, dtype=p.dtype))
     gp.set_data(X, Y)
-    post = gp.posterior([torch.arange(20), torch.arange(n)])
-    if dtype == torch.float32:
-        post = post.to(dtype=dtype)
+    post64 = gp.posterior([torch.arange(20), torch.arange(n)])
+    post = post64 if dtype == torch.float64 else post64.to(dtype=dtype)
     assert post._fused is not None
-    xq = torch.randn(25, d, generator=g, dtype=dtype, requires_grad=True)
-    w = torch.randn(25, b, generator=g, dtype=dtype)
+    xq = torch.randn(25, d, generator=g, dtype=torch.float64)
+    w = torch.randn(25, b, generator=g, dtype=torch.float64)
     out = {}
-    for fused in (True, False):
-        post.fused = fused
-        mean, var = post.predict(xq, include_noise=include_noise)
-        (gm,) = torch.autograd.grad((mean * w).sum(), xq)
-        mean, var = post.predict(xq, include_noise=include_noise)
-        (gv,) = torch.autograd.grad((var * w).sum(), xq)
-        out[fused] = (mean, var, gm, gv)
+    for fused, p, dt in ((True, post, dtype), (False, post64, torch.float64)):
+        p.fused = fused
+        x = xq.to(dt).requires_grad_()
+        mean, var = p.predict(x, include_noise=include_noise)
+        (gm,) = torch.autograd.grad((mean * w.to(dt)).sum(), x)
+        mean, var = p.predict(x, include_noise=include_noise)
+        (gv,) = torch.autograd.grad((var * w.to(dt)).sum(), x)
+        out[fused] = [t.double() for t in (mean, var, gm, gv)]
+    post64.fused = True
     tol = {"rtol": 1e-9, "atol": 1e-11} if dtype == torch.float64 else {"rtol": 1e-3, "atol": 1e-4}
     for a, c in zip(out[True], out[False]):
         torch.testing.assert_close(a, c, **tol)

@@ -253,7 +253,7 @@ class Posterior:
         def cv(t: Tensor) -> Tensor:
             return t.to(dtype=dtype, device=device)
 
-        return Posterior(
+        out = Posterior(
             kernel,
             cv(self.train_x),
             cv(self.alpha),
@@ -264,6 +264,9 @@ class Posterior:
             cv(self.noise_var),
             self.var_floor,
         )
+        if self._fused is not None:  # keep the precision of the precomputed products
+            out._fused = self._fused.to(dtype=dtype, device=device)
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         """Tensors and sizes needed by :meth:`from_dict` (with a kernel of the same structure)."""

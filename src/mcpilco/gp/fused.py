@@ -2,23 +2,40 @@
 
 For the kernels of the dynamics models (``SE``, ``MPK`` or ``SE + MPK``) the predictive mean
 and variance of all B GPs at M shared query points, and their gradient with respect to the
-queries, are computed by :class:`_FusedPredict` with a hand-written backward. The generic path
-(kernel modules, then mean and variance by autograd) takes about 45 tensor operations and as
-many autograd nodes per call; this takes about 20 of each, and never forms intermediate
-``B x M x N`` tensors it does not need. It runs at every time step of every rollout, so on
-small models, where operation count rather than FLOPs sets the time, this matters.
+queries, are computed by :class:`_FusedPredict` with a hand-written backward. Everything the
+backward needs is reduced to ``M x (D + P)``-sized terms in the forward, so no ``B x M x N``
+tensor is kept for the backward (the generic path keeps several per call, and at every time
+step of a rollout they are written to and read back from memory), and the forward makes six
+passes over ``B x M x N`` data instead of about thirty for forward and backward together.
 
-The maths, with ``a = x / l_b`` and ``c = X / l_b`` (training inputs ``X``), ``K = K_se + prod_j
-F_j`` where ``K_se = s2 exp(a c^T - |a|^2/2 - |c|^2/2)`` and ``F_j = x W_j X^T + b_j``:
-``mean = y_std K alpha + y_mean``, ``var = y_std^2 (diag(x) - rowsum((K Kinv) * K) [+ noise])``.
-Backward: ``g_K = g_mean alpha^T - 2 g_var (K Kinv)`` (``Kinv`` symmetric), then through
-``K_se`` (``g_a = (g_K K_se) c - a rowsum(g_K K_se)``) and each factor ``F_j``, plus the
-derivative of the polynomial diagonal. ``tests/test_gp.py`` checks values and gradients
+The maths. A polynomial kernel of degree p, ``prod_j ([x, 1] . (w~_j * [X, 1]))`` with
+``w~_j = [w_j, b_j]``, is an inner product of monomials: ``phi(x) . Psi(X)`` with
+``phi_S(x) = prod_{s in S} x~_s`` over the multisets S of size p of the ``D + 1`` components of
+``x~ = [x, 1]`` (28 of them for D = 6, p = 2), ``Psi_S(X) = coef_S phi_S(X)`` and ``coef_S`` the
+sum over the distinct orderings of S of ``prod_j w~_{j, s_j}``; its diagonal is
+``sum_S coef_S phi_S(x)^2``. With ``K = K_se + phi Psi`` (rows: queries), ``A = K Kinv``:
+
+* ``mean = K alpha``, ``var = diag - rowsum(K * A)`` (standardised units);
+* ``A = K_se Kinv + phi (Psi Kinv)``, ``K alpha = K_se alpha + phi (Psi alpha)``, and the
+  terms the backward needs, ``G = A Psi^T`` and ``Q = K_se (alpha * [c, 1])``, come from the
+  same product: one ``K_se W1 + phi W2`` with precomputed ``W1 = [Kinv, alpha, Kinv Psi^T,
+  alpha * [c, 1]]`` and ``W2 = [Psi Kinv, Psi alpha, Psi Kinv Psi^T, 0]``;
+* ``rowsum(K * A) = rowsum(K_se * A) + phi . G``, and ``S = (K_se * A) [c, 1]`` gives the
+  first sum as its last column.
+
+Backward, with ``g_K = g_mean alpha^T - 2 g_var A`` (``Kinv`` symmetric) and ``a = x / l``,
+``c = X / l``: through ``K_se`` (``d K_se[m, n] / d a_m = K_se[m, n] (c_n - a_m)``),
+``g_a = g_mean (Q_c - a Q_1) - 2 g_var (S_c - a S_1)``; through the monomials
+``g_phi = g_mean Psi alpha - 2 g_var G + 2 g_diag coef phi``. A polynomial-only kernel needs no
+``N``-sized term at all: ``A Psi^T = phi Psi Kinv Psi^T``. The precomputed matrices are formed
+in the posterior's dtype (float64 from a fit) and converted by :meth:`FusedPredictor.to`, so a
+float32 rollout does not lose their precision. ``tests/test_gp.py`` checks values and gradients
 against the generic path.
 """
 
 from __future__ import annotations
 
+import itertools
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -30,6 +47,21 @@ if TYPE_CHECKING:  # pragma: no cover
     from mcpilco.gp.exact import Posterior
 
 
+def _monomials(d1: int, degree: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Multisets of size ``degree`` of ``range(d1)`` and their distinct orderings.
+
+    Returns ``idx [S, degree]`` (sorted multisets), ``perms [R, degree]`` (every distinct
+    ordering of every multiset) and ``owner [R]`` (the multiset of each ordering).
+    """
+    sets = list(itertools.combinations_with_replacement(range(d1), degree))
+    perms, owner = [], []
+    for i, s in enumerate(sets):
+        for p in sorted(set(itertools.permutations(s))):
+            perms.append(p)
+            owner.append(i)
+    return torch.tensor(sets), torch.tensor(perms), torch.tensor(owner)
+
+
 class FusedPredictor:
     """Precomputed training-side terms of a posterior whose kernel is SE, MPK or SE + MPK.
 
@@ -37,45 +69,71 @@ class FusedPredictor:
     caller then uses the generic path).
     """
 
+    _tensors = (
+        "y_mean", "y_std", "y_var", "noise_var",
+        "il", "s2", "log_s2", "c_aug_t", "c1", "w1",
+        "pick", "coef", "w2", "psi_alpha", "psi_kinv_psi",
+    )  # fmt: skip
+
     def __init__(self, post: Posterior, se: SEKernel | None, poly: PolynomialKernel | None):
         x2 = post.train_x  # [B, N, D]
-        b, n, _ = x2.shape
+        b, n, d = x2.shape
         ones = torch.ones(b, n, 1, dtype=x2.dtype, device=x2.device)
-        self.alpha = post.alpha
-        self.kinv = post.kinv
+        for name in self._tensors:
+            setattr(self, name, None)
         self.y_mean = post.y_mean
         self.y_std = post.y_std
         self.y_var = post.y_std.square()
         self.noise_var = post.noise_var
         self.var_floor = post.var_floor
-        self.dtype = x2.dtype
+        self.n = n
+        self.d = d
         self.se = se is not None
         self.poly = poly is not None
-        self.w: list[Tensor] = []
-        self.x2w: list[Tensor] = []
+        self.degree = 0
+        self.num_mono = 0
+        kinv, alpha = post.kinv, post.alpha.unsqueeze(-1)  # [B, N, N], [B, N, 1]
         with torch.no_grad():
+            psi = None
+            if poly is not None:
+                self.degree = poly.degree
+                idx, perms, owner = _monomials(d + 1, poly.degree)
+                self.num_mono = idx.shape[0]
+                w = torch.cat([poly.weight, poly.bias.unsqueeze(-1)], -1).detach()  # [p, B, D+1]
+                vals = torch.ones(b, perms.shape[0], dtype=w.dtype, device=w.device)
+                for j in range(poly.degree):
+                    vals = vals * w[j][:, perms[:, j]]
+                coef = torch.zeros(b, self.num_mono, dtype=w.dtype, device=w.device)
+                self.coef = coef.index_add_(1, owner.to(w.device), vals)  # [B, S]
+                # selection matrices [D+1, S]: x~ @ pick[k] is the k-th factor of every monomial
+                self.pick = [
+                    torch.nn.functional.one_hot(idx[:, k], d + 1).to(x2).t().contiguous()
+                    for k in range(poly.degree)
+                ]
+                psi = _phi(torch.cat([x2, ones], -1), self.pick)[0] * self.coef.unsqueeze(1)
+                psi = psi.transpose(-1, -2)  # [B, S, N]
+                self.psi_alpha = torch.bmm(psi, alpha).squeeze(-1)  # [B, S]
+                psi_kinv = torch.bmm(psi, kinv)  # [B, S, N]
+                self.psi_kinv_psi = torch.bmm(psi_kinv, psi.transpose(-1, -2))  # [B, S, S]
             if se is not None:
                 self.il = (1.0 / se.lengthscale).detach()  # [B, D]
                 self.s2 = se.outputscale.detach()  # [B]
                 self.log_s2 = torch.log(self.s2).view(-1, 1, 1)
                 c = x2 * self.il.unsqueeze(1)
-                base = torch.log(self.s2).view(-1, 1, 1) - 0.5 * c.square().sum(-1, keepdim=True)
+                base = self.log_s2 - 0.5 * c.square().sum(-1, keepdim=True)
                 # [a, 1, -|a|^2/2] . [c, log s2 - |c|^2/2, 1] = log K_se
                 self.c_aug_t = torch.cat([c, base, ones], -1).transpose(-1, -2).contiguous()
                 self.c1 = torch.cat([c, ones], -1).contiguous()  # [B, N, D+1]
-            if poly is not None:
-                w = poly.weight.detach()  # [P, B, D]
-                bias = poly.bias.detach()  # [P, B]
-                self.w = [w[j] for j in range(w.shape[0])]
-                self.bias = [bias[j] for j in range(w.shape[0])]
-                self.x2w = [(x2 * wj.unsqueeze(1)).contiguous() for wj in self.w]  # [B, N, D]
-                # [x, 1] . [X w_j, b_j] = F_j
-                self.x2wa_t = [
-                    torch.cat([xw, bj.view(-1, 1, 1).expand(b, n, 1)], -1)
-                    .transpose(-1, -2)
-                    .contiguous()
-                    for xw, bj in zip(self.x2w, self.bias)
-                ]
+                cols = [kinv, alpha]
+                if psi is not None:
+                    cols.append(psi_kinv.transpose(-1, -2))
+                cols.append(alpha * self.c1)
+                self.w1 = torch.cat(cols, -1).contiguous()  # [B, N, N + 1 (+ S) + D + 1]
+                if psi is not None:
+                    zeros = torch.zeros(b, self.num_mono, d + 1, dtype=x2.dtype, device=x2.device)
+                    self.w2 = torch.cat(
+                        [psi_kinv, self.psi_alpha.unsqueeze(-1), self.psi_kinv_psi, zeros], -1
+                    ).contiguous()  # [B, S, same width]
 
     @classmethod
     def build(cls, post: Posterior) -> FusedPredictor | None:
@@ -89,60 +147,87 @@ class FusedPredictor:
             return None
         return cls(post, se[0] if se else None, poly[0] if poly else None)
 
+    def to(self, dtype: torch.dtype | None = None, device: Any = None) -> FusedPredictor:
+        """A converted copy."""
+        out = object.__new__(FusedPredictor)
+        out.__dict__.update(self.__dict__)
+        for name in self._tensors:
+            v = getattr(self, name)
+            if isinstance(v, list):
+                setattr(out, name, [t.to(dtype=dtype, device=device) for t in v])
+            elif v is not None:
+                setattr(out, name, v.to(dtype=dtype, device=device))
+        return out
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.y_std.dtype
+
     def __call__(self, xq: Tensor, include_noise: bool) -> tuple[Tensor, Tensor]:
         """``mean [M, B]``, ``var [M, B]`` at shared queries ``xq [M, D]``."""
         return _FusedPredict.apply(xq.to(self.dtype), self, include_noise)
 
 
-def _prod(ts: list[Tensor], skip: int | None = None) -> Tensor | None:
-    out = None
-    for i, t in enumerate(ts):
-        if i != skip:
-            out = t if out is None else out * t
-    return out
+def _phi(xt: Tensor, pick: list[Tensor]) -> tuple[Tensor, list[Tensor]]:
+    """Monomials ``[..., S]`` of ``xt [..., D+1]`` and their factors (one matmul per factor:
+    much cheaper than gathering the columns by index)."""
+    cols = [torch.matmul(xt, pk) for pk in pick]
+    phi = cols[0]
+    for c in cols[1:]:
+        phi = phi * c
+    return phi, cols
+
+
+def _se_part(xq: Tensor, phi: Tensor | None, fp: FusedPredictor):
+    """SE (+ MPK) terms at queries ``xq [M, D]``: ``a``, ``K alpha``, ``Q``, ``S``, ``G`` (or None).
+
+    (Splitting the particles into chunks whose ``N``-sized intermediates fit the L2 cache was
+    tried: 0.93x at N = 300, not kept.)"""
+    n, d = fp.n, fp.d
+    a = xq.unsqueeze(0) * fp.il.unsqueeze(1)  # [B, m, D]
+    ones = torch.ones(a.shape[0], a.shape[1], 1, dtype=xq.dtype, device=xq.device)
+    a_aug = torch.cat([a, ones, -0.5 * a.square().sum(-1, keepdim=True)], -1)
+    kse = torch.bmm(a_aug, fp.c_aug_t)
+    torch.clamp(kse, max=fp.log_s2, out=kse).exp_()
+    if phi is not None:
+        r = torch.matmul(phi, fp.w2).baddbmm_(kse, fp.w1)
+    else:
+        r = torch.bmm(kse, fp.w1)
+    ak = r[..., :n]
+    s = torch.bmm(kse.mul_(ak), fp.c1)  # (K_se * A) [c, 1]
+    g = None if phi is None else r[..., n + 1 : n + 1 + fp.num_mono]  # A Psi^T
+    return a, r[..., n], r[..., -(d + 1) :], s, g
 
 
 class _FusedPredict(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, xq: Tensor, fp: FusedPredictor, include_noise: bool):  # type: ignore[override]
-        m = xq.shape[0]
-        b = fp.alpha.shape[0]
-        k = kse = a = None
-        fs: list[Tensor] = []
-        ds: list[Tensor] = []
-        diag = None
-        if fp.se:
-            a = xq.unsqueeze(0) * fp.il.unsqueeze(1)  # [B, M, D]
-            ones = torch.ones(b, m, 1, dtype=xq.dtype, device=xq.device)
-            a_aug = torch.cat([a, ones, -0.5 * a.square().sum(-1, keepdim=True)], -1)
-            kse = torch.bmm(a_aug, fp.c_aug_t)
-            torch.clamp(kse, max=fp.log_s2, out=kse).exp_()
-            k = kse
-            diag = fp.s2.unsqueeze(-1).expand(b, m)
+        m, d, n = xq.shape[0], fp.d, fp.n
+        b = fp.y_std.shape[0]
+        a = q = s = phi = cols = g = None
+        quad = diag = mean = None
         if fp.poly:
-            xa = torch.cat([xq, torch.ones(m, 1, dtype=xq.dtype, device=xq.device)], 1)
-            fs = [torch.matmul(xa, t) for t in fp.x2wa_t]  # [B, M, N] each
-            ds = [
-                torch.addmm(bj.unsqueeze(0), xq.square(), wj.t()) for wj, bj in zip(fp.w, fp.bias)
-            ]
-            if k is None:
-                k = _prod(fs)
-            elif len(fs) == 2:
-                k = torch.addcmul(kse, fs[0], fs[1])
-            else:
-                k = kse + _prod(fs)
-            dp = _prod(ds).t()  # [B, M]
-            diag = dp if diag is None else diag + dp
-        mean = torch.bmm(k, fp.alpha.unsqueeze(-1)).squeeze(-1)  # [B, M]
-        ak = torch.bmm(k, fp.kinv)
-        var = diag - torch.linalg.vecdot(ak, k)
+            xt = torch.cat([xq, torch.ones(m, 1, dtype=xq.dtype, device=xq.device)], 1)
+            phi, cols = _phi(xt, fp.pick)  # [M, S], p x [M, S]
+            diag = torch.mm(phi.square(), fp.coef.t()).t()  # [B, M]
+        if fp.se:
+            a, mean, q, s, g = _se_part(xq, phi, fp)
+            quad = s[..., d]
+            if fp.poly:
+                quad = quad + torch.linalg.vecdot(g, phi)
+            s2 = fp.s2.unsqueeze(-1).expand(b, m)
+            diag = s2 if diag is None else diag + s2
+        else:
+            mean = torch.mm(phi, fp.psi_alpha.t()).t()  # [B, M]
+            g = torch.matmul(phi, fp.psi_kinv_psi)  # [B, M, S]
+            quad = torch.linalg.vecdot(g, phi)
+        var = diag - quad
         if include_noise:
             var = var + fp.noise_var.unsqueeze(-1)
         keep = var > fp.var_floor
         var = var.clamp_min(fp.var_floor)
         ctx.fp = fp
-        ctx.save_for_backward(xq, a, kse, ak, keep, *fs, *ds)
-        ctx.n_poly = len(fs)
+        ctx.save_for_backward(a, q, s, phi, g, keep, *(cols or []))
         mean = torch.addcmul(fp.y_mean.unsqueeze(-1), mean, fp.y_std.unsqueeze(-1))
         return mean.t(), (var * fp.y_var.unsqueeze(-1)).t()
 
@@ -150,32 +235,30 @@ class _FusedPredict(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, gmean: Tensor | None, gvar: Tensor | None):  # type: ignore[override]
         fp: FusedPredictor = ctx.fp
-        xq, a, kse, ak, keep, *rest = ctx.saved_tensors
-        fs, ds = rest[: ctx.n_poly], rest[ctx.n_poly :]
-        d = xq.shape[1]
-        gv = (
-            torch.zeros_like(keep, dtype=xq.dtype)
-            if gvar is None
-            else gvar.t() * fp.y_var.unsqueeze(-1) * keep
-        )  # [B, M]
-        gk = ak * (-2.0 * gv).unsqueeze(-1)
-        if gmean is not None:
-            gm = gmean.t() * fp.y_std.unsqueeze(-1)
-            gk.baddbmm_(gm.unsqueeze(-1), fp.alpha.unsqueeze(1))
-        gx_b = None
-        if kse is not None:
-            s = torch.bmm(gk * kse, fp.c1)  # [B, M, D+1]: W c and rowsum(W)
-            gx_b = (s[..., :d] - a * s[..., d:]) * fp.il.unsqueeze(1)
-        for j, x2w in enumerate(fp.x2w):
-            gf = gk * _prod(fs, skip=j) if len(fs) > 1 else gk
-            gx_b = torch.bmm(gf, x2w) if gx_b is None else gx_b.baddbmm_(gf, x2w)
-        gx = gx_b.sum(0)
-        if ds:
-            gvt = gv.t()  # [M, B]
-            acc = None
-            for j, wj in enumerate(fp.w):
-                h = gvt if len(ds) == 1 else gvt * _prod(ds, skip=j)
-                t = torch.mm(h, wj)
-                acc = t if acc is None else acc + t
-            gx = gx.addcmul_(acc, xq, value=2.0)
+        a, q, s, phi, g, keep, *cols = ctx.saved_tensors
+        d = fp.d
+        zero = torch.zeros_like(keep, dtype=fp.y_std.dtype)
+        gv = zero if gvar is None else gvar.t() * fp.y_var.unsqueeze(-1) * keep  # [B, M]
+        gm = zero if gmean is None else gmean.t() * fp.y_std.unsqueeze(-1)
+        gv2 = (-2.0 * gv).unsqueeze(-1)
+        gm1 = gm.unsqueeze(-1)
+        gx = None
+        if fp.se:
+            ga = gm1 * (q[..., :d] - a * q[..., d:]) + gv2 * (s[..., :d] - a * s[..., d:])
+            gx = (ga * fp.il.unsqueeze(1)).sum(0)  # [M, D]
+        if fp.poly:
+            # d/d phi of mean, of -quad and of the diagonal, summed over the GPs: [M, S]
+            gphi = torch.mm(gm.t(), fp.psi_alpha)
+            gphi = gphi + (gv2 * g).sum(0)
+            gphi = gphi + 2.0 * phi * torch.mm(gv.t(), fp.coef)
+            gxt = None
+            for k, pk in enumerate(fp.pick):
+                h = gphi
+                for j, c in enumerate(cols):
+                    if j != k:
+                        h = h * c
+                t = torch.mm(h, pk.t())
+                gxt = t if gxt is None else gxt + t
+            gp = gxt[:, :d]
+            gx = gp if gx is None else gx + gp
         return gx, None, None
