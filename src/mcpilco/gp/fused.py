@@ -202,7 +202,7 @@ def _se_part(xq: Tensor, phi: Tensor | None, fp: FusedPredictor):
 class _FusedPredict(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, xq: Tensor, fp: FusedPredictor, include_noise: bool):  # type: ignore[override]
-        m, d, n = xq.shape[0], fp.d, fp.n
+        m, d = xq.shape[0], fp.d
         b = fp.y_std.shape[0]
         a = q = s = phi = cols = g = None
         quad = diag = mean = None
