@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
+from torch import Tensor
 
-from mcpilco.models.dynamics import DynamicsModel
+from mcpilco.gp.fused import predict_backward, predict_forward
+from mcpilco.models.dynamics import DeltaStateModel, DynamicsModel, SpeedIntegrationModel
+from mcpilco.policies.rbf import RBFPolicy, rbf_backward, rbf_forward
 
 
 def dropout_keep(
@@ -40,6 +44,110 @@ def dropout_keep(
     return keep, 256.0 / (256 - thr)
 
 
+class FusedStep:
+    """One time step of an RBF policy on a GP model with a fused predictor, as one graph node.
+
+    ``x -> (x_next, u)``: state features (sin/cos of the angles), the policy, the GP prediction
+    at ``[features, u]``, the reparameterised sample and the integration, with a hand-written
+    backward that chains the policy's and the GP's (:func:`mcpilco.policies.rbf.rbf_backward`,
+    :func:`mcpilco.gp.fused.predict_backward`). Per time step that is two Python functions and
+    about 100 tensor operations instead of about 20 graph nodes and 250 operations, and the
+    features are computed once for policy and model. Build with :meth:`build`, which returns
+    ``None`` when the pair does not qualify (then the rollout calls policy and model as usual).
+    ``tests/test_rollout.py`` checks states and gradients against that path.
+    """
+
+    def __init__(self, model: DynamicsModel, policy: RBFPolicy) -> None:
+        assert model.posterior is not None and model.posterior._fused is not None
+        self.fp = model.posterior._fused
+        self.policy = policy
+        spec = model.spec
+        dt, dev = model.dtype, model.device
+        eye = torch.eye(spec.dim, dtype=dt, device=dev)
+        self.angles = bool(spec.angles)
+        self.p_lin = eye[list(spec._non_angles)].t().contiguous()  # [dx, nl]
+        self.p_ang = eye[list(spec.angles)].t().contiguous()  # [dx, na]
+        self.num_lin = len(spec._non_angles)
+        self.num_features = spec.feature_dim
+        a, b = model.integration_matrices()
+        self.a_t, self.b_t = a.t().contiguous(), b.t().contiguous()
+        self.a, self.b = a, b
+
+    @classmethod
+    def build(cls, model: DynamicsModel, policy: Any, dtype: torch.dtype) -> FusedStep | None:
+        post = model.posterior
+        if (
+            type(policy) is not RBFPolicy
+            or type(model) not in (DeltaStateModel, SpeedIntegrationModel)
+            or post is None
+            or post._fused is None
+            or not post.fused
+            or policy.spec != model.spec
+            or not (model.dtype == post._fused.dtype == policy.centres.dtype == dtype)
+        ):
+            return None
+        return cls(model, policy)
+
+    def __call__(
+        self, x: Tensor, keep: Tensor | None, scale: float, eps: Tensor | None
+    ) -> tuple[Tensor, Tensor]:
+        pol = self.policy
+        mask = None if keep is None else keep.view(torch.uint8)
+        return _FusedStepFn.apply(
+            x, pol.log_lengthscales, pol.centres, pol.weights, self, mask, scale, eps
+        )
+
+
+class _FusedStepFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, log_l, centres, weights, st: FusedStep, mask, scale, eps):  # type: ignore[override]
+        if st.angles:
+            xa = torch.mm(x, st.p_ang)
+            sa, ca = torch.sin(xa), torch.cos(xa)
+            f = torch.cat([torch.mm(x, st.p_lin), sa, ca], 1)
+        else:
+            sa = ca = None
+            f = x
+        u, rbf_saved = rbf_forward(f, log_l, centres, weights, st.policy.u_max, mask, scale)
+        mean, var, gp_saved = predict_forward(torch.cat([f, u], 1), st.fp, True)
+        sd = None
+        if eps is None:
+            d = mean
+        else:
+            sd = var.sqrt()
+            d = torch.addcmul(mean, sd, eps)
+        x_next = torch.mm(x, st.a_t).addmm_(d, st.b_t)
+        ctx.st, ctx.scale = st, scale
+        ctx.n_rbf = len(rbf_saved)
+        ctx.save_for_backward(sa, ca, sd, eps, *rbf_saved, *gp_saved)
+        return x_next, u
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_xn, g_u):  # type: ignore[override]
+        st: FusedStep = ctx.st
+        sa, ca, sd, eps, *rest = ctx.saved_tensors
+        rbf_saved, gp_saved = rest[: ctx.n_rbf], rest[ctx.n_rbf :]
+        if g_xn is None:
+            g_xn = torch.zeros_like(rbf_saved[0][:, :1]).expand(-1, st.a.shape[0])
+        g_x = torch.mm(g_xn, st.a)
+        g_d = torch.mm(g_xn, st.b)
+        g_var = None if eps is None else g_d * eps * (0.5 / sd)
+        g_q = predict_backward(st.fp, gp_saved, g_d, g_var)
+        nf = st.num_features
+        g_pol = g_q[:, nf:] if g_u is None else g_q[:, nf:] + g_u
+        g_f, g_logl, g_c, g_w = rbf_backward(rbf_saved, ctx.scale, g_pol)
+        g_f = g_f + g_q[:, :nf]
+        if st.angles:
+            nl = st.num_lin
+            na = sa.shape[1]
+            g_a = g_f[:, nl : nl + na] * ca - g_f[:, nl + na :] * sa
+            g_x = g_x.addmm_(g_f[:, :nl], st.p_lin.t()).addmm_(g_a, st.p_ang.t())
+        else:
+            g_x = g_x + g_f
+        return g_x, g_logl, g_c, g_w, None, None, None, None
+
+
 def rollout(
     model: DynamicsModel,
     policy: torch.nn.Module,
@@ -48,6 +156,7 @@ def rollout(
     generator: torch.Generator,
     dropout: float = 0.0,
     sample: bool = True,
+    fused: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Propagate M particles for ``steps`` steps with reparameterised GP samples.
 
@@ -66,6 +175,8 @@ def rollout(
         generator: Source of the sampling noise and dropout masks.
         dropout: Probability of dropping each basis activation (0 disables dropout).
         sample: ``False`` propagates the predictive mean (no sampling noise).
+        fused: Take each time step as one :class:`FusedStep` node where the policy and model
+            qualify (same numbers; ``False`` calls policy and model separately).
 
     Returns:
         ``states [T+1, M, dx]`` and ``inputs [T, M, du]``.
@@ -83,7 +194,15 @@ def rollout(
     xs, us = [x0], []
     x = x0
     timed = bool(getattr(policy, "time_varying", False))
+    step = FusedStep.build(model, policy, x0.dtype) if fused and not timed else None
     for t in range(steps):
+        if step is not None:
+            keep = None if masks is None else masks[0][t]
+            scale = 1.0 if masks is None else masks[1]
+            x, u = step(x, keep, scale, None if eps is None else eps[t])
+            xs.append(x)
+            us.append(u)
+            continue
         kw = {"t": t} if timed else {}
         u = policy(x, **kw) if masks is None else policy(x, masks[0][t], masks[1], **kw)
         x = model.step(x, u, None if eps is None else eps[t])

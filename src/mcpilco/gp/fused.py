@@ -199,66 +199,80 @@ def _se_part(xq: Tensor, phi: Tensor | None, fp: FusedPredictor):
     return a, r[..., n], r[..., -(d + 1) :], s, g
 
 
+def predict_forward(
+    xq: Tensor, fp: FusedPredictor, include_noise: bool
+) -> tuple[Tensor, Tensor, tuple]:
+    """``mean [M, B]``, ``var [M, B]`` and the tensors :func:`predict_backward` needs."""
+    m, d = xq.shape[0], fp.d
+    b = fp.y_std.shape[0]
+    a = q = s = phi = g = None
+    cols: list[Tensor] = []
+    diag = None
+    if fp.poly:
+        xt = torch.cat([xq, torch.ones(m, 1, dtype=xq.dtype, device=xq.device)], 1)
+        phi, cols = _phi(xt, fp.pick)  # [M, S], p x [M, S]
+        diag = torch.mm(phi.square(), fp.coef.t()).t()  # [B, M]
+    if fp.se:
+        a, mean, q, s, g = _se_part(xq, phi, fp)
+        quad = s[..., d]
+        if fp.poly:
+            quad = quad + torch.linalg.vecdot(g, phi)
+        s2 = fp.s2.unsqueeze(-1).expand(b, m)
+        diag = s2 if diag is None else diag + s2
+    else:
+        mean = torch.mm(phi, fp.psi_alpha.t()).t()  # [B, M]
+        g = torch.matmul(phi, fp.psi_kinv_psi)  # [B, M, S]
+        quad = torch.linalg.vecdot(g, phi)
+    var = diag - quad
+    if include_noise:
+        var = var + fp.noise_var.unsqueeze(-1)
+    keep = var > fp.var_floor
+    var = var.clamp_min(fp.var_floor)
+    mean = torch.addcmul(fp.y_mean.unsqueeze(-1), mean, fp.y_std.unsqueeze(-1))
+    return mean.t(), (var * fp.y_var.unsqueeze(-1)).t(), (a, q, s, phi, g, keep, *cols)
+
+
+def predict_backward(
+    fp: FusedPredictor, saved: tuple, gmean: Tensor | None, gvar: Tensor | None
+) -> Tensor:
+    """Gradient ``[M, D]`` with respect to the queries, from those of the mean and variance."""
+    a, q, s, phi, g, keep, *cols = saved
+    d = fp.d
+    zero = torch.zeros_like(keep, dtype=fp.y_std.dtype) if gvar is None or gmean is None else None
+    gv = zero if gvar is None else gvar.t() * fp.y_var.unsqueeze(-1) * keep  # [B, M]
+    gm = zero if gmean is None else gmean.t() * fp.y_std.unsqueeze(-1)
+    gv2 = (-2.0 * gv).unsqueeze(-1)
+    gx = None
+    if fp.se:
+        ga = gm.unsqueeze(-1) * (q[..., :d] - a * q[..., d:]) + gv2 * (s[..., :d] - a * s[..., d:])
+        gx = (ga * fp.il.unsqueeze(1)).sum(0)  # [M, D]
+    if fp.poly:
+        # d/d phi of mean, of -quad and of the diagonal, summed over the GPs: [M, S]
+        gphi = torch.mm(gm.t(), fp.psi_alpha)
+        gphi = gphi + (gv2 * g).sum(0)
+        gphi = gphi + 2.0 * phi * torch.mm(gv.t(), fp.coef)
+        gxt = None
+        for k, pk in enumerate(fp.pick):
+            h = gphi
+            for j, c in enumerate(cols):
+                if j != k:
+                    h = h * c
+            t = torch.mm(h, pk.t())
+            gxt = t if gxt is None else gxt + t
+        gp = gxt[:, :d]
+        gx = gp if gx is None else gx + gp
+    return gx
+
+
 class _FusedPredict(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, xq: Tensor, fp: FusedPredictor, include_noise: bool):  # type: ignore[override]
-        m, d = xq.shape[0], fp.d
-        b = fp.y_std.shape[0]
-        a = q = s = phi = cols = g = None
-        quad = diag = mean = None
-        if fp.poly:
-            xt = torch.cat([xq, torch.ones(m, 1, dtype=xq.dtype, device=xq.device)], 1)
-            phi, cols = _phi(xt, fp.pick)  # [M, S], p x [M, S]
-            diag = torch.mm(phi.square(), fp.coef.t()).t()  # [B, M]
-        if fp.se:
-            a, mean, q, s, g = _se_part(xq, phi, fp)
-            quad = s[..., d]
-            if fp.poly:
-                quad = quad + torch.linalg.vecdot(g, phi)
-            s2 = fp.s2.unsqueeze(-1).expand(b, m)
-            diag = s2 if diag is None else diag + s2
-        else:
-            mean = torch.mm(phi, fp.psi_alpha.t()).t()  # [B, M]
-            g = torch.matmul(phi, fp.psi_kinv_psi)  # [B, M, S]
-            quad = torch.linalg.vecdot(g, phi)
-        var = diag - quad
-        if include_noise:
-            var = var + fp.noise_var.unsqueeze(-1)
-        keep = var > fp.var_floor
-        var = var.clamp_min(fp.var_floor)
+        mean, var, saved = predict_forward(xq, fp, include_noise)
         ctx.fp = fp
-        ctx.save_for_backward(a, q, s, phi, g, keep, *(cols or []))
-        mean = torch.addcmul(fp.y_mean.unsqueeze(-1), mean, fp.y_std.unsqueeze(-1))
-        return mean.t(), (var * fp.y_var.unsqueeze(-1)).t()
+        ctx.save_for_backward(*saved)
+        return mean, var
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, gmean: Tensor | None, gvar: Tensor | None):  # type: ignore[override]
-        fp: FusedPredictor = ctx.fp
-        a, q, s, phi, g, keep, *cols = ctx.saved_tensors
-        d = fp.d
-        zero = torch.zeros_like(keep, dtype=fp.y_std.dtype)
-        gv = zero if gvar is None else gvar.t() * fp.y_var.unsqueeze(-1) * keep  # [B, M]
-        gm = zero if gmean is None else gmean.t() * fp.y_std.unsqueeze(-1)
-        gv2 = (-2.0 * gv).unsqueeze(-1)
-        gm1 = gm.unsqueeze(-1)
-        gx = None
-        if fp.se:
-            ga = gm1 * (q[..., :d] - a * q[..., d:]) + gv2 * (s[..., :d] - a * s[..., d:])
-            gx = (ga * fp.il.unsqueeze(1)).sum(0)  # [M, D]
-        if fp.poly:
-            # d/d phi of mean, of -quad and of the diagonal, summed over the GPs: [M, S]
-            gphi = torch.mm(gm.t(), fp.psi_alpha)
-            gphi = gphi + (gv2 * g).sum(0)
-            gphi = gphi + 2.0 * phi * torch.mm(gv.t(), fp.coef)
-            gxt = None
-            for k, pk in enumerate(fp.pick):
-                h = gphi
-                for j, c in enumerate(cols):
-                    if j != k:
-                        h = h * c
-                t = torch.mm(h, pk.t())
-                gxt = t if gxt is None else gxt + t
-            gp = gxt[:, :d]
-            gx = gp if gx is None else gx + gp
-        return gx, None, None
+        return predict_backward(ctx.fp, ctx.saved_tensors, gmean, gvar), None, None

@@ -148,6 +148,10 @@ class DynamicsModel:
         """Next state from the current state ``[M, dx]`` and GP outputs ``[M, num_outputs]``."""
         raise NotImplementedError
 
+    def integration_matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``A [dx, dx]``, ``B [dx, num_outputs]`` with ``integrate(x, d) = x A^T + d B^T``."""
+        raise NotImplementedError
+
     # -- data and fitting -----------------------------------------------------------------
     def dataset(
         self, trajectories: Sequence[tuple[np.ndarray, np.ndarray]]
@@ -308,6 +312,10 @@ class DeltaStateModel(DynamicsModel):
     def integrate(self, x: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
         return x + d
 
+    def integration_matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
+        eye = torch.eye(self.spec.dim, dtype=self.dtype, device=self.device)
+        return eye, eye.clone()
+
 
 class SpeedIntegrationModel(DynamicsModel):
     """One GP per velocity predicting its change; positions integrated from the velocities."""
@@ -343,6 +351,16 @@ class SpeedIntegrationModel(DynamicsModel):
         q_next = torch.add(q, dq + 0.5 * d, alpha=self.dt)
         out = torch.cat([q_next, dq_next], dim=-1)
         return out if self._ordered else out[..., self._inverse]
+
+    def integration_matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
+        dx = self.spec.dim
+        a = torch.eye(dx, dtype=self.dtype, device=self.device)
+        b = torch.zeros(dx, len(self._dq), dtype=self.dtype, device=self.device)
+        for j, (q, dq) in enumerate(zip(self._q, self._dq)):
+            a[q, dq] = self.dt
+            b[q, j] = 0.5 * self.dt
+            b[dq, j] = 1.0
+        return a, b
 
 
 MODELS: dict[str, type[DynamicsModel]] = {

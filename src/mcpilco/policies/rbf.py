@@ -64,45 +64,55 @@ class _RBFFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, f, log_l, centres, weights, u_max, mask, scale):  # type: ignore[override]
-        inv = torch.exp(-log_l)
-        z = f * inv
-        cz = centres * inv
-        ones_z = torch.ones_like(z[:, :1])
-        ones_c = torch.ones_like(cz[:, :1])
-        za = torch.cat([z, ones_z, -0.5 * (z * z).sum(-1, keepdim=True)], 1)
-        ca = torch.cat([cz, -0.5 * (cz * cz).sum(-1, keepdim=True), ones_c], 1)
-        p = torch.mm(za, ca.t()).exp_()
-        if mask is not None:
-            p.mul_(mask)
-        w_eff = weights * scale
-        su = torch.tanh(torch.mm(p, w_eff) / u_max)
+        u, saved = rbf_forward(f, log_l, centres, weights, u_max, mask, scale)
         ctx.scale = scale
-        ctx.save_for_backward(
-            f, inv, torch.cat([z, ones_z], 1), torch.cat([cz, ones_c], 1), w_eff, p, su
-        )
-        return u_max * su
+        ctx.save_for_backward(*saved)
+        return u
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gu):  # type: ignore[override]
-        f, inv, z1, c1, w_eff, p, su = ctx.saved_tensors
-        m, k1 = z1.shape  # k1 = F + 1
-        du = w_eff.shape[1]
-        ga = gu * (1.0 - su * su)  # [M, du]
-        # R = [W'_k [c', 1] for k]: [nb, du (F+1)]; P R gives g_E [c', 1] per input k.
-        r = (w_eff.unsqueeze(-1) * c1.unsqueeze(1)).reshape(-1, du * k1)
-        s1 = (torch.mm(p, r).view(m, du, k1) * ga.unsqueeze(-1)).sum(1)  # [M, F+1]
-        # G = [g_a, g_a[:, k] [z, 1] for k]: [M, du + du (F+1)]; P^T G gives g_W' and the rest.
-        g = torch.cat([ga, (ga.unsqueeze(-1) * z1.unsqueeze(1)).reshape(m, du * k1)], 1)
-        v = torch.mm(p.t(), g)
-        gw = v[:, :du] * ctx.scale
-        s2 = (v[:, du:].view(-1, du, k1) * w_eff.unsqueeze(-1)).sum(1)  # [nb, F+1]
-        z, cz = z1[:, :-1], c1[:, :-1]
-        gz = s1[:, :-1] - z * s1[:, -1:]
-        gcz = s2[:, :-1] - cz * s2[:, -1:]
-        gf = gz * inv
-        ginv = (gz * f).sum(0) + (gcz * (cz / inv)).sum(0)
-        return gf, -ginv * inv, gcz * inv, gw, None, None, None
+        return (*rbf_backward(ctx.saved_tensors, ctx.scale, gu), None, None, None)
+
+
+def rbf_forward(f, log_l, centres, weights, u_max, mask, scale):
+    """Forward of :class:`_RBFFunction`: ``u`` and the tensors :func:`rbf_backward` needs."""
+    inv = torch.exp(-log_l)
+    z = f * inv
+    cz = centres * inv
+    ones_z = torch.ones_like(z[:, :1])
+    ones_c = torch.ones_like(cz[:, :1])
+    za = torch.cat([z, ones_z, -0.5 * (z * z).sum(-1, keepdim=True)], 1)
+    ca = torch.cat([cz, -0.5 * (cz * cz).sum(-1, keepdim=True), ones_c], 1)
+    p = torch.mm(za, ca.t()).exp_()
+    if mask is not None:
+        p.mul_(mask)
+    w_eff = weights * scale
+    su = torch.tanh(torch.mm(p, w_eff) / u_max)
+    saved = (f, inv, torch.cat([z, ones_z], 1), torch.cat([cz, ones_c], 1), w_eff, p, su)
+    return u_max * su, saved
+
+
+def rbf_backward(saved, scale, gu):
+    """Gradients with respect to ``f``, ``log_l``, ``centres`` and ``weights``."""
+    f, inv, z1, c1, w_eff, p, su = saved
+    m, k1 = z1.shape  # k1 = F + 1
+    du = w_eff.shape[1]
+    ga = gu * (1.0 - su * su)  # [M, du]
+    # R = [W'_k [c', 1] for k]: [nb, du (F+1)]; P R gives g_E [c', 1] per input k.
+    r = (w_eff.unsqueeze(-1) * c1.unsqueeze(1)).reshape(-1, du * k1)
+    s1 = (torch.mm(p, r).view(m, du, k1) * ga.unsqueeze(-1)).sum(1)  # [M, F+1]
+    # G = [g_a, g_a[:, k] [z, 1] for k]: [M, du + du (F+1)]; P^T G gives g_W' and the rest.
+    g = torch.cat([ga, (ga.unsqueeze(-1) * z1.unsqueeze(1)).reshape(m, du * k1)], 1)
+    v = torch.mm(p.t(), g)
+    gw = v[:, :du] * scale
+    s2 = (v[:, du:].view(-1, du, k1) * w_eff.unsqueeze(-1)).sum(1)  # [nb, F+1]
+    z, cz = z1[:, :-1], c1[:, :-1]
+    gz = s1[:, :-1] - z * s1[:, -1:]
+    gcz = s2[:, :-1] - cz * s2[:, -1:]
+    gf = gz * inv
+    ginv = (gz * f).sum(0) + (gcz * (cz / inv)).sum(0)
+    return gf, -ginv * inv, gcz * inv, gw
 
 
 class RBFPolicy(torch.nn.Module):

@@ -1,0 +1,97 @@
+"""The fused rollout time step (:class:`mcpilco.rollout.FusedStep`) against calling the policy and
+the model separately: same states, inputs and policy gradients."""
+
+import numpy as np
+import pytest
+import torch
+
+from mcpilco.config import ModelConfig
+from mcpilco.models import DeltaStateModel, SpeedIntegrationModel, make_kernel_factory
+from mcpilco.policies import RBFPolicy
+from mcpilco.policies.exploration import RandomPolicy
+from mcpilco.rollout import FusedStep, rollout
+from mcpilco.spec import StateSpec
+from mcpilco.systems import make_system, run_episode
+
+CARTPOLE = StateSpec(
+    ("p", "theta", "dp", "dtheta"), angles=(1,), positions=(0, 1), velocities=(2, 3)
+)
+# The same states seen as plain positions and velocities (no sin/cos features), and a state
+# order that is not positions-then-velocities.
+NO_ANGLES = StateSpec(("p", "theta", "dp", "dtheta"), positions=(0, 1), velocities=(2, 3))
+SHUFFLED = StateSpec(
+    ("dtheta", "p", "theta", "dp"), angles=(2,), positions=(1, 2), velocities=(3, 0)
+)
+
+
+def _data(order=(0, 1, 2, 3), du=1):
+    rng = np.random.default_rng(3)
+    if du > 1:  # smooth random trajectories: the GP does not care about the physics
+        return [
+            (np.cumsum(0.1 * rng.standard_normal((26, 4)), 0), rng.uniform(-1, 1, (25, du)))
+            for _ in range(2)
+        ]
+    system = make_system("cartpole")
+    trajs = [run_episode(system, RandomPolicy(system.u_max, rng), 25, rng) for _ in range(2)]
+    return [(t.states[:, list(order)], t.inputs) for t in trajs]
+
+
+def _setup(model_cls, spec, kernel, dtype, order=(0, 1, 2, 3), du=1):
+    model = model_cls(
+        spec,
+        du,
+        0.05,
+        make_kernel_factory(kernel),
+        ModelConfig(fit_iterations=30, fit_lr=0.05, sod=False),
+        dtype=dtype,
+    )
+    model.fit(_data(order, du))
+    g = torch.Generator().manual_seed(1)
+    policy = RBFPolicy(spec, du, 10.0, num_basis=30, generator=g, dtype=dtype)
+    return model, policy
+
+
+def _run(model, policy, fused, dtype, dropout, sample):
+    g = torch.Generator().manual_seed(7)
+    x0 = 0.1 * torch.randn(40, 4, generator=g, dtype=dtype)
+    policy.zero_grad()
+    states, inputs = rollout(model, policy, x0, 12, g, dropout=dropout, sample=sample, fused=fused)
+    # A cost on states and inputs, so that gradients enter through both outputs of a step.
+    (states.square().sum() + 0.1 * inputs.square().sum()).backward()
+    grads = [p.grad.clone() for p in policy.parameters()]
+    return [states.detach(), inputs.detach(), *grads]
+
+
+@pytest.mark.parametrize(
+    "model_cls, spec, kernel, order, du",
+    [
+        (SpeedIntegrationModel, CARTPOLE, "se+poly", (0, 1, 2, 3), 1),
+        (SpeedIntegrationModel, SHUFFLED, "se", (3, 0, 1, 2), 1),
+        (DeltaStateModel, NO_ANGLES, "poly", (0, 1, 2, 3), 1),
+        (SpeedIntegrationModel, CARTPOLE, "se+poly", (0, 1, 2, 3), 2),
+    ],
+)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("dropout, sample", [(0.25, True), (0.0, True), (0.0, False)])
+def test_fused_step_equals_separate_calls(
+    model_cls, spec, kernel, order, du, dtype, dropout, sample
+):
+    model, policy = _setup(model_cls, spec, kernel, dtype, order, du)
+    assert FusedStep.build(model, policy, dtype) is not None
+    fused = _run(model, policy, True, dtype, dropout, sample)
+    plain = _run(model, policy, False, dtype, dropout, sample)
+    # float32: the paths round differently (x A^T + d B^T against q + dt (dq + d/2)), and the
+    # sampled rollout amplifies that over the steps (up to about 6e-4 seen here)
+    tol = {"rtol": 1e-9, "atol": 1e-10} if dtype == torch.float64 else {"rtol": 1e-2, "atol": 2e-3}
+    for a, b in zip(fused, plain):
+        torch.testing.assert_close(a, b, **tol)
+
+
+def test_fused_step_only_where_it_applies():
+    model, policy = _setup(SpeedIntegrationModel, CARTPOLE, "se+poly", torch.float64)
+    assert FusedStep.build(model, policy, torch.float32) is None  # particles of another dtype
+    model.posterior.fused = False
+    assert FusedStep.build(model, policy, torch.float64) is None
+    model.posterior.fused = True
+    other = RBFPolicy(NO_ANGLES, 1, 10.0, num_basis=30)  # features differ from the model's
+    assert FusedStep.build(model, other, torch.float64) is None
