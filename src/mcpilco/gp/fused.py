@@ -102,7 +102,7 @@ class FusedPredictor:
                 w = torch.cat([poly.weight, poly.bias.unsqueeze(-1)], -1).detach()  # [p, B, D+1]
                 vals = torch.ones(b, perms.shape[0], dtype=w.dtype, device=w.device)
                 for j in range(poly.degree):
-                    vals = vals * w[j][:, perms[:, j]]
+                    vals = vals * w[j][:, perms[:, j].to(w.device)]
                 coef = torch.zeros(b, self.num_mono, dtype=w.dtype, device=w.device)
                 self.coef = coef.index_add_(1, owner.to(w.device), vals)  # [B, S]
                 # selection matrices [D+1, S]: x~ @ pick[k] is the k-th factor of every monomial
