@@ -11,7 +11,7 @@ consecutive steps, and at least ``min_steps`` steps have been taken, the learnin
 has sat there for ``n_s`` steps, stop as soon as the mean cost of the last ``n_s // 4`` steps is
 less than ``floor_stop_tol`` (relative) below the mean of the same number of steps ``n_s`` steps
 earlier. On the reference cart-pole the last stage (floor learning rate, no dropout) took 61 % of
-all optimisation steps for a median 0.9 % lower predicted cost, but in 4 of 49 optimisations
+all optimisation steps for a median 0.9 % lower predicted cost, but in 4 of 50 optimisations
 the cost kept falling late (see benchmarks/README.md).
 
 A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries``
