@@ -50,10 +50,11 @@ class FusedStep:
     ``x -> (x_next, u)``: state features (sin/cos of the angles), the policy, the GP prediction
     at ``[features, u]``, the reparameterised sample and the integration, with a hand-written
     backward that chains the policy's and the GP's (:func:`mcpilco.policies.rbf.rbf_backward`,
-    :func:`mcpilco.gp.fused.predict_backward`). Per time step that is two Python functions and
-    about 100 tensor operations instead of about 20 graph nodes and 250 operations, and the
-    features are computed once for policy and model. Build with :meth:`build`, which returns
-    ``None`` when the pair does not qualify (then the rollout calls policy and model as usual).
+    :func:`mcpilco.gp.fused.predict_backward`). Per time step (forward and backward) that is two
+    Python functions and about 210 dispatched tensor operations instead of about 20 graph nodes
+    and 250 operations, and the features are computed once for policy and model. Build with
+    :meth:`build`, which returns ``None`` when the pair does not qualify (then the rollout calls
+    policy and model as usual).
     ``tests/test_rollout.py`` checks states and gradients against that path.
     """
 
@@ -69,9 +70,7 @@ class FusedStep:
         self.p_ang = eye[list(spec.angles)].t().contiguous()  # [dx, na]
         self.num_lin = len(spec._non_angles)
         self.num_features = spec.feature_dim
-        a, b = model.integration_matrices()
-        self.a_t, self.b_t = a.t().contiguous(), b.t().contiguous()
-        self.a, self.b = a, b
+        self.a, self.b = model.integration_matrices()  # x_next = x A^T + d B^T
 
     @classmethod
     def build(cls, model: DynamicsModel, policy: Any, dtype: torch.dtype) -> FusedStep | None:
@@ -116,7 +115,7 @@ class _FusedStepFn(torch.autograd.Function):
         else:
             sd = var.sqrt()
             d = torch.addcmul(mean, sd, eps)
-        x_next = torch.mm(x, st.a_t).addmm_(d, st.b_t)
+        x_next = torch.mm(x, st.a.t()).addmm_(d, st.b.t())
         ctx.st, ctx.scale = st, scale
         ctx.n_rbf = len(rbf_saved)
         ctx.save_for_backward(sa, ca, sd, eps, *rbf_saved, *gp_saved)
@@ -129,7 +128,8 @@ class _FusedStepFn(torch.autograd.Function):
         sa, ca, sd, eps, *rest = ctx.saved_tensors
         rbf_saved, gp_saved = rest[: ctx.n_rbf], rest[ctx.n_rbf :]
         if g_xn is None:
-            g_xn = torch.zeros_like(rbf_saved[0][:, :1]).expand(-1, st.a.shape[0])
+            m = rbf_saved[0].shape[0]  # f [M, F]
+            g_xn = torch.zeros(m, st.a.shape[0], dtype=st.a.dtype, device=st.a.device)
         g_x = torch.mm(g_xn, st.a)
         g_d = torch.mm(g_xn, st.b)
         g_var = None if eps is None else g_d * eps * (0.5 / sd)
