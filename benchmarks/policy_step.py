@@ -63,11 +63,6 @@ def stepper(algo):
     return step
 
 
-def time_step(algo, repeats: int, warmup: int = 2) -> list[float]:
-    step = stepper(algo)
-    return [t for i, t in enumerate(step() for _ in range(warmup + repeats)) if i >= warmup]
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="few repeats, N = 60 only")

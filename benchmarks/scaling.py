@@ -4,7 +4,8 @@
 
 Grid: M in {100, 200, 400, 800, 1600, 3200} at N = 60, and N in {30, 60, 150, 300, 600} at
 M = 400 (reference cart-pole otherwise: T = 60, 200 basis functions, dropout 0.25, float64, one
-thread). Fits log(time) = a + b log(size) on each sweep and reports the growth exponent b.
+thread), all points stepped round robin. Fits log(time) = a + b log(size) on each sweep and
+reports the growth exponent b.
 Writes benchmarks/results/scaling.json and scaling.png.
 """
 
@@ -19,16 +20,27 @@ import numpy as np
 import torch
 
 from common import cartpole_setup, commit, machine
-from policy_step import time_step
+from policy_step import stepper
 
 HERE = Path(__file__).resolve().parent
 
 
-def measure(n: int, m: int, repeats: int) -> float:
+def measure(configs: list[tuple[int, int]], repeats: int) -> list[float]:
+    """Median seconds per step for each ``(N, M)``, the configurations stepped round robin (so
+    that the wandering speed of a shared machine affects every point alike)."""
     with tempfile.TemporaryDirectory() as tmp:
-        algo = cartpole_setup(n, torch.float64, tmp + "/run", fit_iterations=50)
-        algo.cfg.optim.particles = m
-        return float(np.median(time_step(algo, repeats, warmup=1)))
+        steps = []
+        for i, (n, m) in enumerate(configs):
+            algo = cartpole_setup(n, torch.float64, f"{tmp}/run{i}", fit_iterations=50)
+            algo.cfg.optim.particles = m
+            steps.append(stepper(algo))
+        times: list[list[float]] = [[] for _ in configs]
+        for r in range(1 + repeats):
+            for i, step in enumerate(steps):
+                t = step()
+                if r >= 1:
+                    times[i].append(t)
+    return [float(np.median(t)) for t in times]
 
 
 def exponent(sizes: list[int], times: list[float]) -> float:
@@ -47,10 +59,11 @@ def main() -> None:
         plot(res, HERE / "results" / "scaling.png")
         return
     torch.set_num_threads(1)
-    by_m = [measure(60, m, args.repeats) for m in args.particles]
+    configs = [(60, m) for m in args.particles] + [(n, 400) for n in args.points]
+    times = measure(configs, args.repeats)
+    by_m, by_n = times[: len(args.particles)], times[len(args.particles) :]
     for m, t in zip(args.particles, by_m):
         print(f"M={m:5d} N=60: {t:.4f} s/step", flush=True)
-    by_n = [measure(n, 400, args.repeats) for n in args.points]
     for n, t in zip(args.points, by_n):
         print(f"M=400 N={n:4d}: {t:.4f} s/step", flush=True)
     # Exponents over the upper half of each range, where per-call overhead matters least.
