@@ -3,7 +3,8 @@
 For the kernels of the dynamics models (``SE``, ``MPK`` or ``SE + MPK``) the predictive mean
 and variance of all B GPs at M shared query points, and their gradient with respect to the
 queries, are computed by :class:`_FusedPredict` with a hand-written backward. Everything the
-backward needs is reduced to ``M x (D + P)``-sized terms in the forward, so no ``B x M x N``
+backward needs is reduced to ``B x M x (D + S)``-sized terms in the forward (S monomials,
+below), so no ``B x M x N``
 tensor is kept for the backward (the generic path keeps several per call, and at every time
 step of a rollout they are written to and read back from memory), and the forward makes six
 passes over ``B x M x N`` data instead of about thirty for forward and backward together.
