@@ -63,6 +63,21 @@ def stepper(algo):
     return step
 
 
+def round_robin(steps: list, repeats: int, warmup: int, between=None) -> list[list[float]]:
+    """Seconds of ``repeats`` calls of every stepper, taken one call each per round after
+    ``warmup`` rounds, so that the drifting speed of a shared machine affects all alike;
+    ``between(round)`` runs after every round."""
+    times: list[list[float]] = [[] for _ in steps]
+    for r in range(warmup + repeats):
+        for i, step in enumerate(steps):
+            t = step()
+            if r >= warmup:
+                times[i].append(t)
+        if between is not None:
+            between(r)
+    return times
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="few repeats, N = 60 only")
@@ -82,19 +97,17 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             algos = {n: cartpole_setup(n, dtype, f"{tmp}/run{n}") for n in points}
             steps = {n: stepper(a) for n, a in algos.items()}
-            times: dict[int, list[float]] = {n: [] for n in points}
-            # Round robin over N, so that the wandering speed of this shared machine (the GEMM
-            # rate alone moved between 50 and 80 GFLOP/s float64 within minutes) affects every
-            # N alike; the GEMM rate is measured between rounds and its best figure is the bound.
-            rate = gemm_rate(dtype)
-            for r in range(2 + repeats):
-                for n in points:
-                    t = steps[n]()
-                    if r >= 2:
-                        times[n].append(t)
+            # Round robin over N (the GEMM rate alone moved between 50 and 80 GFLOP/s float64
+            # within minutes on this shared machine); the GEMM rate is measured between rounds
+            # and its best figure is the bound.
+            rates_seen = [gemm_rate(dtype)]
+
+            def measure_rate(r: int, seen: list = rates_seen, dt: torch.dtype = dtype) -> None:
                 if r % 4 == 3:
-                    rate = max(rate, gemm_rate(dtype))
-            rates[dname] = rate = max(rate, gemm_rate(dtype))
+                    seen.append(gemm_rate(dt))
+
+            times = dict(zip(points, round_robin(list(steps.values()), repeats, 2, measure_rate)))
+            rates[dname] = rate = max(*rates_seen, gemm_rate(dtype))
             if args.profile:
                 from torch.profiler import ProfilerActivity, profile
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from common import cartpole_setup, commit, machine
-from policy_step import stepper
+from policy_step import round_robin, stepper
 
 HERE = Path(__file__).resolve().parent
 
@@ -34,12 +34,7 @@ def measure(configs: list[tuple[int, int]], repeats: int) -> list[float]:
             algo = cartpole_setup(n, torch.float64, f"{tmp}/run{i}", fit_iterations=50)
             algo.cfg.optim.particles = m
             steps.append(stepper(algo))
-        times: list[list[float]] = [[] for _ in configs]
-        for r in range(1 + repeats):
-            for i, step in enumerate(steps):
-                t = step()
-                if r >= 1:
-                    times[i].append(t)
+        times = round_robin(steps, repeats, warmup=1)
     return [float(np.median(t)) for t in times]
 
 

@@ -196,16 +196,14 @@ def rollout(
     timed = bool(getattr(policy, "time_varying", False))
     step = FusedStep.build(model, policy, x0.dtype) if fused and not timed else None
     for t in range(steps):
+        e = None if eps is None else eps[t]
         if step is not None:
             keep = None if masks is None else masks[0][t]
-            scale = 1.0 if masks is None else masks[1]
-            x, u = step(x, keep, scale, None if eps is None else eps[t])
-            xs.append(x)
-            us.append(u)
-            continue
-        kw = {"t": t} if timed else {}
-        u = policy(x, **kw) if masks is None else policy(x, masks[0][t], masks[1], **kw)
-        x = model.step(x, u, None if eps is None else eps[t])
+            x, u = step(x, keep, 1.0 if masks is None else masks[1], e)
+        else:
+            kw = {"t": t} if timed else {}
+            u = policy(x, **kw) if masks is None else policy(x, masks[0][t], masks[1], **kw)
+            x = model.step(x, u, e)
         xs.append(x)
         us.append(u)
     return torch.stack(xs), torch.stack(us)
