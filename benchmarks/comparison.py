@@ -8,7 +8,10 @@ MC-PILCO, PILCO and Black-DROPS.
 
 Each preset (``--presets``; default ``cartpole``, ``cartpole-pilco``, ``cartpole-blackdrops``)
 runs over the seeds through :func:`mcpilco.sweep.sweep` (one process and one torch thread per
-seed, resumable: run it again after an interruption), into ``RUNS/PRESET``. Then ``OUT/NAME.md``
+seed, resumable: run it again after an interruption), into ``RUNS/PRESET`` (default
+``benchmarks/results/runs/PRESET``, so the comparison and the ablations share the seeds of the
+presets they both have, ``cartpole`` among them, and those of ``cartpole_success.py``); only the
+requested seeds enter the report. Then ``OUT/NAME.md``
 (``NAME`` from ``--name``, default ``comparison``) gets, per preset and trial, the median and
 25-75 % band of the real cumulative cost, the success rate (with its 95 % bootstrap interval from
 :func:`mcpilco.report.table_rows`) and the wall time of the trial (model + policy + execute
@@ -17,7 +20,7 @@ phases; the exploration for trial 0), and ``OUT/NAME.png`` the cost curves
 (:func:`mcpilco.report.success_figure`).
 
 ``--quick`` runs 2 seeds of a tiny setting (1 trial, short optimisation, few particles) into
-``benchmarks/results/NAME_quick``; its numbers mean nothing.
+``benchmarks/results/NAME_quick`` (runs under its ``runs``); its numbers mean nothing.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from mcpilco import report
 from mcpilco.cli import _overrides
 from mcpilco.config import _merge
 from mcpilco.runs import RunDir, atomic_write_bytes
-from mcpilco.sweep import sweep
+from mcpilco.sweep import seed_dir, sweep
 
 HERE = Path(__file__).resolve().parent
 PRESETS = ["cartpole", "cartpole-pilco", "cartpole-blackdrops"]
@@ -120,7 +123,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=20, help="seeds FIRST .. FIRST+N-1")
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--runs", default=None, help="default OUT/runs")
+    ap.add_argument("--runs", default=None, help="parent of the sweep folders; default OUT/runs")
     ap.add_argument("--out", default=None, help="default benchmarks/results")
     ap.add_argument("--quick", action="store_true", help="2 seeds of a tiny setting")
     ap.add_argument("--presets", nargs="+", default=PRESETS, help="presets to compare")
@@ -130,7 +133,7 @@ def main() -> None:
     if args.quick:
         args.seeds = min(args.seeds, 2)
     out = Path(args.out or HERE / "results" / (f"{args.name}_quick" if args.quick else ""))
-    runs = Path(args.runs or out / "runs" / args.name)
+    runs = Path(args.runs or out / "runs")
     overrides = _overrides(argparse.Namespace(set=args.set))
     if args.quick:
         overrides = _merge(QUICK, overrides)
@@ -144,7 +147,10 @@ def main() -> None:
     for preset in args.presets:
         print(f"{preset}: {len(seeds)} seeds", flush=True)
         sweep(preset, seeds, runs / preset, overrides, workers=args.workers, events=events)
+    names = {seed_dir(Path(), s).name for s in seeds}
     sweeps = [report.load_sweep(runs / p, p) for p in args.presets]
+    for sw in sweeps:
+        sw.runs = [r for r in sw.runs if r.name in names]
     rows = report.table_rows(sweeps)
     out.mkdir(parents=True, exist_ok=True)
     md = markdown(sweeps, rows, seeds, args.quick, args.name)
