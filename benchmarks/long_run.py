@@ -2,6 +2,7 @@
 
     python benchmarks/long_run.py                 # the reference preset, 20 trials (hours)
     python benchmarks/long_run.py --quick         # a tiny setting that checks the script
+    python benchmarks/long_run.py --plot-only     # redraw the figure from the results file
 
 The subset of data (SoD) should keep the number of kept points, and with it the memory and the
 time per optimisation step, bounded while the data grow by one trial (60 transitions) per trial.
@@ -12,7 +13,8 @@ current resident memory, real cost and success. The run directory (default
 after an interruption and it continues; the results file (default
 ``benchmarks/results/long_run.json``) is rewritten atomically after every trial. Trials finished
 by an earlier process keep the step times measured then; the memory figures are per process
-(``process`` counts the processes).
+(``process`` counts the processes). At the end (and with ``--plot-only``) ``long_run.png`` beside
+the results file shows kept points, seconds per step, memory and real cost against the trial.
 """
 
 from __future__ import annotations
@@ -134,6 +136,55 @@ def summary(trials: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def figure(doc: dict[str, Any]) -> bytes:
+    """Kept points per GP (and transitions), median seconds per optimisation step, peak and
+    current resident memory, and real cost, against the trial."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    learn = [r for r in doc["trials"] if r.get("kept_points")]
+    ks = [r["trial"] for r in learn]
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    ax = axes[0]
+    ax.plot(ks, [r["transitions"] for r in learn], "k--", label="transitions")
+    for j in range(len(learn[0]["kept_points"]) if learn else 0):
+        ax.plot(ks, [r["kept_points"][j] for r in learn], marker="o", label=f"kept, GP {j}")
+    ax.set_ylabel("points")
+    ax = axes[1]
+    steps = [r for r in learn if r.get("median_step_s")]
+    ax.plot([r["trial"] for r in steps], [r["median_step_s"] for r in steps], marker="o")
+    ax.set_ylabel("median s per optimisation step")
+    ax.set_ylim(bottom=0)
+    ax = axes[2]
+    mem = [r for r in doc["trials"] if r.get("peak_rss_mb")]
+    ax.plot([r["trial"] for r in mem], [r["peak_rss_mb"] for r in mem], marker="o", label="peak")
+    ax.plot([r["trial"] for r in mem], [r["rss_mb"] for r in mem], marker="s", label="current")
+    ax.set_ylabel("resident memory, MiB")
+    ax.set_ylim(bottom=0)
+    ax = axes[3]
+    real = [r for r in doc["trials"] if r.get("cost") is not None]
+    ax.plot([r["trial"] for r in real], [r["cost"] for r in real], marker="o")
+    ax.set_ylabel("real cumulative cost")
+    ax.set_ylim(bottom=0)
+    for ax in axes:
+        ax.set_xlabel("trial")
+        ax.xaxis.get_major_locator().set_params(integer=True)
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend()
+    last = len(doc["trials"]) - 1
+    fig.suptitle(f"{doc.get('preset', '')}: trials 0-{last}, commit {doc.get('commit')}")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    return buf.getvalue()
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="cartpole")
@@ -143,11 +194,17 @@ def main() -> None:
     p.add_argument("--runs", help="run directory (default benchmarks/results/runs/long_run)")
     p.add_argument("--out", help="results JSON (default benchmarks/results/long_run.json)")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="config override")
+    p.add_argument("--plot-only", action="store_true", help="redraw the figure, run nothing")
     args = p.parse_args()
     torch.set_num_threads(1)
     tag = "long_run_quick" if args.quick else "long_run"
     runs = Path(args.runs) if args.runs else HERE / "results" / "runs" / tag
     out = Path(args.out) if args.out else HERE / "results" / f"{tag}.json"
+    png = out.with_suffix(".png")
+    if args.plot_only:
+        atomic_write_bytes(png, figure(json.loads(out.read_text())))
+        print(f"wrote {png}")
+        return
 
     over = config._merge(QUICK, {}) if args.quick else {}
     if not args.quick:
@@ -188,7 +245,8 @@ def main() -> None:
             f"{r.get('transitions', '-')}, median step {r.get('median_step_s') or 0:.4f} s, "
             f"peak RSS {r.get('peak_rss_mb')} MiB"
         )
-    print(f"wrote {out}")
+    atomic_write_bytes(png, figure(doc))
+    print(f"wrote {out} and {png}")
 
 
 if __name__ == "__main__":
