@@ -4,12 +4,13 @@
     python benchmarks/furuta_feasibility.py --dt 0.05 --horizon 4
 
 A hand-made controller on the true plant (no learning): a bang-bang energy pump
-``u = -U sign(dalpha cos alpha) - k_theta theta - k_dtheta dtheta`` (the arm terms keep the arm
-from winding up) until the pendulum is within ``catch`` rad of upright, then a discrete LQR on
-the linearisation about upright. A small grid over ``U``, ``k_theta``, ``k_dtheta`` and
-``catch``; for each sampling time it prints how many settings end balanced (the ``furuta``
-success criterion on the noiseless state) and the fastest ones: the time from which the pendulum
-stays within 0.1 rad of upright, the largest arm angle, arm speed and pendulum speed on the way.
+``u = -U sign(dalpha cos alpha) - k_theta theta - k_dtheta dtheta`` (``U`` 0.6, 0.8 or 1 times
+the voltage limit; the arm terms keep the arm from winding up) until the pendulum is within
+``catch`` rad of upright, then a discrete LQR on the linearisation about upright. A small grid
+over ``U``, ``k_theta``, ``k_dtheta`` and ``catch``; for each sampling time it prints how many
+settings end balanced (the ``furuta`` success criterion on the noiseless state) and the fastest
+ones: the time from which the pendulum stays within 0.1 rad of upright, the largest arm angle,
+arm speed and pendulum speed on the way.
 This is what the preset's horizon, cost and policy ranges were checked against.
 """
 
@@ -64,7 +65,8 @@ def main() -> None:
     ap.add_argument("--u-max", type=float, default=5.0)
     ap.add_argument("--show", type=int, default=5, help="fastest settings to print")
     args = ap.parse_args()
-    grid = list(itertools.product([3.0, 4.0, 5.0], [0.0, 1.0, 2.0, 4.0], [0.0, 0.1, 0.3],
+    pumps = [round(f * args.u_max, 3) for f in (0.6, 0.8, 1.0)]  # 3, 4, 5 V at 5 V
+    grid = list(itertools.product(pumps, [0.0, 1.0, 2.0, 4.0], [0.0, 0.1, 0.3],
                                   [0.3, 0.5, 0.8]))  # fmt: skip
     for dt in args.dt or [0.025, 0.05]:
         plant = Furuta(dt=dt, u_max=args.u_max, noise_std=0.0, x0_std=0.0, substeps=10)
