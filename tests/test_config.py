@@ -43,6 +43,7 @@ def test_unknown_preset_lists_allowed():
         ({"model": {"kernel": "matern"}}, r"model\.kernel: 'matern' is not allowed.*se\+poly"),
         ({"dtype": "float16"}, r"dtype: 'float16' is not allowed"),
         ({"model": {"sod": 1}}, r"model\.sod: expected true or false"),
+        ({"model": {"sod": False, "sod_fit": True}}, r"model\.sod_fit: .*needs model\.sod"),
         ({"model": "x"}, r"model: expected a table"),
         ({"optim": {"lr": float("nan")}}, r"optim\.lr: expected a finite number"),
         ({"optim": {"lr_min": 0.5}}, r"optim\.lr_min"),

@@ -176,6 +176,26 @@ def test_posterior_subsets_equal_gp_on_subset():
     assert (post.kinv[0, :, 5:] == 0).all()
 
 
+def test_fit_on_rows_uses_only_those_points_with_all_points_standardisation():
+    gp, x, y = tiny_gp()
+    rows = torch.tensor([0, 2, 3, 7, 11])
+    # the same likelihood as a GP holding only those (already standardised) targets
+    sub = ExactGP(SEKernel(2, 2) + PolynomialKernel(2, 2, 2), standardize=False)
+    sub.set_data(x[rows], (y[rows] - gp.y_mean) / gp.y_std)
+    sub.load_state_dict(gp.state_dict())
+    torch.testing.assert_close(
+        gp.neg_log_marginal_likelihood(rows), sub.neg_log_marginal_likelihood(), rtol=1e-12, atol=0
+    )
+    trace = gp.fit("adam", iterations=30, lr=0.05, rows=rows)
+    sub.fit("adam", iterations=30, lr=0.05)
+    for a, b in zip(gp.parameters(), sub.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+    assert len(trace) == 30 and gp.num_data == 12  # the stored data stay whole
+    for bad in (torch.tensor([0, 12]), torch.tensor([-1]), torch.tensor([], dtype=torch.long)):
+        with pytest.raises(ValueError, match="rows: expected a non-empty 1-D index into 12"):
+            gp.fit(rows=bad)
+
+
 def test_query_gradient_finite_differences():
     gp, _, _ = tiny_gp()
     post = gp.posterior([torch.arange(12), torch.arange(0, 12, 2)])

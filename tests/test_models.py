@@ -4,6 +4,7 @@ import torch
 
 from conftest import pendulum_data
 from mcpilco.config import ModelConfig
+from mcpilco.gp.sod import select_subset
 from mcpilco.models import DeltaStateModel, SpeedIntegrationModel, make_kernel_factory
 from mcpilco.spec import StateSpec
 
@@ -125,6 +126,41 @@ def test_save_load_round_trip(fitted):
     for a, b in zip(model.predict(x, u), clone.predict(x, u)):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     assert clone.num_points == model.num_points
+
+
+def test_sod_fit_fits_later_models_on_the_kept_points_only():
+    system, trajs = pendulum_data(8, seed=2)
+    data = [(t.states, t.inputs) for t in trajs[:7]]
+    held = trajs[7]
+
+    def model(sod_fit):
+        cfg = ModelConfig(fit_iterations=150, fit_lr=0.05, sod=True, sod_fit=sod_fit)
+        return SpeedIntegrationModel(system.spec, 1, system.dt, make_kernel_factory("se"), cfg)
+
+    models = {flag: model(flag) for flag in (False, True)}
+    for m in models.values():
+        m.fit(data[:2])  # first fit: no previous hyper-parameters, so on all 120 transitions
+        assert m.fit_points == 120
+    torch.testing.assert_close(
+        models[True].gp.kernel.lengthscale, models[False].gp.kernel.lengthscale, rtol=0, atol=0
+    )
+    for m in models.values():
+        m.fit(data)  # warm start on 420 transitions
+    sub = models[True]
+    assert models[False].fit_points == 420
+    kept = select_subset(sub.gp, threshold=0.5)  # under the new hyper-parameters
+    assert max(sub.num_points) <= sub.fit_points < 420, (sub.fit_points, sub.num_points)
+    assert sub.num_points == [len(k) for k in kept]
+    # same start, same data: the hyper-parameters differ only because the fit used fewer points
+    assert not torch.allclose(sub.gp.kernel.lengthscale, models[False].gp.kernel.lengthscale)
+    x, u = torch.as_tensor(held.states[:-1]), torch.as_tensor(held.inputs)
+    with torch.no_grad():
+        rmse = {
+            k: np.sqrt(((m.step(x, u, None).numpy() - held.states[1:]) ** 2).mean(0))
+            for k, m in models.items()
+        }
+    # fitting on the kept points predicts as well as fitting on every transition
+    assert (rmse[True] < 1.2 * rmse[False] + 0.002).all(), rmse
 
 
 def test_float32_rollouts_use_the_float64_fit():

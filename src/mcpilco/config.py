@@ -64,6 +64,10 @@ class ModelConfig:
     predict the change of every state component). ``kernel``: ``se``, ``se+poly``, ``poly`` or
     ``se+features`` (semi-parametric: SE plus a linear kernel on the physics-derived feature map
     named by ``features``, from :data:`mcpilco.gp.features.FEATURE_MAPS`; ``none`` otherwise).
+    ``sod_fit`` (needs ``sod``): from the second fit on, fit the hyper-parameters on the points
+    the subset of data keeps under the previous hyper-parameters (the union over the GPs)
+    instead of on every transition, so the cost of a fit stops growing with the data; the
+    subset for prediction is then selected again from all transitions.
     """
 
     kind: str = "speed"
@@ -78,6 +82,7 @@ class ModelConfig:
     sod: bool = True
     sod_threshold: float = 0.5
     sod_relative: bool = True
+    sod_fit: bool = False
 
 
 @dataclass
@@ -444,6 +449,8 @@ def _check_ranges(cfg: ExperimentConfig) -> None:
             f"model.features: {cfg.model.features!r} with model.kernel {cfg.model.kernel!r}; "
             "a feature map is used by (and needed for) kernel 'se+features' only"
         )
+    if cfg.model.sod_fit and not cfg.model.sod:
+        raise ConfigError("model.sod_fit: fitting on the subset of data needs model.sod = true")
     if cfg.algorithm == "pilco":
         _check_pilco(cfg)
     from mcpilco.measurement import check_config as check_measurement

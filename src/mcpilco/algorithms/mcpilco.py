@@ -308,6 +308,7 @@ class MCPILCO:
                 "seconds": time.perf_counter() - t0,
                 "transitions": int(sum(len(u) for _, u in data)),
                 "kept_points": self.model.num_points,
+                "fit_points": self.model.fit_points,
                 "loss": trace[-1] if trace else None,
                 "jitter_retries": recovered["jitter_retries"],
                 "fit_restarts": recovered["fit_restarts"],

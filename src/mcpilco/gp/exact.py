@@ -457,13 +457,17 @@ class ExactGP(nn.Module):
         return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
     # -- likelihood --------------------------------------------------------------------------
-    def neg_log_marginal_likelihood(self) -> Tensor:
+    def neg_log_marginal_likelihood(self, rows: Tensor | None = None) -> Tensor:
         """Negative log marginal likelihood of the (standardised) targets.
 
         Summed over the B GPs and divided by N (a per-point value; constants included).
+        ``rows``: only these stored points (an index tensor; the standardisation stays that of
+        all stored targets).
         """
         self._require_data()
         x, ys = self.train_x, self._ys
+        if rows is not None:
+            x, ys = x[rows], ys[:, rows]
         n = x.shape[0]
         k = self.kernel(x, x)
         return _NegLogML.apply(k, self.noise_std_model.square(), ys).sum() / n
@@ -475,6 +479,7 @@ class ExactGP(nn.Module):
         lr: float | None = None,
         tol: float | None = None,
         callback: Callable[[int, float], None] | None = None,
+        rows: Tensor | None = None,
     ) -> list[float]:
         """Fit kernel and noise hyper-parameters by maximising the marginal likelihood.
 
@@ -487,11 +492,18 @@ class ExactGP(nn.Module):
                 L-BFGS default 1e-9.
             callback: Called as ``callback(evaluation, loss)`` after every loss evaluation
                 (progress reporting).
+            rows: Fit on the marginal likelihood of these stored points only (an index tensor
+                into the data of :meth:`set_data`); ``None``: all of them.
 
         Returns:
             The loss trace (one entry per Adam step / per L-BFGS function evaluation).
         """
         self._require_data()
+        if rows is not None:
+            rows = torch.as_tensor(rows, dtype=torch.long, device=self.train_x.device)
+            n = self.train_x.shape[0]
+            if rows.dim() != 1 or rows.numel() == 0 or int(rows.min()) < 0 or int(rows.max()) >= n:
+                raise ValueError(f"rows: expected a non-empty 1-D index into {n} points")
         if optimizer not in ("adam", "lbfgs"):
             raise ValueError(f"optimizer: expected 'adam' or 'lbfgs', got {optimizer!r}")
         params = [p for p in self.parameters() if p.requires_grad]
@@ -500,7 +512,7 @@ class ExactGP(nn.Module):
             opt = torch.optim.Adam(params, lr=0.01 if lr is None else lr)
             for _ in range(int(iterations)):
                 opt.zero_grad(set_to_none=True)
-                loss = self.neg_log_marginal_likelihood()
+                loss = self.neg_log_marginal_likelihood(rows)
                 if not torch.isfinite(loss):
                     raise GPNumericalError(f"ExactGP.fit: non-finite loss {loss.item()}")
                 loss.backward()
@@ -524,7 +536,7 @@ class ExactGP(nn.Module):
 
             def closure() -> Tensor:
                 opt.zero_grad(set_to_none=True)
-                loss = self.neg_log_marginal_likelihood()
+                loss = self.neg_log_marginal_likelihood(rows)
                 if not torch.isfinite(loss):
                     raise GPNumericalError(f"ExactGP.fit: non-finite loss {loss.item()}")
                 loss.backward()

@@ -126,6 +126,7 @@ class DynamicsModel:
         self.indices: list[torch.Tensor] | None = None
         self.X: torch.Tensor | None = None
         self.Y: torch.Tensor | None = None
+        self.fit_points = 0  # transitions the last fit's marginal likelihood used
 
     # -- what the GPs predict -------------------------------------------------------------
     @property
@@ -194,6 +195,7 @@ class DynamicsModel:
         """
         X, Y = self.dataset(trajectories)
         st = self.settings
+        warm = self.gp is not None
         if self.gp is None:
             kernel = self.kernel_factory(self.gp_input_dim, self.num_outputs, X)
             self.gp = ExactGP(
@@ -201,15 +203,23 @@ class DynamicsModel:
             ).to(dtype=self.fit_dtype, device=self.device)
         self.gp.set_data(X, Y)
         self.X, self.Y = X, Y
+        rows = None
+        if warm and st.sod and st.sod_fit:
+            with torch.no_grad():
+                kept = select_subset(self.gp, threshold=st.sod_threshold, relative=st.sod_relative)
+            rows = torch.unique(torch.cat(kept))
+        self.fit_points = X.shape[0] if rows is None else int(rows.numel())
         trace = self.gp.fit(
             optimizer=st.fit_optimizer,
             iterations=st.fit_iterations,
             lr=st.fit_lr,
             callback=callback,
+            rows=rows,
         )
         self._build_posterior()
         log.info(
-            "model fitted on %d transitions, kept %s points, final loss %.4f",
+            "model fitted on %d of %d transitions, kept %s points, final loss %.4f",
+            self.fit_points,
             X.shape[0],
             self.num_points,
             trace[-1] if trace else float("nan"),
