@@ -163,14 +163,15 @@ def se_moments(
     qa = (am * za[:, None]).sum(-1)  # [B, B, N]
     bm = torch.einsum("bnd,abde->abne", za, mab)
     qb = (bm * za[None]).sum(-1)  # [B, B, N]
-    cross = am @ za[None].transpose(-1, -2)  # [B, B, N, N]
-    logq = (
-        logk[:, None, :, None]
-        + logk[None, :, None, :]
-        - 0.5 * logdet_r[..., None, None]
-        + 0.5 * (qa[..., :, None] + qb[..., None, :] + 2.0 * cross)
-    )
-    bigq = torch.exp(logq)
+    # log Q_ab[n, m] = u_ab[n] + v_ab[m] + za_a[n] M_ab za_b[m]^T, as one product of
+    # [za_a M_ab, u, 1] and [za_b, 1, v] (a single pass writes the N x N blocks; summing the
+    # terms by broadcasting took five more passes and as many saved tensors)
+    u = logk[:, None, :] + 0.5 * qa - 0.5 * logdet_r[..., None]  # [B, B, N]
+    v = logk[None, :, :] + 0.5 * qb
+    ones = torch.ones_like(u).unsqueeze(-1)
+    left = torch.cat([am, u.unsqueeze(-1), ones], -1)  # [B, B, N, D + 2]
+    right = torch.cat([za[None].expand_as(am), ones, v.unsqueeze(-1)], -1)
+    bigq = torch.exp(left @ right.transpose(-1, -2))  # [B, B, N, N]
     e2 = torch.einsum("an,abnm,bm->ab", beta, bigq, beta)
     if kinv is not None:
         diag_q = bigq.diagonal(dim1=0, dim2=1).permute(2, 0, 1)  # [B, N, N]: Q_bb
