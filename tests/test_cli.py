@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from mcpilco.cli import build_parser, format_table, main, summary_rows
+from mcpilco.cli import _phase_line, build_parser, format_table, main, summary_rows
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the no-GPU error")
@@ -43,3 +43,12 @@ def test_table_of_trials():
     }
     text = format_table(rows)
     assert "12.50" in text and "yes" in text and "800" in text
+
+
+def test_model_phase_line_says_how_many_points_the_fit_used():
+    row = {"trial": 4, "phase": "model", "seconds": 2.0, "transitions": 300}
+    full = _phase_line({**row, "kept_points": [216, 231], "fit_points": 300})
+    assert full == "trial 4 model: 2.0 s, 300 transitions, kept [216, 231]"
+    sub = _phase_line({**row, "kept_points": [216, 231], "fit_points": 232})
+    assert sub == full + ", fitted on 232"
+    assert _phase_line({**row, "kept_points": [60, 60]}) == full.replace("[216, 231]", "[60, 60]")

@@ -128,6 +128,8 @@ def _phase_line(r: dict[str, Any]) -> str:
             parts.append("success" if r["success"] else "no success")
     elif r["phase"] == "model":
         parts.append(f"{r['transitions']} transitions, kept {r['kept_points']}")
+        if r.get("fit_points", r["transitions"]) < r["transitions"]:
+            parts.append(f"fitted on {r['fit_points']}")
     elif r["phase"] == "policy":
         parts.append(f"{r['steps']} steps ({r['stop_reason']}), predicted cost {r['cost']:.2f}")
     return ", ".join(parts)
