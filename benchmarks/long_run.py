@@ -14,7 +14,8 @@ after an interruption and it continues; the results file (default
 ``benchmarks/results/long_run.json``) is rewritten atomically after every trial. Trials finished
 by an earlier process keep the step times measured then; the memory figures are per process
 (``process`` counts the processes). At the end (and with ``--plot-only``) ``long_run.png`` beside
-the results file shows kept points, seconds per step, memory and real cost against the trial.
+the results file shows kept points, seconds per step and per model fit, memory and real cost
+against the trial.
 """
 
 from __future__ import annotations
@@ -137,8 +138,8 @@ def summary(trials: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def figure(doc: dict[str, Any]) -> bytes:
-    """Kept points per GP (and transitions), median seconds per optimisation step, peak and
-    current resident memory, and real cost, against the trial."""
+    """Kept points per GP (and transitions), median seconds per optimisation step, seconds of
+    the model fit, peak and current resident memory, and real cost, against the trial."""
     import io
 
     import matplotlib
@@ -148,7 +149,7 @@ def figure(doc: dict[str, Any]) -> bytes:
 
     learn = [r for r in doc["trials"] if r.get("kept_points")]
     ks = [r["trial"] for r in learn]
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    fig, axes = plt.subplots(1, 5, figsize=(20, 3.6))
     ax = axes[0]
     ax.plot(ks, [r["transitions"] for r in learn], "k--", label="transitions")
     for j in range(len(learn[0]["kept_points"]) if learn else 0):
@@ -160,12 +161,16 @@ def figure(doc: dict[str, Any]) -> bytes:
     ax.set_ylabel("median s per optimisation step")
     ax.set_ylim(bottom=0)
     ax = axes[2]
+    ax.plot(ks, [r.get("model_seconds") for r in learn], marker="o")
+    ax.set_ylabel("model fit, s")
+    ax.set_ylim(bottom=0)
+    ax = axes[3]
     mem = [r for r in doc["trials"] if r.get("peak_rss_mb")]
     ax.plot([r["trial"] for r in mem], [r["peak_rss_mb"] for r in mem], marker="o", label="peak")
     ax.plot([r["trial"] for r in mem], [r["rss_mb"] for r in mem], marker="s", label="current")
     ax.set_ylabel("resident memory, MiB")
     ax.set_ylim(bottom=0)
-    ax = axes[3]
+    ax = axes[4]
     real = [r for r in doc["trials"] if r.get("cost") is not None]
     ax.plot([r["trial"] for r in real], [r["cost"] for r in real], marker="o")
     ax.set_ylabel("real cumulative cost")
