@@ -210,3 +210,14 @@ def test_pilco_tiny_run_end_to_end(tmp_path):
     assert p["mean"].shape == (26, 2) and p["cov"].shape == (26, 2, 2)
     assert np.all(np.linalg.eigvalsh(p["cov"]) > -1e-9)
     assert rows[(1, "execute")]["cost"] > 0
+
+
+def test_cmaes_needs_no_working_directory(tmp_path, monkeypatch):
+    # cma builds a file logger even with logging off and resolves its file prefix against the
+    # working directory; a sweep whose working directory was removed must still run
+    gone = tmp_path / "gone"
+    gone.mkdir()
+    monkeypatch.chdir(gone)
+    gone.rmdir()
+    res = cmaes(lambda ys: (ys**2).sum(-1), lambda r: np.ones(3), 0.5, np.random.default_rng(0))
+    assert res.evaluations > 0 and np.abs(res.means[0]).max() < 1e-3

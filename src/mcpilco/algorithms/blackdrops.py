@@ -18,6 +18,8 @@ repeats an uninterrupted one.
 from __future__ import annotations
 
 import logging
+import os
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -191,6 +193,9 @@ def cmaes(
             "verbose": -9,
             "verb_log": 0,
             "verb_disp": 0,
+            # cma resolves its (unused) log-file prefix against the working directory, which a
+            # long sweep may have lost; an absolute prefix needs none (nothing is written)
+            "verb_filenameprefix": os.path.join(tempfile.gettempdir(), "mcpilco-cma-"),
         }
         es = cma.CMAEvolutionStrategy(y0, sigma0, opts)
         while not es.stop():
