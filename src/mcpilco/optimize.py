@@ -12,8 +12,8 @@ has sat there for ``n_s`` steps, stop as soon as the mean cost of the last ``n_s
 less than ``floor_stop_tol`` (relative) below the mean of the same number of steps ``n_s`` steps
 earlier. On the reference cart-pole the last stage (floor learning rate, no dropout) took 61 % of
 all optimisation steps for a median 0.9 % lower predicted cost, but in 4 of 50 optimisations
-the cost kept falling late, and over 8 seeds the rule saved 30-62 % of the steps but lost one
-success (see benchmarks/README.md).
+the cost kept falling late, and over 10 seeds the rule saved 20-62 % of the steps but solved 8
+of them by trial 5 against 10 with the paper's schedule (see benchmarks/README.md).
 
 A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries``
 times) and, when that does not help, by re-initialising the policy and Adam. Both are counted

@@ -4,10 +4,10 @@ For the kernels of the dynamics models (``SE``, ``MPK`` or ``SE + MPK``) the pre
 and variance of all B GPs at M shared query points, and their gradient with respect to the
 queries, are computed by :class:`_FusedPredict` with a hand-written backward. Everything the
 backward needs is reduced to ``B x M x (D + S)``-sized terms in the forward (S monomials,
-below), so no ``B x M x N``
-tensor is kept for the backward (the generic path keeps several per call, and at every time
-step of a rollout they are written to and read back from memory), and the forward makes six
-passes over ``B x M x N`` data instead of about thirty for forward and backward together.
+below), so no ``B x M x N`` tensor is kept for the backward (the generic path keeps several per
+call, and at every time step of a rollout they are written to and read back from memory), and
+the forward makes six passes over ``B x M x N`` data instead of about thirty for forward and
+backward together.
 
 The maths. A polynomial kernel of degree p, ``prod_j ([x, 1] . (w~_j * [X, 1]))`` with
 ``w~_j = [w_j, b_j]``, is an inner product of monomials: ``phi(x) . Psi(X)`` with

@@ -196,7 +196,7 @@ class DynamicsModel:
         X, Y = self.dataset(trajectories)
         st = self.settings
         warm = self.gp is not None
-        if self.gp is None:
+        if not warm:
             kernel = self.kernel_factory(self.gp_input_dim, self.num_outputs, X)
             self.gp = ExactGP(
                 kernel, noise_std=st.noise_std_init, noise_std_min=st.noise_std_min
