@@ -253,3 +253,33 @@ def test_pilco_recovers_from_a_failed_line_search_evaluation(tmp_path, monkeypat
     assert lrs[:2] == [cfg.pilco.lr] * 2 and set(lrs[2:]) == {cfg.pilco.lr / 2}
     assert all(math.isfinite(e["cost"]) for e in trace)
     assert pol["cost"] <= min(e["cost"] for e in trace[:2]) + 1e-9
+
+
+def test_pilco_draws_a_fresh_policy_when_the_warm_start_stalls(tmp_path, monkeypatch):
+    # a policy that is flat along the whole predicted trajectory (all basis functions far away,
+    # zero weights) has a zero gradient: L-BFGS stops at its first point, and warm-starting
+    # from it would hand the dead policy on from trial to trial
+    torch.set_num_threads(1)
+    plain = PILCO._load_policy
+
+    def dead(self, trial):
+        plain(self, trial)
+        with torch.no_grad():
+            self.policy.centres.fill_(1e3)
+            self.policy.weights.zero_()
+
+    monkeypatch.setattr(PILCO, "_load_policy", dead)
+    cfg = tiny("pilco", trials=2, episode_steps=25, pilco={"iterations": 6, "restarts": 0})
+    rd = run(tmp_path / "p", cfg)
+    rows = {(m["trial"], m["phase"]): m for m in rd.metrics()}
+    assert rows[(1, "policy")]["stalled_starts"] == 0  # the first trial begins from scratch
+    pol = rows[(2, "policy")]
+    trace = read_jsonl(rd.path / "trial_002/optim.jsonl")
+    assert pol["stalled_starts"] == 1 and pol["reinitialisations"] == 1
+    flat = [e for e in trace if e["start"] == 0]
+    fresh = [e for e in trace if e["start"] == 1]
+    assert len(flat) == 1 and len(fresh) > 1
+    assert pol["cost"] < flat[0]["cost"]
+    assert pol["cost"] <= min(e["cost"] for e in fresh) + 1e-9
+    w = rd.read_torch("trial_002/policy.pt")["weights"]
+    assert bool((w != 0).any())

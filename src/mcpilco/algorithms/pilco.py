@@ -30,6 +30,9 @@ log = logging.getLogger(__name__)
 MAX_FAILURES = 5
 """Failed evaluations (see :meth:`PILCO._lbfgs`) after which one L-BFGS start ends."""
 
+MAX_STALLS = 3
+"""Stalled starts (see :meth:`PILCO._optimise`) replaced by a fresh policy in one phase."""
+
 
 class _FailedEvaluation(Exception):
     """An expected-cost evaluation that L-BFGS must not see (raised inside its closure)."""
@@ -130,7 +133,7 @@ class PILCO(MCPILCO):
             try:
                 return float(self.expected_cost()), failures
             except torch.linalg.LinAlgError:
-                return math.inf, failures
+                return math.inf, failures + 1
 
     def _optimise(self, trial: int) -> None:
         t0 = self._start(trial, "policy")
@@ -139,18 +142,34 @@ class PILCO(MCPILCO):
             self._load_policy(trial - 1)
         g = torch_generator(phase_seed(self.cfg.seed, trial, "policy"), self.device)
         trace: list[dict] = []
-        best_cost, best_state, reinit, nonfinite = math.inf, None, 0, 0
+        best_cost, best_state, reinit, nonfinite, stalls = math.inf, None, 0, 0, 0
         self.policy.train()
-        for start in range(self.cfg.pilco.restarts + 1):
+        starts, start = self.cfg.pilco.restarts + 1, 0
+        while start < starts:
             if start > 0:
                 self.policy.reinitialize(g)
                 reinit += 1
+            evaluated = len(trace)
             cost, failed = self._lbfgs(trial, start, trace)
             nonfinite += failed
             if not math.isfinite(cost):
                 log.warning("trial %d: PILCO start %d ended with a non-finite cost", trial, start)
             elif cost < best_cost:
                 best_cost, best_state = cost, copy.deepcopy(self.policy.state_dict())
+            if len(trace) - evaluated == 1 and not failed and stalls < MAX_STALLS:
+                # L-BFGS stops at its first point when the gradient is below its tolerance:
+                # a policy saturated (or dead) along the whole predicted trajectory, which
+                # warm-starting from the last trial can hand on forever
+                stalls += 1
+                starts += 1
+                log.warning(
+                    "trial %d: PILCO start %d stalled at its first point (expected cost %.4g, "
+                    "gradient below the L-BFGS tolerance); one more start from a fresh policy",
+                    trial,
+                    start,
+                    cost,
+                )
+            start += 1
         if best_state is None:
             raise OptimisationError(
                 f"trial {trial}: PILCO policy optimisation: the expected cost stayed non-finite "
@@ -186,5 +205,6 @@ class PILCO(MCPILCO):
                 "stop_reason": "lbfgs",
                 "nan_resamples": nonfinite,
                 "reinitialisations": reinit,
+                "stalled_starts": stalls,
             }
         )
