@@ -141,6 +141,66 @@ def test_gp_moments_match_monte_carlo():
     check_cov(z, y, sz @ mom.c)
 
 
+def all_blocks_second_moment(mz, sz, x, beta, lengthscale, s2, kinv=None):
+    """E[h h^T] of :func:`mm.se_moments` written plainly: every block ``Q_ab`` (also ``b < a``)
+    from the textbook sum of broadcast exponent terms (Deisenroth's PILCO derivation)."""
+    d = mz.shape[-1]
+    lam = lengthscale.square()
+    nu = x - mz
+    za = nu / lam[:, None, :]
+    logk = torch.log(s2)[:, None] - 0.5 * (nu * za).sum(-1)
+    bsz = beta.shape[0]
+    e2 = torch.zeros(bsz, bsz, dtype=mz.dtype)
+    for a in range(bsz):
+        for b in range(bsz):
+            r = sz @ torch.diag(1 / lam[a] + 1 / lam[b]) + torch.eye(d, dtype=mz.dtype)
+            m = torch.linalg.solve(r, sz)
+            zij = za[a][:, None, :] + za[b][None, :, :]  # [N, N, D]
+            logq = (
+                logk[a][:, None]
+                + logk[b][None, :]
+                + 0.5 * torch.einsum("nmd,de,nme->nm", zij, m, zij)
+                - 0.5 * torch.logdet(r)
+            )
+            q = torch.exp(logq)
+            e2[a, b] = beta[a] @ q @ beta[b]
+            if kinv is not None and a == b:
+                e2[a, b] = e2[a, b] + s2[a] - (kinv[a] * q).sum()
+    return e2
+
+
+@pytest.mark.parametrize("latent", [False, True])
+def test_se_moments_pairs_form_equals_all_blocks(latent):
+    # se_moments computes only the pairs a <= b, with one batched exponent product; values and
+    # gradients must be those of the plain all-blocks form
+    g = gen(11)
+    bsz, n, d = 3, 7, 4
+    leaf = [
+        torch.randn(d, generator=g, dtype=D64) * 0.3,
+        torch.rand(bsz, n, d, generator=g, dtype=D64) * 2 - 1,
+        torch.randn(bsz, n, generator=g, dtype=D64),
+        0.5 + torch.rand(bsz, d, generator=g, dtype=D64),
+        0.5 + torch.rand(bsz, generator=g, dtype=D64),
+    ]
+    for t in leaf:
+        t.requires_grad_(True)
+    mz, x, beta, ls, s2 = leaf
+    sz = random_cov(d, 0.3, g)
+    kinv = None
+    if latent:
+        k = torch.randn(bsz, n, n, generator=g, dtype=D64)
+        kinv = 0.1 * (k @ k.transpose(-1, -2)) + torch.eye(n, dtype=D64)
+    mom = mm.se_moments(mz, sz, x, beta, ls, s2, kinv)
+    fast = mom.cov + torch.outer(mom.mean, mom.mean)
+    plain = all_blocks_second_moment(mz, sz, x, beta, ls, s2, kinv)
+    torch.testing.assert_close(fast, plain, rtol=1e-10, atol=1e-12)
+    w = torch.randn(bsz, bsz, generator=g, dtype=D64)
+    ga = torch.autograd.grad((w * fast).sum(), leaf)
+    gb = torch.autograd.grad((w * plain).sum(), leaf)
+    for u, v in zip(ga, gb, strict=True):
+        torch.testing.assert_close(u, v, rtol=1e-9, atol=1e-11)
+
+
 def test_gp_moments_need_se_kernel():
     post = fitted_gp()
     post.kernel = post.kernel + post.kernel

@@ -153,28 +153,30 @@ def se_moments(
     bq = beta * q
     mean = bq.sum(-1)
     c = (t @ bq.unsqueeze(-1)).squeeze(-1).T  # [D, B]
-    # second moments E[h_a h_b] = beta_a^T Q_ab beta_b
+    # second moments E[h_a h_b] = beta_a^T Q_ab beta_b, for the pairs a <= b only (Q_ba = Q_ab^T)
+    b = beta.shape[0]
+    ia, ib = torch.triu_indices(b, b, device=mz.device)  # pairs p = (a, b)
     za = nu * il[:, None, :]  # [B, N, D]
     logk = torch.log(s2)[:, None] - 0.5 * (nu * za).sum(-1)  # [B, N]
-    r = sz[None, None] * (il[:, None, :] + il[None, :, :])[:, :, None, :] + eye  # [B, B, D, D]
+    r = sz * (il[ia] + il[ib])[:, None, :] + eye  # [P, D, D]
     mab = _sym(torch.linalg.solve(r, sz.expand_as(r)))  # R^-1 S
-    logdet_r = torch.linalg.slogdet(r)[1]  # [B, B]
-    am = torch.einsum("and,abde->abne", za, mab)  # [B, B, N, D]: za_a M_ab
-    qa = (am * za[:, None]).sum(-1)  # [B, B, N]
-    bm = torch.einsum("bnd,abde->abne", za, mab)
-    qb = (bm * za[None]).sum(-1)  # [B, B, N]
-    cross = am @ za[None].transpose(-1, -2)  # [B, B, N, N]
-    logq = (
-        logk[:, None, :, None]
-        + logk[None, :, None, :]
-        - 0.5 * logdet_r[..., None, None]
-        + 0.5 * (qa[..., :, None] + qb[..., None, :] + 2.0 * cross)
-    )
-    bigq = torch.exp(logq)
-    e2 = torch.einsum("an,abnm,bm->ab", beta, bigq, beta)
-    if kinv is not None:
-        diag_q = bigq.diagonal(dim1=0, dim2=1).permute(2, 0, 1)  # [B, N, N]: Q_bb
-        e2 = e2 + torch.diag(s2 - (kinv * diag_q).sum((-1, -2)))
+    logdet_r = torch.linalg.slogdet(r)[1]  # [P]
+    za_a, za_b = za[ia], za[ib]  # [P, N, D]
+    am = za_a @ mab  # [P, N, D]: za_a M_ab
+    # log Q_ab[n, m] = u_ab[n] + v_ab[m] + za_a[n] M_ab za_b[m]^T, as one product of
+    # [za_a M_ab, u, 1] and [za_b, 1, v] (a single pass writes the N x N blocks; summing the
+    # terms by broadcasting took five more passes and as many saved tensors)
+    u = logk[ia] + 0.5 * (am * za_a).sum(-1) - 0.5 * logdet_r[:, None]  # [P, N]
+    v = logk[ib] + 0.5 * ((za_b @ mab) * za_b).sum(-1)
+    ones = torch.ones_like(u).unsqueeze(-1)
+    left = torch.cat([am, u.unsqueeze(-1), ones], -1)  # [P, N, D + 2]
+    right = torch.cat([za_b, ones, v.unsqueeze(-1)], -1)
+    bigq = torch.exp(left @ right.transpose(-1, -2))  # [P, N, N]
+    e2p = (beta[ia].unsqueeze(1) @ bigq @ beta[ib].unsqueeze(-1)).view(-1)  # [P]
+    upper = torch.zeros(b, b, dtype=e2p.dtype, device=e2p.device).index_put((ia, ib), e2p)
+    e2 = upper + upper.T - torch.diag(upper.diagonal())
+    if kinv is not None:  # latent variances, from the Q_bb (in the order of b)
+        e2 = e2 + torch.diag(s2 - (kinv * bigq[ia == ib]).sum((-1, -2)))
     cov = _sym(e2 - torch.outer(mean, mean))
     return Moments(mean, cov, c)
 
