@@ -7,6 +7,7 @@ from mcpilco import config
 from mcpilco.algorithms import ALGORITHMS, make_algorithm
 from mcpilco.algorithms.pms import MCPILCO4PMS, pms_rollout
 from mcpilco.measurement import MeasuredSystem, offline_process
+from mcpilco.rollout import FusedStep
 from mcpilco.runs import RunDir
 
 
@@ -120,6 +121,36 @@ def test_policy_sees_estimate_and_gradient_flows_through_filter(pms_run):
         algo.model, algo.policy, x0, 8, g, algo.measurement, sample=False, return_estimates=True
     )
     np.testing.assert_allclose(e2[:, :, :2].detach(), s2[:, :, :2].detach())  # no noise
+
+
+@pytest.mark.parametrize("dropout, sample", [(0.25, True), (0.0, False)])
+def test_fused_chain_equals_separate_calls(pms_run, dropout, sample):
+    # the fused time step with the policy on the estimate and the model on the particle state:
+    # same states, inputs, estimates and policy gradients as calling policy and model apart
+    algo, _ = pms_run
+    assert FusedStep.build(algo.model, algo.policy, torch.float64) is not None
+    out = []
+    for fused in (True, False):
+        g = torch.Generator().manual_seed(5)
+        x0 = 0.05 * torch.randn(30, 4, generator=g, dtype=torch.float64)
+        algo.policy.zero_grad()
+        states, inputs, est = pms_rollout(
+            algo.model,
+            algo.policy,
+            x0,
+            10,
+            g,
+            algo.measurement,
+            dropout=dropout,
+            sample=sample,
+            return_estimates=True,
+            fused=fused,
+        )
+        (states.square().sum() + 0.1 * inputs.square().sum()).backward()
+        grads = [p.grad.clone() for p in algo.policy.parameters()]
+        out.append([states.detach(), inputs.detach(), est.detach(), *grads])
+    for a, b in zip(*out, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
 
 
 def test_plain_mcpilco_on_the_position_only_system(tmp_path):

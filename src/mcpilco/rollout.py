@@ -52,10 +52,13 @@ class FusedStep:
     backward that chains the policy's and the GP's (:func:`mcpilco.policies.rbf.rbf_backward`,
     :func:`mcpilco.gp.fused.predict_backward`). Per time step (forward and backward) that is two
     Python functions and about 210 dispatched tensor operations instead of about 20 graph nodes
-    and 250 operations, and the features are computed once for policy and model. Build with
+    and 250 operations, and the features are computed once for policy and model. The policy
+    may see another state than the model (``xp``: the online estimate of MC-PILCO4PMS, see
+    :func:`mcpilco.algorithms.pms.pms_rollout`); then the gradient reaches both. Build with
     :meth:`build`, which returns ``None`` when the pair does not qualify (then the rollout calls
     policy and model as usual).
-    ``tests/test_rollout.py`` checks states and gradients against that path.
+    ``tests/test_rollout.py`` and ``tests/test_pms.py`` check states and gradients against that
+    path.
     """
 
     def __init__(self, model: DynamicsModel, policy: RBFPolicy) -> None:
@@ -88,26 +91,47 @@ class FusedStep:
         return cls(model, policy)
 
     def __call__(
-        self, x: Tensor, keep: Tensor | None, scale: float, eps: Tensor | None
+        self,
+        x: Tensor,
+        keep: Tensor | None,
+        scale: float,
+        eps: Tensor | None,
+        xp: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
+        """One step from ``x`` ``[M, dx]``; the policy sees ``xp`` (default: ``x``)."""
         pol = self.policy
         mask = None if keep is None else keep.view(torch.uint8)
         return _FusedStepFn.apply(
-            x, pol.log_lengthscales, pol.centres, pol.weights, self, mask, scale, eps
+            x, xp, pol.log_lengthscales, pol.centres, pol.weights, self, mask, scale, eps
         )
+
+    def features(self, x: Tensor) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """Features ``[M, F]`` of ``x`` and the sines and cosines of its angles."""
+        if not self.angles:
+            return x, None, None
+        xa = torch.mm(x, self.p_ang)
+        sa, ca = torch.sin(xa), torch.cos(xa)
+        return torch.cat([torch.mm(x, self.p_lin), sa, ca], 1), sa, ca
+
+    def features_backward(
+        self, g_f: Tensor, sa: Tensor | None, ca: Tensor | None, g_x: Tensor | None
+    ) -> Tensor:
+        """``g_x`` plus the gradient that ``g_f`` (on the features) sends to the state."""
+        if not self.angles:
+            return g_f if g_x is None else g_x + g_f
+        nl, na = self.num_lin, sa.shape[1]
+        g_a = g_f[:, nl : nl + na] * ca - g_f[:, nl + na :] * sa
+        if g_x is None:
+            return torch.mm(g_f[:, :nl], self.p_lin.t()).addmm_(g_a, self.p_ang.t())
+        return g_x.addmm_(g_f[:, :nl], self.p_lin.t()).addmm_(g_a, self.p_ang.t())
 
 
 class _FusedStepFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, log_l, centres, weights, st: FusedStep, mask, scale, eps):  # type: ignore[override]
-        if st.angles:
-            xa = torch.mm(x, st.p_ang)
-            sa, ca = torch.sin(xa), torch.cos(xa)
-            f = torch.cat([torch.mm(x, st.p_lin), sa, ca], 1)
-        else:
-            sa = ca = None
-            f = x
-        u, rbf_saved = rbf_forward(f, log_l, centres, weights, st.policy.u_max, mask, scale)
+    def forward(ctx, x, xp, log_l, centres, weights, st: FusedStep, mask, scale, eps):  # type: ignore[override]
+        f, sa, ca = st.features(x)
+        fp, spa, cpa = (f, None, None) if xp is None else st.features(xp)
+        u, rbf_saved = rbf_forward(fp, log_l, centres, weights, st.policy.u_max, mask, scale)
         mean, var, gp_saved = predict_forward(torch.cat([f, u], 1), st.fp, True)
         sd = None
         if eps is None:
@@ -116,16 +140,16 @@ class _FusedStepFn(torch.autograd.Function):
             sd = var.sqrt()
             d = torch.addcmul(mean, sd, eps)
         x_next = torch.mm(x, st.a.t()).addmm_(d, st.b.t())
-        ctx.st, ctx.scale = st, scale
+        ctx.st, ctx.scale, ctx.split = st, scale, xp is not None
         ctx.n_rbf = len(rbf_saved)
-        ctx.save_for_backward(sa, ca, sd, eps, *rbf_saved, *gp_saved)
+        ctx.save_for_backward(sa, ca, spa, cpa, sd, eps, *rbf_saved, *gp_saved)
         return x_next, u
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_xn, g_u):  # type: ignore[override]
         st: FusedStep = ctx.st
-        sa, ca, sd, eps, *rest = ctx.saved_tensors
+        sa, ca, spa, cpa, sd, eps, *rest = ctx.saved_tensors
         rbf_saved, gp_saved = rest[: ctx.n_rbf], rest[ctx.n_rbf :]
         if g_xn is None:
             m = rbf_saved[0].shape[0]  # f [M, F]
@@ -136,16 +160,14 @@ class _FusedStepFn(torch.autograd.Function):
         g_q = predict_backward(st.fp, gp_saved, g_d, g_var)
         nf = st.num_features
         g_pol = g_q[:, nf:] if g_u is None else g_q[:, nf:] + g_u
-        g_f, g_logl, g_c, g_w = rbf_backward(rbf_saved, ctx.scale, g_pol)
-        g_f = g_f + g_q[:, :nf]
-        if st.angles:
-            nl = st.num_lin
-            na = sa.shape[1]
-            g_a = g_f[:, nl : nl + na] * ca - g_f[:, nl + na :] * sa
-            g_x = g_x.addmm_(g_f[:, :nl], st.p_lin.t()).addmm_(g_a, st.p_ang.t())
+        g_fp, g_logl, g_c, g_w = rbf_backward(rbf_saved, ctx.scale, g_pol)
+        if ctx.split:
+            g_xp = st.features_backward(g_fp, spa, cpa, None)
+            g_x = st.features_backward(g_q[:, :nf], sa, ca, g_x)
         else:
-            g_x = g_x + g_f
-        return g_x, g_logl, g_c, g_w, None, None, None, None
+            g_xp = None
+            g_x = st.features_backward(g_fp + g_q[:, :nf], sa, ca, g_x)
+        return g_x, g_xp, g_logl, g_c, g_w, None, None, None, None
 
 
 def rollout(

@@ -26,7 +26,7 @@ from mcpilco.algorithms.mcpilco import MCPILCO, Events
 from mcpilco.config import ExperimentConfig
 from mcpilco.measurement import MeasuredSystem, MeasurementModel, offline_process
 from mcpilco.models.dynamics import DynamicsModel
-from mcpilco.rollout import dropout_keep
+from mcpilco.rollout import FusedStep, dropout_keep
 from mcpilco.runs import RunDir
 
 log = logging.getLogger(__name__)
@@ -42,6 +42,7 @@ def pms_rollout(
     dropout: float = 0.0,
     sample: bool = True,
     return_estimates: bool = False,
+    fused: bool = True,
 ) -> tuple[torch.Tensor, ...]:
     """Propagate M particles with the online measurement chain in the loop.
 
@@ -60,6 +61,9 @@ def pms_rollout(
         dropout: Probability of dropping each basis activation.
         sample: ``False``: no model noise and no measurement noise.
         return_estimates: Also return the estimates the policy saw.
+        fused: Take policy and model of each time step as one
+            :class:`~mcpilco.rollout.FusedStep` node (policy on the estimate) where they
+            qualify; same numbers as ``False``, which calls them separately.
 
     Returns:
         ``states [T+1, M, dx]`` (true particle states, for the cost), ``inputs [T, M, du]``
@@ -82,9 +86,15 @@ def pms_rollout(
     xh = est.reset(x0[..., meas] + noise[0])
     xs, us, xhs = [x0], [], [xh]
     x = x0
+    step = FusedStep.build(model, policy, x0.dtype) if fused else None
     for t in range(steps):
-        u = policy(xh) if masks is None else policy(xh, masks[0][t], masks[1])
-        x = model.step(x, u, None if eps is None else eps[t])
+        e = None if eps is None else eps[t]
+        if step is not None:
+            keep = None if masks is None else masks[0][t]
+            x, u = step(x, keep, 1.0 if masks is None else masks[1], e, xp=xh)
+        else:
+            u = policy(xh) if masks is None else policy(xh, masks[0][t], masks[1])
+            x = model.step(x, u, e)
         xh = est.update(x[..., meas] + noise[t + 1])
         xs.append(x)
         us.append(u)
