@@ -3,6 +3,8 @@
     python benchmarks/furuta_diagnosis.py                  # both parts, 1-2 h of one core
     python benchmarks/furuta_diagnosis.py --part hand      # the model check only, about 1 min
     python benchmarks/furuta_diagnosis.py --variants base lr-0.001
+    python benchmarks/furuta_diagnosis.py --part plant-model --variants base \
+        --out results/furuta_plant_model.json
 
 Reads one recorded run (default ``results/runs/furuta-10v-probe/seed_000``, the 10 V, 3 s probe)
 and one of its learning trials (``--trial``, default 5); runs nothing on it and writes nothing
@@ -21,6 +23,11 @@ into it (scratch run directories go to a temporary folder).
   model (``se+features``, ``furuta`` features) fitted on the same data, trial by trial as a run
   would. If controllers that succeed on the plant are predicted to fail
   in the model, the policy search is bounded by the model, not by the optimiser.
+* ``plant-model`` (only when asked for): the policy search of the run's settings (under the
+  same variants) from a fresh policy with the plant's own equations as the model
+  (:class:`PlantModel`: RK4 of ``furuta_dynamics`` on torch tensors, ``--substeps`` steps per
+  sample, noiseless), then the policy on the plant. If this does not swing up either, the
+  optimiser, cost or policy are the obstacle whatever the model learns.
 
 Writes ``results/furuta_diagnosis.json`` (or ``--out``) after each part and variant, merged with
 what the file already holds.
@@ -47,7 +54,7 @@ from mcpilco.costs import make_cost
 from mcpilco.optimize import optimize_policy
 from mcpilco.rollout import rollout
 from mcpilco.runs import RunDir, atomic_write_bytes
-from mcpilco.systems.furuta import Furuta, furuta_success
+from mcpilco.systems.furuta import Furuta, furuta_dynamics, furuta_success
 
 HERE = Path(__file__).resolve().parent
 INF = 1e308  # a cost lengthscale that removes the component (JSON has no inf)
@@ -120,6 +127,69 @@ def reoptimise(run: RunDir, trial: int, name: str, tmp: Path) -> dict:
         rollout_fn=alg.particle_rollout,
     )  # fmt: skip
     seconds = time.perf_counter() - t0
+    head = {"variant": name, "overrides": over, "fresh_policy": fresh, "imitation": imitation}
+    return {**head, **on_plant(alg, rd, trial, res, seconds, run_cfg)}
+
+
+class PlantModel:
+    """The plant's own equations in place of the learned model of a particle rollout: RK4 of
+    :func:`furuta_dynamics` over each sample (zero-order hold), ``substeps`` steps, noiseless
+    (the particles differ by their initial states only). :func:`mcpilco.rollout.rollout` calls
+    ``step``; it also draws model noise of width ``num_outputs``, which is ignored."""
+
+    num_outputs = 2
+
+    def __init__(self, plant: Furuta, substeps: int) -> None:
+        self.params, self.h, self.substeps = plant.params, plant.dt / substeps, substeps
+
+    def step(self, x: torch.Tensor, u: torch.Tensor, eps=None) -> torch.Tensor:
+        p, h = self.params, self.h
+        for _ in range(self.substeps):
+            k1 = furuta_dynamics(x, u, p)
+            k2 = furuta_dynamics(x + (0.5 * h) * k1, u, p)
+            k3 = furuta_dynamics(x + (0.5 * h) * k2, u, p)
+            k4 = furuta_dynamics(x + h * k3, u, p)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return x
+
+
+def plant_model_error(plant: Furuta, model: PlantModel, steps: int) -> float:
+    """Largest state error of ``model`` against the plant's integration over ``steps`` steps
+    of uniform random inputs from 20 states spread over the state space (one step each)."""
+    rng = np.random.default_rng(0)
+    x = rng.uniform([-1, -np.pi, -10, -25], [1, np.pi, 10, 25], (20 * steps, 4))
+    u = rng.uniform(-plant.u_max, plant.u_max, (20 * steps, 1))
+    ref = plant.transition(x, u)
+    got = model.step(torch.as_tensor(x), torch.as_tensor(u)).numpy()
+    return float(np.abs(got - ref).max())
+
+
+def plant_search(run: RunDir, trial: int, name: str, tmp: Path, substeps: int) -> dict:
+    """The policy search of ``trial``'s settings (variant ``name``) from a fresh policy, with
+    the plant's equations as the model: can this optimiser, cost and policy swing up at all?"""
+    over, _ = VARIANTS[name]
+    cfg, run_cfg = load_cfg(run, over), load_cfg(run)
+    alg, rd = scratch(cfg, tmp, f"plant-{name}")
+    model = PlantModel(alg.system, substeps)
+    g = torch_generator(phase_seed(cfg.seed, trial, "policy"), alg.device)
+    oc = cfg.optim
+    t0 = time.perf_counter()
+    res = optimize_policy(
+        model, alg.policy, alg.initial, alg.cost_fn, cfg.episode_steps, oc, oc.max_steps, g
+    )
+    seconds = time.perf_counter() - t0
+    head = {
+        "variant": name,
+        "overrides": over,
+        "substeps": substeps,
+        "model_error": plant_model_error(alg.system, model, cfg.episode_steps),
+    }
+    return {**head, **on_plant(alg, rd, trial, res, seconds, run_cfg)}
+
+
+def on_plant(alg, rd: RunDir, trial: int, res, seconds: float, run_cfg) -> dict:
+    """Run ``alg``'s optimised policy on the plant as ``trial``'s execution; the optimisation
+    ``res`` and the plant's answer as a row."""
     alg.policy.eval()
     alg._episode(trial, "execute", lambda x, t: alg.policy.act(x))
     row = rd.metrics()[-1]
@@ -128,10 +198,6 @@ def reoptimise(run: RunDir, trial: int, name: str, tmp: Path) -> dict:
     alpha = true[:, 1]
     costs = [e["cost"] for e in res.trace]
     return {
-        "variant": name,
-        "overrides": over,
-        "fresh_policy": fresh,
-        "imitation": imitation,
         "steps": res.steps,
         "stop_reason": res.stop_reason,
         "seconds": round(seconds, 1),
@@ -243,7 +309,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", default="results/runs/furuta-10v-probe/seed_000")
     ap.add_argument("--trial", type=int, default=5)
-    ap.add_argument("--part", choices=["all", "reoptimise", "hand"], default="all")
+    ap.add_argument("--part", choices=["all", "reoptimise", "hand", "plant-model"], default="all")
+    ap.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample (plant-model)")
     ap.add_argument("--variants", nargs="*", choices=list(VARIANTS), default=list(VARIANTS))
     ap.add_argument("--out", default=str(HERE / "results/furuta_diagnosis.json"))
     args = ap.parse_args()
@@ -277,6 +344,13 @@ def main() -> None:
             for name in args.variants:
                 done[name] = reoptimise(run, args.trial, name, Path(tmp))
                 result["reoptimise"] = list(done.values())
+                save()
+                print(json.dumps(done[name]), flush=True)
+        if args.part == "plant-model":
+            done = {r["variant"]: r for r in result.get("plant_model", [])}
+            for name in args.variants:
+                done[name] = plant_search(run, args.trial, name, Path(tmp), args.substeps)
+                result["plant_model"] = list(done.values())
                 save()
                 print(json.dumps(done[name]), flush=True)
 

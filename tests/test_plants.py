@@ -85,6 +85,21 @@ def test_ball_plate_energy_conserved_on_a_fixed_tilted_plate():
     assert traj.true_states[-1, 4] < x0[4] and traj.true_states[-1, 5] > x0[5]
 
 
+def test_furuta_dynamics_on_torch_tensors():
+    # the same equations on a torch batch (a differentiable simulation, used by
+    # benchmarks/furuta_diagnosis.py as an exact model)
+    import torch
+
+    rng = np.random.default_rng(4)
+    x = rng.uniform([-1, -np.pi, -10, -25], [1, np.pi, 10, 25], (30, 4))
+    u = rng.uniform(-5, 5, (30, 1))
+    xt = torch.tensor(x, requires_grad=True)
+    got = furuta_dynamics(xt, torch.tensor(u), FurutaParams())
+    np.testing.assert_allclose(got.detach().numpy(), furuta_dynamics(x, u, FurutaParams()))
+    got.sum().backward()
+    assert torch.isfinite(xt.grad).all() and xt.grad.abs().sum() > 0
+
+
 def test_furuta_symmetries():
     p = FurutaParams()
     rng = np.random.default_rng(3)

@@ -77,11 +77,14 @@ class FusedStep:
 
     @classmethod
     def build(cls, model: DynamicsModel, policy: Any, dtype: torch.dtype) -> FusedStep | None:
+        if type(policy) is not RBFPolicy or type(model) not in (
+            DeltaStateModel,
+            SpeedIntegrationModel,
+        ):
+            return None
         post = model.posterior
         if (
-            type(policy) is not RBFPolicy
-            or type(model) not in (DeltaStateModel, SpeedIntegrationModel)
-            or post is None
+            post is None
             or post._fused is None
             or not post.fused
             or policy.spec != model.spec
