@@ -12,8 +12,9 @@ into it (scratch run directories go to a temporary folder).
 
 * ``reoptimise``: the policy optimisation of that trial again, on that trial's recorded model,
   under variants of the settings (``VARIANTS``: dropout off, a narrower pendulum cost, a cost
-  on the pendulum speed too, 4x the particles, 2.7x the steps, smaller learning rates, a fresh
-  policy, 200 basis functions, a policy started from an RBF fit to the hand controller below).
+  on the pendulum speed too, 4x the particles, a 4 s horizon, a start upright (balancing
+  only), 2.7x the steps, smaller learning rates, a fresh policy, 200 basis functions, a policy
+  started from an RBF fit to the hand controller below).
   For each: the predicted cost (lowest and last of the trace), the real cost and success of the
   policy on the plant (the run's execute episode), and how far the pendulum got.
 * ``hand``: the hand-made controller of ``furuta_feasibility.py`` (bang-bang energy pump, LQR
@@ -28,6 +29,9 @@ into it (scratch run directories go to a temporary folder).
   (:class:`PlantModel`: RK4 of ``furuta_dynamics`` on torch tensors, ``--substeps`` steps per
   sample, noiseless), then the policy on the plant. If this does not swing up either, the
   optimiser, cost or policy are the obstacle whatever the model learns.
+* ``balance`` (only when asked for): the policy fitted to an LQR about upright, on the plant
+  from upright; then optimised from there on the plant's equations and run again (can the
+  policy class hold the pendulum up, and does the search keep a policy that does?).
 
 Writes ``results/furuta_diagnosis.json`` (or ``--out``) after each part and variant, merged with
 what the file already holds.
@@ -74,6 +78,30 @@ VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start fro
         False,
     ),
     "particles-400": ({"optim": {"particles": 400}}, False),
+    "horizon-4s": ({"episode_steps": 80}, False),
+    "start-upright": ({"initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]}}, False),
+    "start-upright-lr-0.05": (
+        {
+            "initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]},
+            "optim": {"lr": 0.05, "lr_min": 0.0125},
+        },
+        False,
+    ),
+    "start-upright-default-policy": (
+        {
+            "initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]},
+            "policy": {"num_basis": 200, "lengthscale_init": [], "centre_range": []},
+        },
+        False,
+    ),
+    "start-upright-dt-0.025": (
+        {
+            "system": {"dt": 0.025},
+            "episode_steps": 80,
+            "initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]},
+        },
+        False,
+    ),
     "steps-4000": ({"optim": {"max_steps": 4000}}, False),
     "lr-0.003": ({"optim": {"lr": 0.003, "lr_min": 0.00075}}, False),
     "lr-0.001": ({"optim": {"lr": 0.001, "lr_min": 0.00025}}, False),
@@ -185,6 +213,58 @@ def plant_search(run: RunDir, trial: int, name: str, tmp: Path, substeps: int) -
         "model_error": plant_model_error(alg.system, model, cfg.episode_steps),
     }
     return {**head, **on_plant(alg, rd, trial, res, seconds, run_cfg)}
+
+
+def balance(run: RunDir, trial: int, tmp: Path, substeps: int, steps: int = 600) -> dict:
+    """Can the run's policy class hold the pendulum upright, and does the policy search keep
+    such a policy? The policy is fitted by least squares to the discrete LQR about upright
+    (``furuta_feasibility.lqr_gain``, clipped at ``u_max``) on 4000 states near upright, run on
+    the plant from upright, then optimised for ``steps`` steps from upright on the plant's own
+    equations (:class:`PlantModel`) and run on the plant again."""
+    over, _ = VARIANTS["start-upright"]
+    cfg, run_cfg = load_cfg(run, over), load_cfg(run)
+    alg, rd = scratch(cfg, tmp, "balance")
+    u_max = float(np.max(alg.system.u_max))
+    gain = torch.as_tensor(lqr_gain(alg.system))
+    g = torch.Generator().manual_seed(0)
+    n = 4000
+    x = torch.stack(
+        [
+            0.3 * torch.randn(n, generator=g, dtype=torch.float64),
+            np.pi + 0.3 * torch.randn(n, generator=g, dtype=torch.float64),
+            2.0 * torch.randn(n, generator=g, dtype=torch.float64),
+            3.0 * torch.randn(n, generator=g, dtype=torch.float64),
+        ],
+        1,
+    )
+    dev = torch.stack([x[:, 0], torch.remainder(x[:, 1], 2 * np.pi) - np.pi, x[:, 2], x[:, 3]], 1)
+    target = (-(dev @ gain.T)).clamp(-u_max, u_max)
+    pol = alg.policy
+    opt = torch.optim.Adam(pol.parameters(), lr=0.02)
+    for _ in range(3000):
+        opt.zero_grad()
+        loss = (pol(x) - target).square().mean()
+        loss.backward()
+        opt.step()
+    pol.eval()
+    alg._episode(trial, "execute", lambda s, t: pol.act(s))
+    fitted = rd.metrics()[-1]
+    model = PlantModel(alg.system, substeps)
+    gen = torch_generator(phase_seed(cfg.seed, trial, "policy"), alg.device)
+    t0 = time.perf_counter()
+    res = optimize_policy(
+        model, pol, alg.initial, alg.cost_fn, cfg.episode_steps, cfg.optim, steps, gen
+    )
+    return {
+        "fit_rmse": round(float(loss.detach().sqrt()), 3),
+        "fit_real_cost": round(fitted["cost"], 2),
+        "fit_success": fitted["success"],
+        "optimised_first_cost": round(res.trace[0]["cost"], 2),
+        "substeps": substeps,
+        "restore_best": cfg.optim.restore_best,
+        "restored_best": res.restored_best,
+        **on_plant(alg, rd, trial, res, time.perf_counter() - t0, run_cfg),
+    }
 
 
 def on_plant(alg, rd: RunDir, trial: int, res, seconds: float, run_cfg) -> dict:
@@ -309,7 +389,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", default="results/runs/furuta-10v-probe/seed_000")
     ap.add_argument("--trial", type=int, default=5)
-    ap.add_argument("--part", choices=["all", "reoptimise", "hand", "plant-model"], default="all")
+    ap.add_argument(
+        "--part", choices=["all", "reoptimise", "hand", "plant-model", "balance"], default="all"
+    )
     ap.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample (plant-model)")
     ap.add_argument("--variants", nargs="*", choices=list(VARIANTS), default=list(VARIANTS))
     ap.add_argument("--out", default=str(HERE / "results/furuta_diagnosis.json"))
@@ -346,6 +428,11 @@ def main() -> None:
                 result["reoptimise"] = list(done.values())
                 save()
                 print(json.dumps(done[name]), flush=True)
+        if args.part == "balance":  # keyed by optim.restore_best (the code's default)
+            row = balance(run, args.trial, Path(tmp), args.substeps)
+            result.setdefault("balance", {})[str(row["restore_best"])] = row
+            save()
+            print(json.dumps(row), flush=True)
         if args.part == "plant-model":
             done = {r["variant"]: r for r in result.get("plant_model", [])}
             for name in args.variants:

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -161,3 +162,42 @@ def test_nan_cost_is_resampled_then_policy_reinitialised(setup):
         torch.Generator().manual_seed(0),
     )
     assert res.steps == 0 and "non-finite" in res.stop_reason
+
+
+def test_a_run_that_ends_far_above_its_best_window_returns_the_best_policy(setup):
+    # the cost jumps up for good after 30 steps (as when Adam throws the policy into a flat,
+    # saturated region): the policy of the best window's last step comes back, not the last one
+    system, model, init = setup
+    base = make_cost("pendulum")
+    seen = []  # the parameters each cost was estimated for, in step order
+
+    def tracked(model, policy, x0, steps, generator, dropout=0.0):
+        seen.append({k: v.detach().clone() for k, v in policy.state_dict().items()})
+        return rollout(model, policy, x0, steps, generator, dropout=dropout)
+
+    def jumps(x):
+        return base(x) + (1.0 if len(seen) > 30 else 0.0)
+
+    cfg = OptimConfig(particles=10, lr=0.05, min_steps=1000, n_s=40)  # windows of 10 steps
+    pol = _policy(system)
+    res = optimize_policy(
+        model, pol, init, jumps, 10, cfg, 50, torch.Generator().manual_seed(0), rollout_fn=tracked
+    )
+    costs = [e["cost"] for e in res.trace]
+    means = [np.mean(costs[k - 9 : k + 1]) for k in range(9, len(costs))]
+    assert res.restored_best == 9 + int(np.argmin(means)) <= 29
+    for k, v in pol.state_dict().items():
+        assert torch.equal(v, seen[res.restored_best][k]), k
+    # off, or within the margin: the last policy stays
+    for cfg_off in (
+        dataclasses.replace(cfg, restore_best=0.0),
+        dataclasses.replace(cfg, restore_best=100.0),
+    ):
+        seen.clear()
+        pol = _policy(system)
+        res = optimize_policy(
+            model, pol, init, jumps, 10, cfg_off, 50, torch.Generator().manual_seed(0),
+            rollout_fn=tracked,
+        )  # fmt: skip
+        assert res.restored_best is None
+        assert not torch.equal(pol.centres.detach(), seen[29]["centres"])

@@ -110,6 +110,9 @@ class OptimConfig:
     is counted (``grad_clips`` in the policy phase's metrics line).
     ``floor_stop_tol``: at the learning-rate floor, stop when the cost fell by less than this
     fraction over ``n_s`` steps (0: off, the paper's schedule; see :mod:`mcpilco.optimize`).
+    ``restore_best``: when the mean cost of the last ``n_s // 4`` steps exceeds that of the best
+    such window by more than this fraction, the policy of the best window is returned instead
+    of the last one (0: off, the paper's behaviour).
     """
 
     particles: int = 400
@@ -128,6 +131,7 @@ class OptimConfig:
     particles_saved: int = 50
     grad_clip: float = 0.0
     floor_stop_tol: float = 0.0
+    restore_best: float = 0.1
 
 
 @dataclass

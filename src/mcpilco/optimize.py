@@ -48,6 +48,8 @@ class OptimResult:
     """What one policy optimisation did.
 
     ``trace`` holds one dict per step: ``step, cost, lr, dropout, signal``.
+    ``restored_best``: the step whose policy was returned because the run ended far worse than
+    its best window (``OptimConfig.restore_best``), or None.
     """
 
     trace: list[dict[str, float]] = field(default_factory=list)
@@ -56,6 +58,7 @@ class OptimResult:
     reinitialisations: int = 0
     grad_clips: int = 0
     seconds: float = 0.0
+    restored_best: int | None = None
 
     @property
     def steps(self) -> int:
@@ -175,6 +178,7 @@ def optimize_policy(
     opt = torch.optim.Adam(policy.parameters(), lr=sched.lr)
     res = OptimResult()
     nan_streak = 0
+    best = _BestWindow(max(1, cfg.n_s // 4)) if cfg.restore_best > 0 else None
     policy.train()
     while res.steps < max_steps:
         x0 = initial.sample(cfg.particles, generator, dtype=dtype, device=device)
@@ -206,8 +210,10 @@ def optimize_policy(
         nan_streak = 0
         if cfg.grad_clip > 0 and clip_gradient(policy.parameters(), cfg.grad_clip):
             res.grad_clips += 1
-        opt.step()
         cost = float(J.detach())
+        if best is not None:
+            best.update(res.steps, cost, policy)  # the parameters this cost was estimated for
+        opt.step()
         entry = {
             "step": res.steps,
             "cost": cost,
@@ -225,6 +231,40 @@ def optimize_policy(
             g["lr"] = sched.lr
     else:
         res.stop_reason = "max_steps"
+    if best is not None and best.state is not None:
+        last = best.mean()
+        if last > (1.0 + cfg.restore_best) * best.cost:
+            log.warning(
+                "policy optimisation ended at a mean cost of %.4g over its last %d steps, more "
+                "than %.0f %% above its best window (%.4g, up to step %d): returning that policy",
+                last,
+                best.window,
+                100 * cfg.restore_best,
+                best.cost,
+                best.step,
+            )
+            policy.load_state_dict(best.state)
+            res.restored_best = best.step
     policy.eval()
     res.seconds = time.perf_counter() - t0
     return res
+
+
+class _BestWindow:
+    """The lowest mean cost over ``window`` consecutive steps and the policy at its last step."""
+
+    def __init__(self, window: int) -> None:
+        self.window = window
+        self.costs: deque[float] = deque(maxlen=window)
+        self.cost = math.inf
+        self.step = -1
+        self.state: dict[str, torch.Tensor] | None = None
+
+    def mean(self) -> float:
+        return sum(self.costs) / len(self.costs)
+
+    def update(self, step: int, cost: float, policy: torch.nn.Module) -> None:
+        self.costs.append(cost)
+        if len(self.costs) == self.window and self.mean() < self.cost:
+            self.cost, self.step = self.mean(), step
+            self.state = {k: v.detach().clone() for k, v in policy.state_dict().items()}

@@ -417,6 +417,7 @@ class MCPILCO:
                 "nan_resamples": res.nan_resamples,
                 "reinitialisations": res.reinitialisations,
                 "grad_clips": res.grad_clips,
+                "restored_best": res.restored_best,
             }
         )
 
