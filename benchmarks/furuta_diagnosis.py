@@ -58,6 +58,7 @@ from mcpilco.costs import make_cost
 from mcpilco.optimize import optimize_policy
 from mcpilco.rollout import rollout
 from mcpilco.runs import RunDir, atomic_write_bytes
+from mcpilco.systems.base import rk4
 from mcpilco.systems.furuta import Furuta, furuta_dynamics, furuta_success
 
 HERE = Path(__file__).resolve().parent
@@ -92,6 +93,17 @@ VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start fro
             "initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]},
             "policy": {"num_basis": 200, "lengthscale_init": [], "centre_range": []},
         },
+        False,
+    ),
+    "start-upright-no-dropout": (
+        {
+            "initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]},
+            "optim": {"dropout": 0.0, "dropout_step": 0.0},
+        },
+        False,
+    ),
+    "start-upright-horizon-1s": (
+        {"initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]}, "episode_steps": 20},
         False,
     ),
     "start-upright-dt-0.025": (
@@ -168,17 +180,10 @@ class PlantModel:
     num_outputs = 2
 
     def __init__(self, plant: Furuta, substeps: int) -> None:
-        self.params, self.h, self.substeps = plant.params, plant.dt / substeps, substeps
+        self.params, self.dt, self.substeps = plant.params, plant.dt, substeps
 
     def step(self, x: torch.Tensor, u: torch.Tensor, eps=None) -> torch.Tensor:
-        p, h = self.params, self.h
-        for _ in range(self.substeps):
-            k1 = furuta_dynamics(x, u, p)
-            k2 = furuta_dynamics(x + (0.5 * h) * k1, u, p)
-            k3 = furuta_dynamics(x + (0.5 * h) * k2, u, p)
-            k4 = furuta_dynamics(x + h * k3, u, p)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return x
+        return rk4(furuta_dynamics, x, u, self.params, self.dt, self.substeps)
 
 
 def plant_model_error(plant: Furuta, model: PlantModel, steps: int) -> float:

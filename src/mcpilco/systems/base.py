@@ -305,14 +305,19 @@ class ODESystem(System):
 
     def transition(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """RK4 integration of one ZOH interval; works on ``[..., dx]`` / ``[..., du]`` batches."""
-        f, p = self.dynamics, self.params
-        h = self.dt / self.substeps
         x = np.asarray(x, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
-        for _ in range(self.substeps):
-            k1 = f(x, u, p)
-            k2 = f(x + (0.5 * h) * k1, u, p)
-            k3 = f(x + (0.5 * h) * k2, u, p)
-            k4 = f(x + h * k3, u, p)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return x
+        return rk4(self.dynamics, x, u, self.params, self.dt, self.substeps)
+
+
+def rk4(f: Callable, x: Any, u: Any, params: Any, dt: float, substeps: int) -> Any:
+    """``substeps`` classical RK4 steps of ``dx/dt = f(x, u, params)`` over ``dt`` with ``u``
+    held; ``x`` and ``u`` may be numpy arrays or torch tensors (whatever ``f`` takes)."""
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = f(x, u, params)
+        k2 = f(x + (0.5 * h) * k1, u, params)
+        k3 = f(x + (0.5 * h) * k2, u, params)
+        k4 = f(x + h * k3, u, params)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
