@@ -267,7 +267,6 @@ def balance(run: RunDir, trial: int, tmp: Path, substeps: int, steps: int = 600)
         "optimised_first_cost": round(res.trace[0]["cost"], 2),
         "substeps": substeps,
         "restore_best": cfg.optim.restore_best,
-        "restored_best": res.restored_best,
         **on_plant(alg, rd, trial, res, time.perf_counter() - t0, run_cfg),
     }
 
@@ -284,6 +283,7 @@ def on_plant(alg, rd: RunDir, trial: int, res, seconds: float, run_cfg) -> dict:
     costs = [e["cost"] for e in res.trace]
     return {
         "steps": res.steps,
+        "restored_best": res.restored_best,
         "stop_reason": res.stop_reason,
         "seconds": round(seconds, 1),
         "predicted_min": round(min(costs), 2),
