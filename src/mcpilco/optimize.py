@@ -202,6 +202,8 @@ def optimize_policy(
                 policy.reinitialize(generator)
                 opt = torch.optim.Adam(policy.parameters(), lr=sched.lr)
                 res.reinitialisations += 1
+                if best is not None:  # a policy that gave non-finite costs is not brought back
+                    best = _BestWindow(best.window)
                 nan_streak = 0
                 if res.reinitialisations > cfg.nan_retries:
                     res.stop_reason = "non-finite cost after re-initialisation"
