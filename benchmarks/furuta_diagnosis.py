@@ -13,8 +13,8 @@ into it (scratch run directories go to a temporary folder).
 * ``reoptimise``: the policy optimisation of that trial again, on that trial's recorded model,
   under variants of the settings (``VARIANTS``: dropout off, a narrower pendulum cost, a cost
   on the pendulum speed too, 4x the particles, a 4 s horizon, a start upright (balancing
-  only), 2.7x the steps, smaller learning rates, a fresh policy, 200 basis functions, a policy
-  started from an RBF fit to the hand controller below).
+  only) or anywhere on the circle, 2.7x the steps, smaller learning rates, a fresh policy, 200
+  basis functions, a policy started from an RBF fit to the hand controller below).
   For each: the predicted cost (lowest and last of the trace), the real cost and success of the
   policy on the plant (the run's execute episode), and how far the pendulum got.
 * ``hand``: the hand-made controller of ``furuta_feasibility.py`` (bang-bang energy pump, LQR
@@ -104,6 +104,16 @@ VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start fro
     ),
     "start-upright-horizon-1s": (
         {"initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]}, "episode_steps": 20},
+        False,
+    ),
+    "start-uniform-alpha": (
+        {
+            "initial": {
+                "kind": "uniform",
+                "low": [-0.01, -3.141592653589793, -0.01, -0.01],
+                "high": [0.01, 3.141592653589793, 0.01, 0.01],
+            }
+        },
         False,
     ),
     "start-upright-dt-0.025": (
