@@ -106,6 +106,10 @@ VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start fro
         {"initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]}, "episode_steps": 20},
         False,
     ),
+    "start-upright-grad-clip": (
+        {"initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]}, "optim": {"grad_clip": 1.0}},
+        False,
+    ),
     "start-uniform-alpha": (
         {
             "initial": {
