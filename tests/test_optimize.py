@@ -186,6 +186,7 @@ def test_a_run_that_ends_far_above_its_best_window_returns_the_best_policy(setup
     costs = [e["cost"] for e in res.trace]
     means = [np.mean(costs[k - 9 : k + 1]) for k in range(9, len(costs))]
     assert res.restored_best == 9 + int(np.argmin(means)) <= 29
+    assert res.restored_cost == pytest.approx(min(means), rel=1e-12)
     for k, v in pol.state_dict().items():
         assert torch.equal(v, seen[res.restored_best][k]), k
     # off, or within the margin: the last policy stays
@@ -199,5 +200,5 @@ def test_a_run_that_ends_far_above_its_best_window_returns_the_best_policy(setup
             model, pol, init, jumps, 10, cfg_off, 50, torch.Generator().manual_seed(0),
             rollout_fn=tracked,
         )  # fmt: skip
-        assert res.restored_best is None
+        assert res.restored_best is None and res.restored_cost is None
         assert not torch.equal(pol.centres.detach(), seen[29]["centres"])

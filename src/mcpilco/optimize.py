@@ -49,7 +49,8 @@ class OptimResult:
 
     ``trace`` holds one dict per step: ``step, cost, lr, dropout, signal``.
     ``restored_best``: the step whose policy was returned because the run ended far worse than
-    its best window (``OptimConfig.restore_best``), or None.
+    its best window (``OptimConfig.restore_best``), or None; ``restored_cost`` is then that
+    window's mean cost estimate.
     """
 
     trace: list[dict[str, float]] = field(default_factory=list)
@@ -59,6 +60,7 @@ class OptimResult:
     grad_clips: int = 0
     seconds: float = 0.0
     restored_best: int | None = None
+    restored_cost: float | None = None
 
     @property
     def steps(self) -> int:
@@ -246,7 +248,7 @@ def optimize_policy(
                 best.step,
             )
             policy.load_state_dict(best.state)
-            res.restored_best = best.step
+            res.restored_best, res.restored_cost = best.step, best.cost
     policy.eval()
     res.seconds = time.perf_counter() - t0
     return res

@@ -405,14 +405,14 @@ class MCPILCO:
         )
         self.run_dir.write_jsonl(f"{td}/optim.jsonl", res.trace)
         self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
-        costs = [e["cost"] for e in res.trace]
+        last = res.trace[-1]["cost"] if res.trace else None
         self._finish(
             {
                 "trial": trial,
                 "phase": "policy",
                 "seconds": time.perf_counter() - t0,
                 "steps": res.steps,
-                "cost": costs[-1] if costs else None,
+                "cost": res.restored_cost if res.restored_best is not None else last,
                 "stop_reason": res.stop_reason,
                 "nan_resamples": res.nan_resamples,
                 "reinitialisations": res.reinitialisations,
