@@ -5,9 +5,10 @@ the best window have been returned instead of the last one?
 
 Reads every ``trial_*/optim.jsonl`` under ``RUNS_DIR`` (default ``results/runs``; PILCO traces,
 whose entries carry ``start``, are skipped) and applies the rule of
-:func:`mcpilco.optimize.optimize_policy` to the recorded cost estimates: the lowest mean over
-``window`` consecutive steps (``n_s // 4`` = 50 for the presets) against the mean of the last
-``window`` steps. Prints the count and one line per trial where it fires. Reads only.
+:func:`mcpilco.optimize.optimize_policy` (:class:`mcpilco.optimize.BestWindow`) to the recorded
+cost estimates: the lowest mean over ``window`` consecutive steps (``n_s // 4`` = 50 for the
+presets) against the mean of the last ``window`` steps. Prints the count and one line per
+trial where it fires. Reads only.
 """
 
 from __future__ import annotations
@@ -16,17 +17,17 @@ import argparse
 import json
 from pathlib import Path
 
+from mcpilco.optimize import BestWindow
+
 HERE = Path(__file__).resolve().parent
 
 
-def fires(costs: list[float], window: int, margin: float) -> tuple[float, float, int] | None:
-    """``(last mean, best mean, best step)`` when the rule returns the best window's policy."""
-    if len(costs) < window:
-        return None
-    means = [sum(costs[k - window + 1 : k + 1]) / window for k in range(window - 1, len(costs))]
-    best = min(range(len(means)), key=means.__getitem__)  # first lowest, as the optimiser keeps
-    last = means[-1]
-    return (last, means[best], best + window - 1) if last > (1 + margin) * means[best] else None
+def fires(costs: list[float], window: int, margin: float) -> BestWindow | None:
+    """The rule's state after ``costs`` when it returns the best window's policy, else None."""
+    best = BestWindow(window)
+    for step, cost in enumerate(costs):
+        best.update(step, cost)
+    return best if best.ended_above(margin) else None
 
 
 def main() -> None:
@@ -43,7 +44,9 @@ def main() -> None:
         n += 1
         r = fires([e["cost"] for e in rows], args.window, args.margin)
         if r:
-            hits.append(f"{f.relative_to(args.runs)}: last {r[0]:.2f}, best {r[1]:.2f} at {r[2]}")
+            hits.append(
+                f"{f.relative_to(args.runs)}: last {r.mean():.2f}, best {r.cost:.2f} at {r.step}"
+            )
     print(f"{n} MC-PILCO traces; the rule fires in {len(hits)}")
     print("\n".join(hits))
 

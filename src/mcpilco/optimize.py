@@ -82,8 +82,8 @@ class MonitoringSchedule:
         self.steps = 0
         self.signal = 0.0
         self.stop_reason = ""
-        self._window = max(1, cfg.n_s // 4)
-        self._floor_costs: deque[float] = deque(maxlen=cfg.n_s + self._window)
+        self.window = max(1, cfg.n_s // 4)  # steps per window of the floor stop
+        self._floor_costs: deque[float] = deque(maxlen=cfg.n_s + self.window)
 
     def update(self, cost: float) -> bool:
         """Feed one cost estimate; returns True when optimisation should stop."""
@@ -100,7 +100,7 @@ class MonitoringSchedule:
         if self.cfg.floor_stop_tol > 0 and self.lr <= self.cfg.lr_min:
             self._floor_costs.append(cost)
             if len(self._floor_costs) == self._floor_costs.maxlen:
-                w, costs = self._window, list(self._floor_costs)
+                w, costs = self.window, list(self._floor_costs)
                 old, new = sum(costs[:w]) / w, sum(costs[-w:]) / w
                 if old - new < self.cfg.floor_stop_tol * abs(old):
                     self.stop_reason = "plateau"
@@ -180,7 +180,8 @@ def optimize_policy(
     opt = torch.optim.Adam(policy.parameters(), lr=sched.lr)
     res = OptimResult()
     nan_streak = 0
-    best = _BestWindow(max(1, cfg.n_s // 4)) if cfg.restore_best > 0 else None
+    best = BestWindow(sched.window) if cfg.restore_best > 0 else None
+    best_state: dict[str, torch.Tensor] | None = None  # the policy at the best window's end
     policy.train()
     while res.steps < max_steps:
         x0 = initial.sample(cfg.particles, generator, dtype=dtype, device=device)
@@ -205,7 +206,7 @@ def optimize_policy(
                 opt = torch.optim.Adam(policy.parameters(), lr=sched.lr)
                 res.reinitialisations += 1
                 if best is not None:  # a policy that gave non-finite costs is not brought back
-                    best = _BestWindow(best.window)
+                    best, best_state = BestWindow(best.window), None
                 nan_streak = 0
                 if res.reinitialisations > cfg.nan_retries:
                     res.stop_reason = "non-finite cost after re-initialisation"
@@ -215,8 +216,9 @@ def optimize_policy(
         if cfg.grad_clip > 0 and clip_gradient(policy.parameters(), cfg.grad_clip):
             res.grad_clips += 1
         cost = float(J.detach())
-        if best is not None:
-            best.update(res.steps, cost, policy)  # the parameters this cost was estimated for
+        if best is not None and best.update(res.steps, cost):
+            # the parameters this cost was estimated for
+            best_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
         opt.step()
         entry = {
             "step": res.steps,
@@ -235,40 +237,46 @@ def optimize_policy(
             g["lr"] = sched.lr
     else:
         res.stop_reason = "max_steps"
-    if best is not None and best.state is not None:
-        last = best.mean()
-        if last > (1.0 + cfg.restore_best) * best.cost:
-            log.warning(
-                "policy optimisation ended at a mean cost of %.4g over its last %d steps, more "
-                "than %.0f %% above its best window (%.4g, up to step %d): returning that policy",
-                last,
-                best.window,
-                100 * cfg.restore_best,
-                best.cost,
-                best.step,
-            )
-            policy.load_state_dict(best.state)
-            res.restored_best, res.restored_cost = best.step, best.cost
+    if best is not None and best_state is not None and best.ended_above(cfg.restore_best):
+        log.warning(
+            "policy optimisation ended at a mean cost of %.4g over its last %d steps, more "
+            "than %.0f %% above its best window (%.4g, up to step %d): returning that policy",
+            best.mean(),
+            best.window,
+            100 * cfg.restore_best,
+            best.cost,
+            best.step,
+        )
+        policy.load_state_dict(best_state)
+        res.restored_best, res.restored_cost = best.step, best.cost
     policy.eval()
     res.seconds = time.perf_counter() - t0
     return res
 
 
-class _BestWindow:
-    """The lowest mean cost over ``window`` consecutive steps and the policy at its last step."""
+class BestWindow:
+    """The rule of ``OptimConfig.restore_best`` on a stream of cost estimates: the lowest mean
+    over ``window`` consecutive steps (``cost``, ending at ``step``) against the last window's
+    (``benchmarks/restore_best_replay.py`` replays it on recorded traces)."""
 
     def __init__(self, window: int) -> None:
         self.window = window
         self.costs: deque[float] = deque(maxlen=window)
         self.cost = math.inf
         self.step = -1
-        self.state: dict[str, torch.Tensor] | None = None
 
     def mean(self) -> float:
+        """Mean of the last ``window`` costs (fewer at the start)."""
         return sum(self.costs) / len(self.costs)
 
-    def update(self, step: int, cost: float, policy: torch.nn.Module) -> None:
+    def update(self, step: int, cost: float) -> bool:
+        """Feed one cost; True when the window ending here is the best so far."""
         self.costs.append(cost)
-        if len(self.costs) == self.window and self.mean() < self.cost:
-            self.cost, self.step = self.mean(), step
-            self.state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+        if len(self.costs) < self.window or not self.mean() < self.cost:
+            return False
+        self.cost, self.step = self.mean(), step
+        return True
+
+    def ended_above(self, margin: float) -> bool:
+        """Whether the last window's mean is more than ``margin`` (a fraction) above the best."""
+        return self.step >= 0 and self.mean() > (1.0 + margin) * self.cost
