@@ -42,6 +42,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import math
 import tempfile
 import time
 from pathlib import Path
@@ -63,6 +64,14 @@ from mcpilco.systems.furuta import Furuta, furuta_dynamics, furuta_success
 
 HERE = Path(__file__).resolve().parent
 INF = 1e308  # a cost lengthscale that removes the component (JSON has no inf)
+UPRIGHT = {"initial": {"mean": [0.0, math.pi, 0.0, 0.0]}}  # the pendulum starts balanced
+
+
+def _up(over: dict) -> dict:
+    """``over`` with the start upright."""
+    return config._merge(UPRIGHT, over)
+
+
 VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start from a fresh policy)
     "base": ({}, False),
     "no-dropout": ({"optim": {"dropout": 0.0, "dropout_step": 0.0}}, False),
@@ -80,36 +89,15 @@ VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start fro
     ),
     "particles-400": ({"optim": {"particles": 400}}, False),
     "horizon-4s": ({"episode_steps": 80}, False),
-    "start-upright": ({"initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]}}, False),
-    "start-upright-lr-0.05": (
-        {
-            "initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]},
-            "optim": {"lr": 0.05, "lr_min": 0.0125},
-        },
-        False,
-    ),
+    "start-upright": (UPRIGHT, False),
+    "start-upright-lr-0.05": (_up({"optim": {"lr": 0.05, "lr_min": 0.0125}}), False),
     "start-upright-default-policy": (
-        {
-            "initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]},
-            "policy": {"num_basis": 200, "lengthscale_init": [], "centre_range": []},
-        },
+        _up({"policy": {"num_basis": 200, "lengthscale_init": [], "centre_range": []}}),
         False,
     ),
-    "start-upright-no-dropout": (
-        {
-            "initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]},
-            "optim": {"dropout": 0.0, "dropout_step": 0.0},
-        },
-        False,
-    ),
-    "start-upright-horizon-1s": (
-        {"initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]}, "episode_steps": 20},
-        False,
-    ),
-    "start-upright-grad-clip": (
-        {"initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]}, "optim": {"grad_clip": 1.0}},
-        False,
-    ),
+    "start-upright-no-dropout": (_up({"optim": {"dropout": 0.0, "dropout_step": 0.0}}), False),
+    "start-upright-horizon-1s": (_up({"episode_steps": 20}), False),
+    "start-upright-grad-clip": (_up({"optim": {"grad_clip": 1.0}}), False),
     "start-uniform-alpha": (
         {
             "initial": {
@@ -120,14 +108,7 @@ VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start fro
         },
         False,
     ),
-    "start-upright-dt-0.025": (
-        {
-            "system": {"dt": 0.025},
-            "episode_steps": 80,
-            "initial": {"mean": [0.0, 3.141592653589793, 0.0, 0.0]},
-        },
-        False,
-    ),
+    "start-upright-dt-0.025": (_up({"system": {"dt": 0.025}, "episode_steps": 80}), False),
     "steps-4000": ({"optim": {"max_steps": 4000}}, False),
     "lr-0.003": ({"optim": {"lr": 0.003, "lr_min": 0.00075}}, False),
     "lr-0.001": ({"optim": {"lr": 0.001, "lr_min": 0.00025}}, False),
@@ -244,7 +225,7 @@ def balance(run: RunDir, trial: int, tmp: Path, substeps: int, steps: int = 600)
     cfg, run_cfg = load_cfg(run, over), load_cfg(run)
     alg, rd = scratch(cfg, tmp, "balance")
     u_max = float(np.max(alg.system.u_max))
-    gain = torch.as_tensor(lqr_gain(alg.system))
+    gain = lqr_gain(alg.system)
     g = torch.Generator().manual_seed(0)
     n = 4000
     x = torch.stack(
@@ -256,15 +237,9 @@ def balance(run: RunDir, trial: int, tmp: Path, substeps: int, steps: int = 600)
         ],
         1,
     )
-    dev = torch.stack([x[:, 0], torch.remainder(x[:, 1], 2 * np.pi) - np.pi, x[:, 2], x[:, 3]], 1)
-    target = (-(dev @ gain.T)).clamp(-u_max, u_max)
+    target = HandController((0.0, 0.0, 0.0, math.inf), gain, u_max)(x)  # LQR everywhere
     pol = alg.policy
-    opt = torch.optim.Adam(pol.parameters(), lr=0.02)
-    for _ in range(3000):
-        opt.zero_grad()
-        loss = (pol(x) - target).square().mean()
-        loss.backward()
-        opt.step()
+    rmse = fit_policy(pol, x, target, lr=0.02, iters=3000)
     pol.eval()
     alg._episode(trial, "execute", lambda s, t: pol.act(s))
     fitted = rd.metrics()[-1]
@@ -275,7 +250,7 @@ def balance(run: RunDir, trial: int, tmp: Path, substeps: int, steps: int = 600)
         model, pol, alg.initial, alg.cost_fn, cfg.episode_steps, cfg.optim, steps, gen
     )
     return {
-        "fit_rmse": round(float(loss.detach().sqrt()), 3),
+        "fit_rmse": round(rmse, 3),
         "fit_real_cost": round(fitted["cost"], 2),
         "fit_success": fitted["success"],
         "optimised_first_cost": round(res.trace[0]["cost"], 2),
@@ -350,13 +325,19 @@ def imitate_hand(policy, cfg, setting_scale=(0.6, 4.0, 0.1, 0.5), iters: int = 3
     xs = xs + torch.as_tensor(rng.normal(0.0, 0.02, xs.shape)) * xs.abs().clamp_min(1.0)
     xs = xs.to(policy.centres.dtype)
     target = ctrl(xs.double()).to(xs.dtype)
-    opt = torch.optim.Adam(policy.parameters(), lr=0.01)
+    return round(fit_policy(policy, xs, target, lr=0.01, iters=iters), 3)
+
+
+def fit_policy(policy, xs: torch.Tensor, target: torch.Tensor, lr: float, iters: int) -> float:
+    """Least-squares fit of ``policy`` (in place) to inputs ``target`` at states ``xs`` by Adam;
+    returns the RMSE of the last iteration (taken before its step)."""
+    opt = torch.optim.Adam(policy.parameters(), lr=lr)
     for _ in range(iters):
         opt.zero_grad()
         loss = (policy(xs) - target).square().mean()
         loss.backward()
         opt.step()
-    return round(float(loss.detach().sqrt()), 3)
+    return float(loss.detach().sqrt())
 
 
 def hand(run: RunDir, trial: int, tmp: Path, particles: int = 100) -> dict:
