@@ -141,3 +141,29 @@ def test_local_ray_sweep(tmp_path):
     assert (tmp_path / "sw" / "seed_001" / "trial_001" / "data.npz").exists()
     ref = sweep_mod.sweep("pendulum", 2, tmp_path / "local", TINY)
     assert [r.cost for r in ref] == [r.cost for r in res]
+
+
+def test_resume_of_a_sweep_with_more_trials_equals_a_longer_sweep(tmp_path, capsys):
+    # every seed of a finished sweep goes on with more trials: the same result as a sweep started
+    # with them; sweep.toml and each seed's config say the new count, recorded trials untouched
+    ref = sweep_mod.sweep("pendulum", 2, tmp_path / "ref", {**TINY, "trials": 2}, workers=2)
+    out = tmp_path / "sw"
+    sweep_mod.sweep("pendulum", 2, out, TINY, workers=2)
+    before = (out / "seed_001" / "trial_001" / "policy.pt").read_bytes()
+    assert main(["resume", str(out), "--trials", "2", "--workers", "2", "-q"]) == 0
+    assert config.load(out / "sweep.toml").trials == 2
+    for s in (0, 1):
+        assert config.load(out / f"seed_{s:03d}" / "config.toml").trials == 2
+    assert (out / "seed_001" / "trial_001" / "policy.pt").read_bytes() == before
+    rows = read_jsonl(out / "sweep.jsonl")
+    assert [r["cost"] for r in rows] == [r.cost for r in ref]
+    assert all(len(r["cost"]) == 3 for r in rows)
+    # already done: nothing to run; lowering is refused and names the file, nothing changes
+    assert main(["resume", str(out), "-q"]) == 0
+    capsys.readouterr()
+    assert main(["resume", str(out), "--trials", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "--trials 1:" in err and "sweep.toml already has 2 learning trials" in err
+    assert config.load(out / "seed_000" / "config.toml").trials == 2
+    assert main(["resume", str(tmp_path / "none")]) == 2
+    assert "none" in capsys.readouterr().err

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
 import sys
@@ -218,31 +217,29 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
+    from mcpilco import sweep as sweep_mod
     from mcpilco.algorithms import make_algorithm
     from mcpilco.runs import RunDir
 
-    run = RunDir.open(Path(args.run_dir))
+    path = Path(args.run_dir)
+    if (path / sweep_mod.SWEEP_TOML).is_file() and not (path / "config.toml").is_file():
+        _check_device(config_mod.load(path / sweep_mod.SWEEP_TOML))
+        progress = _SweepProgress(args.quiet)
+        try:
+            results = sweep_mod.resume_sweep(
+                path, trials=args.trials, workers=args.workers, events=progress
+            )
+        finally:
+            progress.close()
+        return _sweep_summary(path, results, args.quiet)
+    run = RunDir.open(path)
     cfg = config_mod.load(run.path / "config.toml")
     _check_device(cfg)
-    if args.trials is not None and args.trials != cfg.trials:
-        cfg = _more_trials(run, cfg, args.trials)
+    if args.trials is not None:
+        cfg = sweep_mod.raise_trials(run, cfg, args.trials)
     metrics = make_algorithm(cfg, run, _Progress(cfg, args.quiet)).run()
     _finish_run(run.path, metrics, args.quiet)
     return 0
-
-
-def _more_trials(run: Any, cfg: ExperimentConfig, trials: int) -> ExperimentConfig:
-    """Raise a run's number of learning trials to ``trials`` (its ``config.toml`` rewritten,
-    under the run's lock); nothing recorded changes, the loop only goes on further."""
-    if trials < cfg.trials:
-        raise ValueError(
-            f"--trials {trials}: {run.path} already has {cfg.trials} learning trials; a run's "
-            "trials can only be raised (its recorded trials are never removed)"
-        )
-    cfg = dataclasses.replace(cfg, trials=trials)
-    with run.lock():
-        run.write_bytes("config.toml", config_mod.to_toml(cfg).encode())
-    return cfg
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -337,9 +334,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         )
     finally:
         progress.close()
+    return _sweep_summary(out, results, args.quiet)
+
+
+def _sweep_summary(out: Path, results: list[Any], quiet: bool) -> int:
+    """Print a finished sweep's success rates and its failed seeds; the exit code."""
+    from mcpilco import sweep as sweep_mod
+
     s = sweep_mod.summarise(results)
     failed = [r for r in results if r.status == "failed"]
-    if not args.quiet:
+    if not quiet:
         print(f"sweep directory: {out}")
         print(f"seeds succeeded: {s.get('successes', 0)} of {len(results)}")
         if s["success_rate_per_trial"]:
@@ -444,12 +448,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bars or table")
     r.set_defaults(func=cmd_run)
 
-    s = sub.add_parser("resume", help="continue a run from its last finished phase")
-    s.add_argument("run_dir")
+    s = sub.add_parser(
+        "resume", help="continue a run (or every seed of a sweep) from its last finished phase"
+    )
+    s.add_argument("run_dir", metavar="RUN_OR_SWEEP_DIR")
     s.add_argument(
         "--trials",
         type=int,
-        help="raise the run's number of learning trials to this (a finished run goes on)",
+        help="raise the number of learning trials to this (a finished run or sweep goes on)",
+    )
+    s.add_argument(
+        "--workers", type=int, default=1, help="parallel processes for a sweep (default 1)"
     )
     s.add_argument("-q", "--quiet", action="store_true")
     s.set_defaults(func=cmd_resume)

@@ -9,7 +9,9 @@ Layout::
       seed_001/ ...
 
 A sweep is resumable: seeds whose run finished are skipped, an interrupted seed resumes from its
-run directory, a failed seed is retried. A directory that holds runs of another config is refused.
+run directory, a failed seed is retried; :func:`resume_sweep` does the same from the directory
+alone and can raise the number of trials of every seed. A directory that holds runs of another
+config is refused.
 Library code never prints; progress goes through ``events(kind, info)``: ``sweep_start``
 (``seeds``, ``todo``) and ``seed_end`` (``result``: a :class:`SeedResult`).
 """
@@ -20,6 +22,7 @@ import dataclasses
 import logging
 import multiprocessing as mp
 import os
+import re
 import socket
 import sys
 import time
@@ -32,7 +35,7 @@ import numpy as np
 
 from mcpilco import config as config_mod
 from mcpilco.config import ConfigError, ExperimentConfig
-from mcpilco.runs import atomic_write_bytes, dumps_jsonl, read_jsonl
+from mcpilco.runs import RunDir, atomic_write_bytes, dumps_jsonl, read_jsonl
 
 log = logging.getLogger(__name__)
 
@@ -159,8 +162,6 @@ def result_from_metrics(
 
 
 def is_finished(path: Path, cfg: ExperimentConfig) -> bool:
-    from mcpilco.runs import RunDir
-
     if not (Path(path) / "config.toml").is_file():
         return False
     return expected_phases(cfg) <= RunDir.open(path).finished()
@@ -174,7 +175,6 @@ def run_seed(out: str, seed: int, base: dict[str, Any]) -> dict[str, Any]:
     import torch
 
     from mcpilco.algorithms import make_algorithm
-    from mcpilco.runs import RunDir
 
     path = seed_dir(Path(out), seed)
     err_path = path / ERROR_TXT
@@ -364,6 +364,86 @@ def sweep(
             ray_mod.shutdown()
 
 
+def recorded_seeds(out: str | Path) -> list[int]:
+    """The seeds a sweep directory holds: its ``seed_SSS`` folders and the rows of sweep.jsonl."""
+    out = Path(out)
+    rows = read_jsonl(out / SWEEP_JSONL) if (out / SWEEP_JSONL).exists() else []
+    seeds = {int(r["seed"]) for r in rows}
+    for p in out.glob("seed_*"):
+        m = re.fullmatch(r"seed_(\d+)", p.name)
+        if m and p.is_dir():
+            seeds.add(int(m.group(1)))
+    return sorted(seeds)
+
+
+def raise_trials(run: RunDir, cfg: ExperimentConfig, trials: int) -> ExperimentConfig:
+    """Raise a run's number of learning trials to ``trials`` (its ``config.toml`` rewritten,
+    under the run's lock); nothing recorded changes, the loop only goes on further.
+
+    Raises:
+        ValueError: ``trials`` is below the run's count (recorded trials are never removed).
+    """
+    if trials < cfg.trials:
+        raise ValueError(
+            f"--trials {trials}: {run.path} already has {cfg.trials} learning trials; a run's "
+            "trials can only be raised (its recorded trials are never removed)"
+        )
+    if trials == cfg.trials:
+        return cfg
+    cfg = dataclasses.replace(cfg, trials=trials)
+    with run.lock():
+        run.write_bytes("config.toml", config_mod.to_toml(cfg).encode())
+    return cfg
+
+
+def resume_sweep(
+    out: str | Path,
+    trials: int | None = None,
+    workers: int = 1,
+    ray: str | None = None,
+    events: Events | None = None,
+) -> list[SeedResult]:
+    """Resume every seed a sweep directory holds, from its ``sweep.toml`` alone.
+
+    With ``trials``, first raise the number of learning trials of every seed's run and of
+    ``sweep.toml`` to it (every run is checked before any file changes; seeds already there are
+    left alone, so an interrupted call can simply be repeated). Then the sweep goes on as
+    :func:`sweep` with the same seeds: each finished run continues for the added trials and
+    reaches what a sweep started with ``trials`` reaches.
+
+    Raises:
+        FileNotFoundError: ``out`` holds no ``sweep.toml``.
+        ValueError: ``trials`` is below the count of the sweep or of one of its runs.
+    """
+    out = Path(out)
+    if not (out / SWEEP_TOML).is_file():
+        raise FileNotFoundError(f"{out}: not a sweep directory (no {SWEEP_TOML})")
+    seeds = recorded_seeds(out)
+    if not seeds:
+        raise ConfigError(f"{out}: the sweep holds no seeds yet; start it with 'mcpilco sweep'")
+    if trials is not None:
+        cfg = config_mod.load(out / SWEEP_TOML)
+        runs = [
+            RunDir.open(seed_dir(out, s))
+            for s in seeds
+            if (seed_dir(out, s) / "config.toml").is_file()
+        ]
+        cfgs = [config_mod.load(r.path / "config.toml") for r in runs]
+        for where, c in [(out / SWEEP_TOML, cfg)] + [(r.path, c) for r, c in zip(runs, cfgs)]:
+            if trials < c.trials:
+                raise ValueError(
+                    f"--trials {trials}: {where} already has {c.trials} learning trials; "
+                    "trials can only be raised (recorded trials are never removed)"
+                )
+        for r, c in zip(runs, cfgs):
+            raise_trials(r, c, trials)
+        if trials != cfg.trials:
+            atomic_write_bytes(
+                out / SWEEP_TOML, base_toml(dataclasses.replace(cfg, trials=trials)).encode()
+            )
+    return sweep(out / SWEEP_TOML, seeds, out, workers=workers, ray=ray, events=events)
+
+
 def _sweep(
     cfg: ExperimentConfig,
     seed_list: list[int],
@@ -384,8 +464,6 @@ def _sweep(
         p = seed_dir(out, s)
         scfg = dataclasses.replace(cfg, seed=s)
         if is_finished(p, scfg):
-            from mcpilco.runs import RunDir
-
             results[s] = result_from_metrics(s, RunDir.open(p).metrics(), "skipped")
         else:
             todo.append(s)
