@@ -88,8 +88,8 @@ def test_particle_chain_equals_numpy_chain_for_one_particle(pms_run):
         states, inputs, est = pms_rollout(m, policy, x0, T, g, meas, return_estimates=True)
     # The same random numbers, drawn in the documented order.
     g = torch.Generator().manual_seed(7)
-    eps = torch.randn((T, 1, m.num_outputs), generator=g, dtype=torch.float64)
     noise = torch.randn((T + 1, 1, 2), generator=g, dtype=torch.float64).numpy()[:, 0]
+    eps = torch.randn((T, 1, m.num_outputs), generator=g, dtype=torch.float64)
     noise = noise * meas.noise_std
     ne = meas.estimator()
     x = x0[0].numpy()

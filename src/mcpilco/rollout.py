@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -182,6 +183,7 @@ def rollout(
     dropout: float = 0.0,
     sample: bool = True,
     fused: bool = True,
+    observe: Callable[[int, Tensor], Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Propagate M particles for ``steps`` steps with reparameterised GP samples.
 
@@ -202,6 +204,10 @@ def rollout(
         sample: ``False`` propagates the predictive mean (no sampling noise).
         fused: Take each time step as one :class:`FusedStep` node where the policy and model
             qualify (same numbers; ``False`` calls policy and model separately).
+        observe: What the policy sees instead of the state: ``observe(t, x_t)`` is called with
+            the particles of every step ``t = 0 .. T`` in order and returns the policy's input
+            ``[M, dx]`` (e.g. the online estimate of MC-PILCO4PMS,
+            :func:`mcpilco.algorithms.pms.pms_rollout`); gradients flow through it.
 
     Returns:
         ``states [T+1, M, dx]`` and ``inputs [T, M, du]``.
@@ -218,17 +224,21 @@ def rollout(
     masks = dropout_keep((steps, m, nb), dropout, generator, x0.device) if nb else None
     xs, us = [x0], []
     x = x0
+    xp = None if observe is None else observe(0, x0)
     timed = bool(getattr(policy, "time_varying", False))
     step = FusedStep.build(model, policy, x0.dtype) if fused and not timed else None
     for t in range(steps):
         e = None if eps is None else eps[t]
         if step is not None:
             keep = None if masks is None else masks[0][t]
-            x, u = step(x, keep, 1.0 if masks is None else masks[1], e)
+            x, u = step(x, keep, 1.0 if masks is None else masks[1], e, xp=xp)
         else:
             kw = {"t": t} if timed else {}
-            u = policy(x, **kw) if masks is None else policy(x, masks[0][t], masks[1], **kw)
+            seen = x if xp is None else xp
+            u = policy(seen, **kw) if masks is None else policy(seen, masks[0][t], masks[1], **kw)
             x = model.step(x, u, e)
+        if observe is not None:
+            xp = observe(t + 1, x)
         xs.append(x)
         us.append(u)
     return torch.stack(xs), torch.stack(us)

@@ -26,7 +26,7 @@ from mcpilco.algorithms.mcpilco import MCPILCO, Events
 from mcpilco.config import ExperimentConfig
 from mcpilco.measurement import MeasuredSystem, MeasurementModel, offline_process
 from mcpilco.models.dynamics import DynamicsModel
-from mcpilco.rollout import FusedStep, dropout_keep
+from mcpilco.rollout import rollout
 from mcpilco.runs import RunDir
 
 log = logging.getLogger(__name__)
@@ -46,9 +46,10 @@ def pms_rollout(
 ) -> tuple[torch.Tensor, ...]:
     """Propagate M particles with the online measurement chain in the loop.
 
-    Random numbers are drawn up front from ``generator``, in this order: the model noise
-    ``[T, M, num_outputs]``, the measurement noise ``[T+1, M, n_measured]`` (standard normal,
-    scaled by ``measurement.noise_std``), then the dropout masks. ``sample=False`` propagates
+    This is :func:`mcpilco.rollout.rollout` with the policy seeing the estimate (``observe``).
+    Random numbers are drawn up front from ``generator``, in this order: the measurement noise
+    ``[T+1, M, n_measured]`` (standard normal, scaled by ``measurement.noise_std``), the model
+    noise ``[T, M, num_outputs]``, then the dropout masks. ``sample=False`` propagates
     the predictive mean and measures without noise.
 
     Args:
@@ -69,37 +70,24 @@ def pms_rollout(
         ``states [T+1, M, dx]`` (true particle states, for the cost), ``inputs [T, M, du]``
         and, with ``return_estimates``, ``estimates [T+1, M, dx]``.
     """
-    m = x0.shape[0]
     opts = {"dtype": x0.dtype, "device": x0.device}
-    eps = (
-        torch.randn((steps, m, model.num_outputs), generator=generator, **opts) if sample else None
-    )
     nm = len(measurement.measured)
-    noise = torch.randn((steps + 1, m, nm), generator=generator, **opts)
+    noise = torch.randn((steps + 1, x0.shape[0], nm), generator=generator, **opts)
     noise = noise * torch.as_tensor(measurement.noise_std, **opts)
     if not sample:
         noise = torch.zeros_like(noise)
-    nb = getattr(policy, "num_basis", None)
-    masks = dropout_keep((steps, m, nb), dropout, generator, x0.device) if nb else None
     meas = list(measurement.measured)
     est = measurement.estimator()
-    xh = est.reset(x0[..., meas] + noise[0])
-    xs, us, xhs = [x0], [], [xh]
-    x = x0
-    step = FusedStep.build(model, policy, x0.dtype) if fused else None
-    for t in range(steps):
-        e = None if eps is None else eps[t]
-        if step is not None:
-            keep = None if masks is None else masks[0][t]
-            x, u = step(x, keep, 1.0 if masks is None else masks[1], e, xp=xh)
-        else:
-            u = policy(xh) if masks is None else policy(xh, masks[0][t], masks[1])
-            x = model.step(x, u, e)
-        xh = est.update(x[..., meas] + noise[t + 1])
-        xs.append(x)
-        us.append(u)
-        xhs.append(xh)
-    out = (torch.stack(xs), torch.stack(us))
+    xhs: list[torch.Tensor] = []
+
+    def observe(t: int, x: torch.Tensor) -> torch.Tensor:
+        z = x[..., meas] + noise[t]
+        xhs.append(est.reset(z) if t == 0 else est.update(z))
+        return xhs[-1]
+
+    out = rollout(
+        model, policy, x0, steps, generator, dropout, sample, fused=fused, observe=observe
+    )
     return (*out, torch.stack(xhs)) if return_estimates else out
 
 
