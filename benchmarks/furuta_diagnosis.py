@@ -51,7 +51,7 @@ import numpy as np
 import torch
 
 from common import commit, machine
-from furuta_feasibility import lqr_gain, simulate
+from furuta_feasibility import HandController, lqr_gain, simulate
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.algorithms.mcpilco import phase_seed, torch_generator
@@ -284,26 +284,6 @@ def on_plant(alg, rd: RunDir, trial: int, res, seconds: float, run_cfg) -> dict:
         "success": row["success"],
         "max_abs_alpha": round(float(np.abs(alpha).max()), 2),
     }
-
-
-class HandController(torch.nn.Module):
-    """``furuta_feasibility.simulate``'s controller on particles ``[M, 4]``."""
-
-    def __init__(self, setting: tuple, gain: np.ndarray, u_max: float) -> None:
-        super().__init__()
-        self.setting, self.u_max = setting, u_max
-        self.gain = torch.as_tensor(gain, dtype=torch.float64)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        u_pump, k_th, k_dth, catch = self.setting
-        dev_alpha = torch.remainder(x[:, 1], 2 * np.pi) - np.pi
-        dev = torch.stack([x[:, 0], dev_alpha, x[:, 2], x[:, 3]], 1)
-        lqr = -(dev @ self.gain.to(x).T)
-        sign = torch.sign(x[:, 3] * torch.cos(x[:, 1]))
-        sign = torch.where(sign == 0, torch.ones_like(sign), sign)
-        pump = (-u_pump * sign - k_th * x[:, 0] - k_dth * x[:, 2]).unsqueeze(1)
-        u = torch.where(dev_alpha.abs().unsqueeze(1) < catch, lqr, pump)
-        return u.clamp(-self.u_max, self.u_max)
 
 
 def imitate_hand(policy, cfg, setting_scale=(0.6, 4.0, 0.1, 0.5), iters: int = 3000) -> float:

@@ -1,6 +1,6 @@
 """Can the Furuta pendulum be swung up and held within the preset's horizon and voltage limit?
 
-    python benchmarks/furuta_feasibility.py                 # dt 0.025 and 0.05, about 2 s
+    python benchmarks/furuta_feasibility.py                 # dt 0.025 and 0.05, about 10 s
     python benchmarks/furuta_feasibility.py --dt 0.05 --horizon 4
 
 A hand-made controller on the true plant (no learning): a bang-bang energy pump
@@ -21,6 +21,7 @@ import itertools
 
 import numpy as np
 import scipy.linalg
+import torch
 
 from mcpilco.systems.furuta import Furuta, furuta_success
 
@@ -41,19 +42,35 @@ def lqr_gain(plant: Furuta) -> np.ndarray:
     return np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
 
 
+class HandController(torch.nn.Module):
+    """The pump-then-LQR controller of one ``setting = (U, k_theta, k_dtheta, catch)`` on
+    states ``[M, 4]`` (torch, so that it also runs as a particle policy through a GP model)."""
+
+    def __init__(self, setting: tuple, gain: np.ndarray, u_max: float) -> None:
+        super().__init__()
+        self.setting, self.u_max = setting, u_max
+        self.gain = torch.as_tensor(gain, dtype=torch.float64)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        u_pump, k_th, k_dth, catch = self.setting
+        dev_alpha = torch.remainder(x[:, 1], 2 * np.pi) - np.pi
+        dev = torch.stack([x[:, 0], dev_alpha, x[:, 2], x[:, 3]], 1)
+        lqr = -(dev @ self.gain.to(x).T)
+        sign = torch.sign(x[:, 3] * torch.cos(x[:, 1]))
+        sign = torch.where(sign == 0, torch.ones_like(sign), sign)
+        pump = (-u_pump * sign - k_th * x[:, 0] - k_dth * x[:, 2]).unsqueeze(1)
+        u = torch.where(dev_alpha.abs().unsqueeze(1) < catch, lqr, pump)
+        return u.clamp(-self.u_max, self.u_max)
+
+
 def simulate(plant: Furuta, gain: np.ndarray, setting: tuple, steps: int) -> np.ndarray:
     """``[steps+1, 4]`` noiseless states of pump-then-LQR from (almost) hanging at rest."""
-    u_pump, k_th, k_dth, catch = setting
+    ctrl = HandController(setting, gain, float(plant.u_max[0]))
     x = np.array([1e-3, 1e-3, 0.0, 0.0])
     xs = [x]
     for _ in range(steps):
-        dev = np.array([x[0], wrap(x[1] - np.pi), x[2], x[3]])
-        if abs(dev[1]) < catch:
-            u = -gain @ dev
-        else:
-            s = np.sign(x[3] * np.cos(x[1])) or 1.0
-            u = np.array([-u_pump * s - k_th * x[0] - k_dth * x[2]])
-        x = plant.transition(x, plant.clip_input(u))
+        u = ctrl(torch.as_tensor(x)[None]).numpy()[0]
+        x = plant.transition(x, u)
         xs.append(x)
     return np.array(xs)
 
