@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import platform
+import os
 import subprocess
 import time
 
@@ -12,22 +12,12 @@ import torch
 from mcpilco import config
 from mcpilco.algorithms.mcpilco import MCPILCO
 from mcpilco.policies.exploration import RandomPolicy
-from mcpilco.runs import RunDir
+from mcpilco.runs import RunDir, cpu_model
 from mcpilco.systems import run_episode
 
 
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import os
-
-    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}"
+    return f"{cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}"
 
 
 def commit() -> str:

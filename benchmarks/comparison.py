@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import io
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +63,16 @@ def trial_seconds(run_path: Path) -> list[float]:
     return [out[k] for k in sorted(out)]
 
 
+def hosts(sweep: report.Sweep) -> str:
+    """Where the phases of a sweep's runs were computed: each host with its number of runs
+    (a run resumed elsewhere counts for both)."""
+    count: Counter[str] = Counter()
+    for r in sweep.runs:
+        rows = RunDir.open(r.path).metrics()
+        count.update({m.get("host", "not recorded") for m in rows if m["phase"] != "explore"})
+    return "; ".join(f"{h} ({n} runs)" for h, n in sorted(count.items()))
+
+
 def figure(sweeps: list[report.Sweep], rows: list[dict]) -> bytes:
     """Cost curves and success curves side by side (one PNG)."""
     import matplotlib
@@ -89,7 +100,8 @@ def markdown(
         "",
         f"Presets {', '.join(f'`{sw.label}`' for sw in sweeps)}; seeds {seeds[0]}..{seeds[-1]} "
         f"({len(seeds)} per method){' — QUICK SETTING, numbers are meaningless' if quick else ''}."
-        f" Commit {commit()}; {machine()}; one torch thread per seed. Trial 0 is the random "
+        f" Report written at commit {commit()} on {machine()}; one torch thread per seed (the "
+        "hosts of the runs are listed below the table). Trial 0 is the random "
         "exploration. Cost: real cumulative cost of the noiseless trajectory under each preset's "
         "configured cost (the same `cartpole` cost unless a preset changes it, as "
         "`cartpole-narrow-cost` does: compare its success, not its cost). Success: the project's "
@@ -115,6 +127,9 @@ def markdown(
                 f"{row['success_rate']:.2f} [{row['success_lo']:.2f}, {row['success_hi']:.2f}] | "
                 f"{np.median(s):.1f} [{np.quantile(s, 0.25):.1f}, {np.quantile(s, 0.75):.1f}] |"
             )
+    lines += ["", "Hosts of the model, policy and execute phases (\"not recorded\": run before "
+              "phases recorded their host):", ""]  # fmt: skip
+    lines += [f"- `{sw.label}`: {hosts(sw)}" for sw in sweeps]
     return "\n".join(lines) + "\n"
 
 

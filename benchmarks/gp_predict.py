@@ -37,19 +37,10 @@ from pathlib import Path
 import torch
 
 from mcpilco.gp import ExactGP, PolynomialKernel, SEKernel
+from mcpilco.runs import cpu_model
 
 B, D, M = 2, 6, 400
 NS = (60, 150, 300)
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def timeit(fn, repeats: int, warmup: int = 3) -> float:
@@ -312,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
                     file=sys.stderr,
                 )
     out = {
-        "machine": f"{cpu_name()} ({platform.system()} {platform.machine()})",
+        "machine": f"{cpu_model()} ({platform.system()} {platform.machine()})",
         "torch": torch.__version__,
         "gpytorch": __import__("gpytorch").__version__,
         "threads": torch.get_num_threads(),

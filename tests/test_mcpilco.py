@@ -1,4 +1,5 @@
 import json
+import os
 import subprocess
 import sys
 
@@ -9,7 +10,7 @@ import torch
 from mcpilco import config
 from mcpilco.algorithms.mcpilco import MCPILCO, MeasurementError
 from mcpilco.cli import main
-from mcpilco.runs import RunDir, RunExistsError
+from mcpilco.runs import RunDir, RunExistsError, cpu_model
 
 SMALL = {
     "trials": 2,
@@ -50,6 +51,10 @@ def test_same_seed_gives_identical_policy(tmp_path):
         assert torch.equal(v, _policy(b, 1)[k]), k
     c = run_small(tmp_path / "c", small(trials=1, seed=1))
     assert not torch.equal(_policy(c, 1)["weights"], _policy(a, 1)["weights"])
+    # every phase row says where it was computed (CPU, cores, torch and its threads)
+    n = torch.get_num_threads()
+    host = f"{cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, {n} thread"
+    assert all(m["host"].startswith(host) for m in a.metrics())
 
 
 class Stop(Exception):

@@ -25,11 +25,13 @@ however it ends), and a second writer is refused with the first one's process id
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import io
 import json
 import math
 import os
+import platform
 import tempfile
 import warnings
 from collections.abc import Iterable, Iterator
@@ -358,3 +360,30 @@ class RunDir:
 
     def finished(self) -> set[tuple[int, str]]:
         return {(int(r["trial"]), str(r["phase"])) for r in self.metrics()}
+
+
+@functools.cache
+def cpu_model() -> str:
+    """This machine's CPU model name (from /proc/cpuinfo where there is one)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
+def host_description() -> str:
+    """Where this process computes: CPU model, logical cores, torch version and its threads
+    (e.g. ``"AMD EPYC 7B13, 2 cores, torch 2.13.0+cpu, 1 thread"``). Every phase row of a run
+    carries it as ``host``, so wall times from runs resumed on other machines can be told apart.
+    """
+    import torch
+
+    n = torch.get_num_threads()
+    return (
+        f"{cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+        f"{n} thread{'s' if n != 1 else ''}"
+    )

@@ -29,7 +29,7 @@ from mcpilco.policies.exploration import make_exploration
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.recovery import ModelFitError, OptimisationError, counting, note
 from mcpilco.rollout import rollout
-from mcpilco.runs import RunDir
+from mcpilco.runs import RunDir, host_description
 from mcpilco.systems import build_system, success_fn
 from mcpilco.systems.base import System, Trajectory
 
@@ -219,6 +219,7 @@ class MCPILCO:
         return time.perf_counter()
 
     def _finish(self, row: dict[str, Any]) -> None:
+        row = {**row, "host": host_description()}
         self.run_dir.finish_phase(row)
         self.events("phase_end", row)
 
