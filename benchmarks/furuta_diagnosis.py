@@ -33,6 +33,11 @@ into it (scratch run directories go to a temporary folder).
   from upright; then optimised from there on the plant's equations and run again (can the
   policy class hold the pendulum up, and does the search keep a policy that does?).
 
+* ``gradients`` (only when asked for): the Monte Carlo policy gradient on the plant's own
+  equations over horizons of 10-60 steps, with and without dropout, for a fresh policy (started
+  hanging or upright) and for the LQR fit (started upright): expected cost, gradient norm and
+  how well the gradients of independent particle draws agree (median cosine).
+
 Writes ``results/furuta_diagnosis.json`` (or ``--out``) after each part and variant, merged with
 what the file already holds.
 """
@@ -56,7 +61,7 @@ from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.algorithms.mcpilco import phase_seed, torch_generator
 from mcpilco.costs import make_cost
-from mcpilco.optimize import optimize_policy
+from mcpilco.optimize import expected_cost, optimize_policy
 from mcpilco.rollout import rollout
 from mcpilco.runs import RunDir, atomic_write_bytes
 from mcpilco.systems.base import rk4
@@ -105,6 +110,24 @@ VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start fro
                 "low": [-0.01, -3.141592653589793, -0.01, -0.01],
                 "high": [0.01, 3.141592653589793, 0.01, 0.01],
             }
+        },
+        False,
+    ),
+    "no-dropout-speed-cost-l10": (
+        {
+            "optim": {"dropout": 0.0, "dropout_step": 0.0},
+            "cost": {"params": {"lengthscales": [2.0, 2.0, INF, 10.0]}},
+        },
+        False,
+    ),
+    "start-uniform-alpha-no-dropout": (
+        {
+            "initial": {
+                "kind": "uniform",
+                "low": [-0.01, -3.141592653589793, -0.01, -0.01],
+                "high": [0.01, 3.141592653589793, 0.01, 0.01],
+            },
+            "optim": {"dropout": 0.0, "dropout_step": 0.0},
         },
         False,
     ),
@@ -224,22 +247,8 @@ def balance(run: RunDir, trial: int, tmp: Path, substeps: int, steps: int = 600)
     over, _ = VARIANTS["start-upright"]
     cfg, run_cfg = load_cfg(run, over), load_cfg(run)
     alg, rd = scratch(cfg, tmp, "balance")
-    u_max = float(np.max(alg.system.u_max))
-    gain = lqr_gain(alg.system)
-    g = torch.Generator().manual_seed(0)
-    n = 4000
-    x = torch.stack(
-        [
-            0.3 * torch.randn(n, generator=g, dtype=torch.float64),
-            np.pi + 0.3 * torch.randn(n, generator=g, dtype=torch.float64),
-            2.0 * torch.randn(n, generator=g, dtype=torch.float64),
-            3.0 * torch.randn(n, generator=g, dtype=torch.float64),
-        ],
-        1,
-    )
-    target = HandController((0.0, 0.0, 0.0, math.inf), gain, u_max)(x)  # LQR everywhere
     pol = alg.policy
-    rmse = fit_policy(pol, x, target, lr=0.02, iters=3000)
+    rmse = fit_lqr(alg)
     pol.eval()
     alg._episode(trial, "execute", lambda s, t: pol.act(s))
     fitted = rd.metrics()[-1]
@@ -258,6 +267,77 @@ def balance(run: RunDir, trial: int, tmp: Path, substeps: int, steps: int = 600)
         "restore_best": cfg.optim.restore_best,
         **on_plant(alg, rd, trial, res, time.perf_counter() - t0, run_cfg),
     }
+
+
+def fit_lqr(alg) -> float:
+    """Fit ``alg``'s policy (in place) by least squares to the discrete LQR about upright
+    (clipped at ``u_max``) on 4000 states near upright; returns the RMSE of the inputs."""
+    u_max = float(np.max(alg.system.u_max))
+    gain = lqr_gain(alg.system)
+    g = torch.Generator().manual_seed(0)
+    n = 4000
+    x = torch.stack(
+        [
+            0.3 * torch.randn(n, generator=g, dtype=torch.float64),
+            np.pi + 0.3 * torch.randn(n, generator=g, dtype=torch.float64),
+            2.0 * torch.randn(n, generator=g, dtype=torch.float64),
+            3.0 * torch.randn(n, generator=g, dtype=torch.float64),
+        ],
+        1,
+    )
+    target = HandController((0.0, 0.0, 0.0, math.inf), gain, u_max)(x)  # LQR everywhere
+    return fit_policy(alg.policy, x, target, lr=0.02, iters=3000)
+
+
+def gradients(run: RunDir, trial: int, tmp: Path, substeps: int, draws: int = 4) -> list[dict]:
+    """The Monte Carlo policy gradient on the plant's own equations (:class:`PlantModel`,
+    100 particles) over horizons of 10-60 steps, with and without dropout, for a fresh policy
+    started hanging or upright and for the LQR fit started upright: the expected cost, the
+    median gradient norm over ``draws`` particle draws and the median cosine between the
+    gradients of two draws (near 1: every draw points the same way; near 0 or negative: the
+    direction is decided by the draw)."""
+    rows = []
+    for label, over, lqr in (
+        ("fresh policy, hanging", {}, False),
+        ("fresh policy, upright", UPRIGHT, False),
+        ("LQR fit, upright", UPRIGHT, True),
+    ):
+        cfg = load_cfg(run, over)
+        alg, _ = scratch(cfg, tmp, f"grad-{len(rows)}")
+        if lqr:
+            fit_lqr(alg)
+        model, pol = PlantModel(alg.system, substeps), alg.policy
+        pol.train()
+        for steps in (10, 20, 40, 60):
+            for dropout in (0.0, cfg.optim.dropout):
+                gs, costs = [], []
+                for d in range(draws):
+                    g = torch.Generator().manual_seed(d)
+                    x0 = alg.initial.sample(cfg.optim.particles, g, dtype=torch.float64)
+                    states, _ = rollout(model, pol, x0, steps, g, dropout=dropout)
+                    cost = expected_cost(states, alg.cost_fn)
+                    pol.zero_grad()
+                    cost.backward()
+                    gs.append(torch.cat([p.grad.flatten() for p in pol.parameters()]))
+                    costs.append(float(cost.detach()))
+                grad = torch.stack(gs)
+                norm = grad.norm(dim=1)
+                cos = [
+                    float(grad[i] @ grad[j] / (norm[i] * norm[j]))
+                    for i in range(draws)
+                    for j in range(i + 1, draws)
+                ]
+                rows.append(
+                    {
+                        "policy": label,
+                        "steps": steps,
+                        "dropout": dropout,
+                        "expected_cost": round(float(np.mean(costs)), 2),
+                        "grad_norm": float(f"{float(norm.median()):.3g}"),
+                        "grad_cosine": round(float(np.median(cos)), 2),
+                    }
+                )
+    return rows
 
 
 def on_plant(alg, rd: RunDir, trial: int, res, seconds: float, run_cfg) -> dict:
@@ -370,7 +450,9 @@ def main() -> None:
     ap.add_argument("--run", default="results/runs/furuta-10v-probe/seed_000")
     ap.add_argument("--trial", type=int, default=5)
     ap.add_argument(
-        "--part", choices=["all", "reoptimise", "hand", "plant-model", "balance"], default="all"
+        "--part",
+        choices=["all", "reoptimise", "hand", "plant-model", "balance", "gradients"],
+        default="all",
     )
     ap.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample (plant-model)")
     ap.add_argument("--variants", nargs="*", choices=list(VARIANTS), default=list(VARIANTS))
@@ -413,6 +495,11 @@ def main() -> None:
             result.setdefault("balance", {})[str(row["restore_best"])] = row
             save()
             print(json.dumps(row), flush=True)
+        if args.part == "gradients":
+            result["gradients"] = gradients(run, args.trial, Path(tmp), args.substeps)
+            save()
+            for r in result["gradients"]:
+                print(json.dumps(r), flush=True)
         if args.part == "plant-model":
             done = {r["variant"]: r for r in result.get("plant_model", [])}
             for name in args.variants:
