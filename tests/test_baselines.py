@@ -203,8 +203,11 @@ def test_pilco_tiny_run_end_to_end(tmp_path):
     rows = {(m["trial"], m["phase"]): m for m in rd.metrics()}
     pol = rows[(1, "policy")]
     trace = read_jsonl(rd.path / "trial_001/optim.jsonl")
-    assert pol["steps"] == len(trace) > 0 and pol["reinitialisations"] == 1
-    assert {e["start"] for e in trace} == {0, 1}
+    # one restart, plus one more for each stalled start (a fresh policy of this tiny setting
+    # can end its 4 iterations dead)
+    stalled = pol["stalled_starts"]
+    assert pol["steps"] == len(trace) > 0 and pol["reinitialisations"] == 1 + stalled
+    assert {e["start"] for e in trace} == set(range(2 + stalled))
     # the chosen policy is the best start and not worse than where L-BFGS began
     first = next(e["cost"] for e in trace if e["start"] == 0)
     assert pol["cost"] <= first + 1e-9
@@ -283,3 +286,36 @@ def test_pilco_draws_a_fresh_policy_when_the_warm_start_stalls(tmp_path, monkeyp
     assert pol["cost"] <= min(e["cost"] for e in fresh) + 1e-9
     w = rd.read_torch("trial_002/policy.pt")["weights"]
     assert bool((w != 0).any())
+
+
+def test_pilco_draws_a_fresh_policy_when_a_start_ends_dead(tmp_path, monkeypatch):
+    # a start that takes several L-BFGS steps but ends with a policy doing nothing along the
+    # predicted trajectory (its basis functions moved away from the visited states) counts as
+    # stalled too: one more start from a fresh policy, the better of the two is kept
+    torch.set_num_threads(1)
+    real = PILCO._lbfgs
+    seen = {}
+
+    def deadening(self, trial, start, trace):
+        cost, failed = real(self, trial, start, trace)
+        seen[(trial, start)] = self.dead_policy()  # what the optimiser left: alive
+        if trial == 2 and start == 0:
+            with torch.no_grad():
+                self.policy.centres.add_(1e3)
+            cost = float(self.expected_cost().detach())
+            seen["dead"] = self.dead_policy()
+        return cost, failed
+
+    monkeypatch.setattr(PILCO, "_lbfgs", deadening)
+    cfg = tiny("pilco", trials=2, episode_steps=25, pilco={"iterations": 6, "restarts": 0})
+    rd = run(tmp_path / "p", cfg)
+    rows = {(m["trial"], m["phase"]): m for m in rd.metrics()}
+    assert not seen[(1, 0)] and not seen[(2, 0)] and seen["dead"]
+    assert rows[(1, "policy")]["stalled_starts"] == 0  # a live policy: one start only
+    pol = rows[(2, "policy")]
+    assert pol["stalled_starts"] == 1 and pol["reinitialisations"] == 1
+    trace = read_jsonl(rd.path / "trial_002/optim.jsonl")
+    assert len([e for e in trace if e["start"] == 0]) > 1  # not the first-point stall
+    assert len([e for e in trace if e["start"] == 1]) > 1
+    centres = rd.read_torch("trial_002/policy.pt")["centres"]
+    assert bool((centres.abs() < 100).all())  # the fresh start won over the dead policy

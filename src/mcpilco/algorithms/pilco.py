@@ -33,6 +33,10 @@ MAX_FAILURES = 5
 MAX_STALLS = 3
 """Stalled starts (see :meth:`PILCO._optimise`) replaced by a fresh policy in one phase."""
 
+DEAD_INPUT = 0.01
+"""A policy whose every input stays below this fraction of ``u_max`` along the predicted mean
+trajectory is dead (:meth:`PILCO.dead_policy`)."""
+
 
 class _FailedEvaluation(Exception):
     """An expected-cost evaluation that L-BFGS must not see (raised inside its closure)."""
@@ -56,6 +60,21 @@ class PILCO(MCPILCO):
         m0, s0 = initial_moments(self.initial, self.dtype, str(self.device))
         ms, ss = rollout_moments(self.model, self.policy, m0, s0, self.cfg.episode_steps)
         return sum(self.gcost.expected_state(ms[t], ss[t]) for t in range(ms.shape[0]))
+
+    def dead_policy(self) -> bool:
+        """Whether the policy does (almost) nothing along its predicted trajectory: every input
+        at the moment-matched mean states stays below ``DEAD_INPUT * u_max``. Its basis
+        functions then miss the states the system visits (for instance lengthscales shrunk far
+        below the spread of the data), the gradient that could revive it is tiny, and
+        warm-starting from it hands it on from trial to trial."""
+        with torch.no_grad():
+            m0, s0 = initial_moments(self.initial, self.dtype, str(self.device))
+            try:
+                ms, _ = rollout_moments(self.model, self.policy, m0, s0, self.cfg.episode_steps)
+            except torch.linalg.LinAlgError:
+                return False
+            u = self.policy(ms[:-1]).abs().amax(0)
+        return bool((u < DEAD_INPUT * self.policy.u_max).all())
 
     def _lbfgs(self, trial: int, start: int, trace: list[dict]) -> tuple[float, int]:
         """One L-BFGS start; returns the final expected cost and the failed evaluations.
@@ -156,19 +175,27 @@ class PILCO(MCPILCO):
                 log.warning("trial %d: PILCO start %d ended with a non-finite cost", trial, start)
             elif cost < best_cost:
                 best_cost, best_state = cost, copy.deepcopy(self.policy.state_dict())
-            if len(trace) - evaluated == 1 and not failed and stalls < MAX_STALLS:
-                # L-BFGS stops at its first point when the gradient is below its tolerance:
-                # a policy saturated (or dead) along the whole predicted trajectory, which
-                # warm-starting from the last trial can hand on forever
-                stalls += 1
-                starts += 1
-                log.warning(
-                    "trial %d: PILCO start %d stalled at its first point (expected cost %.4g, "
-                    "gradient below the L-BFGS tolerance); one more start from a fresh policy",
-                    trial,
-                    start,
-                    cost,
-                )
+            # A start stalls when L-BFGS stops at its first point (the gradient is below its
+            # tolerance: a policy saturated or dead along the whole predicted trajectory) or
+            # ends with a dead policy; warm-starting from it can hand it on forever.
+            if stalls < MAX_STALLS and not failed:
+                if len(trace) - evaluated == 1:
+                    why = "stalled at its first point (gradient below the L-BFGS tolerance)"
+                elif math.isfinite(cost) and self.dead_policy():
+                    why = f"ended with a dead policy (inputs below {DEAD_INPUT:g} u_max)"
+                else:
+                    why = ""
+                if why:
+                    stalls += 1
+                    starts += 1
+                    log.warning(
+                        "trial %d: PILCO start %d %s, expected cost %.4g; one more start from "
+                        "a fresh policy",
+                        trial,
+                        start,
+                        why,
+                        cost,
+                    )
             start += 1
         if best_state is None:
             raise OptimisationError(
