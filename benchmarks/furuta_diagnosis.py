@@ -131,6 +131,16 @@ VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start fro
         },
         False,
     ),
+    "start-upright-spread": (_up({"initial": {"std": [0.1, 0.2, 0.3, 1.0]}}), False),
+    "start-upright-spread-no-dropout": (
+        _up(
+            {
+                "initial": {"std": [0.1, 0.2, 0.3, 1.0]},
+                "optim": {"dropout": 0.0, "dropout_step": 0.0},
+            }
+        ),
+        False,
+    ),
     "start-upright-dt-0.025": (_up({"system": {"dt": 0.025}, "episode_steps": 80}), False),
     "steps-4000": ({"optim": {"max_steps": 4000}}, False),
     "lr-0.003": ({"optim": {"lr": 0.003, "lr_min": 0.00075}}, False),
