@@ -302,14 +302,15 @@ def fit_lqr(alg) -> float:
 def gradients(run: RunDir, trial: int, tmp: Path, substeps: int, draws: int = 4) -> list[dict]:
     """The Monte Carlo policy gradient on the plant's own equations (:class:`PlantModel`,
     100 particles) over horizons of 10-60 steps, with and without dropout, for a fresh policy
-    started hanging or upright and for the LQR fit started upright: the expected cost, the
-    median gradient norm over ``draws`` particle draws and the median cosine between the
-    gradients of two draws (near 1: every draw points the same way; near 0 or negative: the
-    direction is decided by the draw)."""
+    started hanging, upright or upright with a wide spread, and for the LQR fit started
+    upright: the expected cost, the median gradient norm over ``draws`` particle draws and the
+    median cosine between the gradients of two draws (near 1: every draw points the same way;
+    near 0 or negative: the direction is decided by the draw)."""
     rows = []
     for label, over, lqr in (
         ("fresh policy, hanging", {}, False),
         ("fresh policy, upright", UPRIGHT, False),
+        ("fresh policy, upright spread", VARIANTS["start-upright-spread"][0], False),
         ("LQR fit, upright", UPRIGHT, True),
     ):
         cfg = load_cfg(run, over)
