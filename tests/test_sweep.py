@@ -9,7 +9,7 @@ from mcpilco import sweep as sweep_mod
 from mcpilco.algorithms.mcpilco import MCPILCO
 from mcpilco.cli import main
 from mcpilco.config import ConfigError
-from mcpilco.runs import RunDir, read_jsonl
+from mcpilco.runs import RunDir, RunInUseError, read_jsonl
 
 TINY = {
     "trials": 1,
@@ -165,5 +165,11 @@ def test_resume_of_a_sweep_with_more_trials_equals_a_longer_sweep(tmp_path, caps
     err = capsys.readouterr().err
     assert "--trials 1:" in err and "sweep.toml already has 2 learning trials" in err
     assert config.load(out / "seed_000" / "config.toml").trials == 2
+    # a seed held by another writer refuses the whole call before any file changes
+    with RunDir.open(out / "seed_001").lock():
+        with pytest.raises(RunInUseError, match="seed_001"):
+            sweep_mod.resume_sweep(out, trials=3)
+    assert config.load(out / "seed_000" / "config.toml").trials == 2
+    assert config.load(out / "sweep.toml").trials == 2
     assert main(["resume", str(tmp_path / "none")]) == 2
     assert "none" in capsys.readouterr().err

@@ -18,6 +18,7 @@ Library code never prints; progress goes through ``events(kind, info)``: ``sweep
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import multiprocessing as mp
@@ -383,16 +384,24 @@ def raise_trials(run: RunDir, cfg: ExperimentConfig, trials: int) -> ExperimentC
     Raises:
         ValueError: ``trials`` is below the run's count (recorded trials are never removed).
     """
-    if trials < cfg.trials:
-        raise ValueError(
-            f"--trials {trials}: {run.path} already has {cfg.trials} learning trials; a run's "
-            "trials can only be raised (its recorded trials are never removed)"
-        )
+    _check_trials(run.path, cfg, trials)
     if trials == cfg.trials:
         return cfg
-    cfg = dataclasses.replace(cfg, trials=trials)
     with run.lock():
-        run.write_bytes("config.toml", config_mod.to_toml(cfg).encode())
+        return _write_trials(run, cfg, trials)
+
+
+def _check_trials(where: Path, cfg: ExperimentConfig, trials: int) -> None:
+    if trials < cfg.trials:
+        raise ValueError(
+            f"--trials {trials}: {where} already has {cfg.trials} learning trials; trials can "
+            "only be raised (recorded trials are never removed)"
+        )
+
+
+def _write_trials(run: RunDir, cfg: ExperimentConfig, trials: int) -> ExperimentConfig:
+    cfg = dataclasses.replace(cfg, trials=trials)
+    run.write_bytes("config.toml", config_mod.to_toml(cfg).encode())
     return cfg
 
 
@@ -406,14 +415,16 @@ def resume_sweep(
     """Resume every seed a sweep directory holds, from its ``sweep.toml`` alone.
 
     With ``trials``, first raise the number of learning trials of every seed's run and of
-    ``sweep.toml`` to it (every run is checked before any file changes; seeds already there are
-    left alone, so an interrupted call can simply be repeated). Then the sweep goes on as
+    ``sweep.toml`` to it, holding the locks of all runs (every run is checked before any file
+    changes, and a seed that another process is running refuses the whole call; seeds already
+    there are left alone, so an interrupted call can simply be repeated). Then the sweep goes on as
     :func:`sweep` with the same seeds: each finished run continues for the added trials and
     reaches what a sweep started with ``trials`` reaches.
 
     Raises:
         FileNotFoundError: ``out`` holds no ``sweep.toml``.
         ValueError: ``trials`` is below the count of the sweep or of one of its runs.
+        RunInUseError: another process is writing one of the runs.
     """
     out = Path(out)
     if not (out / SWEEP_TOML).is_file():
@@ -423,20 +434,21 @@ def resume_sweep(
         raise ConfigError(f"{out}: the sweep holds no seeds yet; start it with 'mcpilco sweep'")
     if trials is not None:
         cfg = config_mod.load(out / SWEEP_TOML)
+        _check_trials(out / SWEEP_TOML, cfg, trials)
         runs = [
             RunDir.open(seed_dir(out, s))
             for s in seeds
             if (seed_dir(out, s) / "config.toml").is_file()
         ]
-        cfgs = [config_mod.load(r.path / "config.toml") for r in runs]
-        for where, c in [(out / SWEEP_TOML, cfg)] + [(r.path, c) for r, c in zip(runs, cfgs)]:
-            if trials < c.trials:
-                raise ValueError(
-                    f"--trials {trials}: {where} already has {c.trials} learning trials; "
-                    "trials can only be raised (recorded trials are never removed)"
-                )
-        for r, c in zip(runs, cfgs):
-            raise_trials(r, c, trials)
+        with contextlib.ExitStack() as locks:
+            for r in runs:  # all or nothing: a seed that another process runs refuses the call
+                locks.enter_context(r.lock())
+            cfgs = [config_mod.load(r.path / "config.toml") for r in runs]
+            for r, c in zip(runs, cfgs):
+                _check_trials(r.path, c, trials)
+            for r, c in zip(runs, cfgs):
+                if c.trials != trials:
+                    _write_trials(r, c, trials)
         if trials != cfg.trials:
             atomic_write_bytes(
                 out / SWEEP_TOML, base_toml(dataclasses.replace(cfg, trials=trials)).encode()
