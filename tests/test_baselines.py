@@ -288,10 +288,12 @@ def test_pilco_draws_a_fresh_policy_when_the_warm_start_stalls(tmp_path, monkeyp
     assert bool((w != 0).any())
 
 
-def test_pilco_draws_a_fresh_policy_when_a_start_ends_dead(tmp_path, monkeypatch):
+@pytest.mark.parametrize("failures", [0, 1], ids=["clean", "after-a-failed-evaluation"])
+def test_pilco_draws_a_fresh_policy_when_a_start_ends_dead(tmp_path, monkeypatch, failures):
     # a start that takes several L-BFGS steps but ends with a policy doing nothing along the
     # predicted trajectory (its basis functions moved away from the visited states) counts as
-    # stalled too: one more start from a fresh policy, the better of the two is kept
+    # stalled too, also when it recovered from a failed evaluation on the way: one more start
+    # from a fresh policy, the better of the two is kept
     torch.set_num_threads(1)
     real = PILCO._lbfgs
     seen = {}
@@ -304,6 +306,7 @@ def test_pilco_draws_a_fresh_policy_when_a_start_ends_dead(tmp_path, monkeypatch
                 self.policy.centres.add_(1e3)
             cost = float(self.expected_cost().detach())
             seen["dead"] = self.dead_policy()
+            failed += failures
         return cost, failed
 
     monkeypatch.setattr(PILCO, "_lbfgs", deadening)

@@ -177,9 +177,10 @@ class PILCO(MCPILCO):
                 best_cost, best_state = cost, copy.deepcopy(self.policy.state_dict())
             # A start stalls when L-BFGS stops at its first point (the gradient is below its
             # tolerance: a policy saturated or dead along the whole predicted trajectory) or
-            # ends with a dead policy; warm-starting from it can hand it on forever.
-            if stalls < MAX_STALLS and not failed:
-                if len(trace) - evaluated == 1:
+            # ends with a dead policy (also after a failed evaluation it recovered from);
+            # warm-starting from it can hand it on forever.
+            if stalls < MAX_STALLS:
+                if len(trace) - evaluated == 1 and not failed:
                     why = "stalled at its first point (gradient below the L-BFGS tolerance)"
                 elif math.isfinite(cost) and self.dead_policy():
                     why = f"ended with a dead policy (inputs below {DEAD_INPUT:g} u_max)"
