@@ -35,8 +35,9 @@ into it (scratch run directories go to a temporary folder).
 
 * ``gradients`` (only when asked for): the Monte Carlo policy gradient on the plant's own
   equations over horizons of 10-60 steps, with and without dropout, for a fresh policy (started
-  hanging or upright) and for the LQR fit (started upright): expected cost, gradient norm and
-  how well the gradients of independent particle draws agree (median cosine).
+  hanging, upright, or upright with a wide spread) and for the LQR fit (started upright):
+  expected cost, gradient norm and how well the gradients of independent particle draws agree
+  (median cosine).
 
 Writes ``results/furuta_diagnosis.json`` (or ``--out``) after each part and variant, merged with
 what the file already holds.
