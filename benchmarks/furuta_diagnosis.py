@@ -73,6 +73,20 @@ INF = 1e308  # a cost lengthscale that removes the component (JSON has no inf)
 UPRIGHT = {"initial": {"mean": [0.0, math.pi, 0.0, 0.0]}}  # the pendulum starts balanced
 
 
+# A larger rig than the preset's QUBE-like one: Quanser SRV02 + ROTPEN published figures (arm
+# 0.257 kg, 0.216 m; pendulum 0.127 kg, 0.337 m; 2.6 Ohm; gear ratio 70 and efficiencies
+# 0.9 x 0.69 folded into k_t and k_m; arm and reflected motor inertia 3.1e-3 kg m^2).
+ROTPEN = {
+    "system": {
+        "params": {
+            "m_arm": 0.257, "l_arm": 0.2159, "m_pend": 0.127, "l_pend": 0.337,
+            "b_arm": 4e-3, "b_pend": 5e-4, "resistance": 2.6, "k_t": 0.334, "k_m": 0.5376,
+            "arm_inertia": 3.1e-3,
+        }
+    }
+}  # fmt: skip
+
+
 def _up(over: dict) -> dict:
     """``over`` with the start upright."""
     return config._merge(UPRIGHT, over)
@@ -143,6 +157,10 @@ VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start fro
         False,
     ),
     "start-upright-dt-0.025": (_up({"system": {"dt": 0.025}, "episode_steps": 80}), False),
+    "rotpen": (ROTPEN, False),
+    "furuta-cost": ({"cost": {"name": "furuta", "params": {}}}, False),
+    "rotpen-furuta-cost": (config._merge(ROTPEN, {"cost": {"name": "furuta", "params": {}}}), False),
+    "rotpen-start-upright": (_up(ROTPEN), False),
     "steps-4000": ({"optim": {"max_steps": 4000}}, False),
     "lr-0.003": ({"optim": {"lr": 0.003, "lr_min": 0.00075}}, False),
     "lr-0.001": ({"optim": {"lr": 0.001, "lr_min": 0.00025}}, False),
@@ -166,7 +184,7 @@ def scratch(cfg, tmp: Path, name: str):
 
 def load_cfg(run: RunDir, over: dict | None = None):
     base = config.load(run.path / "config.toml")
-    if over and "cost" in over:  # keep the run's target and angles, change what is given
+    if over and "cost" in over and "name" not in over["cost"]:  # keep the run's target and angles, change what is given
         params = {**base.cost.params, **over["cost"]["params"]}
         over = {**over, "cost": {"params": params}}
     return config.load(run.path / "config.toml", over)

@@ -10,6 +10,7 @@ import torch
 from mcpilco.costs import (
     COSTS,
     cartpole_cost,
+    furuta_cost,
     make_cost,
     pendulum_cost,
     saturating_cost,
@@ -51,6 +52,29 @@ def test_pendulum_cost_hand_values():
         dtype=torch.float64,
     )
     torch.testing.assert_close(pendulum_cost(x, l_theta=2.0), expected)
+
+
+def test_furuta_cost_hand_values():
+    x = torch.tensor(
+        [
+            [0.0, math.pi, 0.0, 5.0],  # upright, arm centred: speeds are free
+            [0.0, -math.pi, 0.0, 0.0],  # upright by the other swing
+            [1.0, 0.0, 0.0, 0.0],  # hanging, arm turned
+            [0.0, 2 * math.pi, 0.0, 0.0],  # hanging again after going on over the top
+            [0.0, 3 * math.pi, 0.0, 0.0],  # upright once more: not wrapped, so not free
+        ],
+        dtype=torch.float64,
+    )
+    expected = [
+        0.0,
+        0.0,
+        1 - math.exp(-((math.pi / 2.0) ** 2) - 0.25),
+        1 - math.exp(-((math.pi / 2.0) ** 2)),
+        1 - math.exp(-((2 * math.pi / 2.0) ** 2)),
+    ]
+    torch.testing.assert_close(furuta_cost(x), torch.tensor(expected, dtype=torch.float64))
+    c = make_cost("furuta", l_alpha=1.0, l_theta=0.5)(x)
+    assert c[2].item() == pytest.approx(1 - math.exp(-(math.pi**2) - 4.0))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -139,7 +163,7 @@ def test_costs_are_differentiable():
 
 
 def test_registry_and_errors():
-    assert set(COSTS) == {"saturating", "cartpole", "pendulum", "trajectory"}
+    assert set(COSTS) == {"saturating", "cartpole", "pendulum", "furuta", "trajectory"}
     x = torch.randn(4, 3, 4, generator=_gen(2), dtype=torch.float64)
     torch.testing.assert_close(make_cost("cartpole", l_theta=2.0)(x), cartpole_cost(x, l_theta=2.0))
     torch.testing.assert_close(make_cost("cartpole")(x), cartpole_cost(x))

@@ -99,6 +99,27 @@ def pendulum_cost(x: torch.Tensor, l_theta: float = 3.0) -> torch.Tensor:
     return -torch.expm1(-(a * a))
 
 
+def furuta_cost(x: torch.Tensor, l_alpha: float = 2.0, l_theta: float = 2.0) -> torch.Tensor:
+    """Furuta pendulum swing-up cost on the raw (unwrapped) angles, as :func:`cartpole_cost`.
+
+    ``c = 1 - exp(-((|alpha| - pi) / l_alpha)^2 - (theta / l_theta)^2)``: upright is reached by
+    a swing either way (``alpha = +-pi``), and a pendulum that goes on over the top costs more
+    again, so turning it round and round is no cheap way to pass upright now and then (with the
+    angle wrapped it is).
+
+    Args:
+        x: ``[..., 4]`` states ``[theta, alpha, dtheta, dalpha]``.
+        l_alpha: Pendulum angle lengthscale (rad).
+        l_theta: Arm angle lengthscale (rad).
+
+    Returns:
+        ``[...]`` costs.
+    """
+    a = (x[..., 1].abs() - math.pi) / l_alpha
+    b = x[..., 0] / l_theta
+    return -torch.expm1(-(a * a) - (b * b))
+
+
 def trajectory_cost(
     x: torch.Tensor,
     reference: torch.Tensor | Sequence[Sequence[float]],
@@ -138,6 +159,7 @@ COSTS: dict[str, Callable[..., torch.Tensor]] = {
     "saturating": saturating_cost,
     "cartpole": cartpole_cost,
     "pendulum": pendulum_cost,
+    "furuta": furuta_cost,
     "trajectory": trajectory_cost,
 }
 """Name -> cost function ``f(x, **params)``."""
