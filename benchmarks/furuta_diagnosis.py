@@ -85,6 +85,7 @@ ROTPEN = {
         }
     }
 }  # fmt: skip
+FURUTA_COST = {"cost": {"name": "furuta", "params": {}}}  # raw angles, as the cart-pole's cost
 
 
 def _up(over: dict) -> dict:
@@ -158,8 +159,8 @@ VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start fro
     ),
     "start-upright-dt-0.025": (_up({"system": {"dt": 0.025}, "episode_steps": 80}), False),
     "rotpen": (ROTPEN, False),
-    "furuta-cost": ({"cost": {"name": "furuta", "params": {}}}, False),
-    "rotpen-furuta-cost": (config._merge(ROTPEN, {"cost": {"name": "furuta", "params": {}}}), False),
+    "furuta-cost": (FURUTA_COST, False),
+    "rotpen-furuta-cost": (config._merge(ROTPEN, FURUTA_COST), False),
     "rotpen-start-upright": (_up(ROTPEN), False),
     "steps-4000": ({"optim": {"max_steps": 4000}}, False),
     "lr-0.003": ({"optim": {"lr": 0.003, "lr_min": 0.00075}}, False),
@@ -184,7 +185,8 @@ def scratch(cfg, tmp: Path, name: str):
 
 def load_cfg(run: RunDir, over: dict | None = None):
     base = config.load(run.path / "config.toml")
-    if over and "cost" in over and "name" not in over["cost"]:  # keep the run's target and angles, change what is given
+    # keep the run's target and angles and change what is given (unless the cost is another one)
+    if over and "cost" in over and "name" not in over["cost"]:
         params = {**base.cost.params, **over["cost"]["params"]}
         over = {**over, "cost": {"params": params}}
     return config.load(run.path / "config.toml", over)
