@@ -14,7 +14,8 @@ into it (scratch run directories go to a temporary folder).
   under variants of the settings (``VARIANTS``: dropout off, a narrower pendulum cost, a cost
   on the pendulum speed too, 4x the particles, a 4 s horizon, a start upright (balancing
   only) or anywhere on the circle, 2.7x the steps, smaller learning rates, a fresh policy, 200
-  basis functions, a policy started from an RBF fit to the hand controller below).
+  basis functions, a policy started from an RBF fit to the hand controller below, the
+  ``furuta`` cost on raw angles, a larger rig with Quanser SRV02 + ROTPEN figures).
   For each: the predicted cost (lowest and last of the trace), the real cost and success of the
   policy on the plant (the run's execute episode), and how far the pendulum got.
 * ``hand``: the hand-made controller of ``furuta_feasibility.py`` (bang-bang energy pump, LQR
