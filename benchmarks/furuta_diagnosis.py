@@ -163,6 +163,16 @@ VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start fro
     "furuta-cost": (FURUTA_COST, False),
     "rotpen-furuta-cost": (config._merge(ROTPEN, FURUTA_COST), False),
     "rotpen-start-upright": (_up(ROTPEN), False),
+    "rotpen-furuta-cost-cartpole-optim": (  # the cart-pole preset's particles and policy
+        config._merge(
+            config._merge(ROTPEN, FURUTA_COST),
+            {
+                "optim": {"particles": 400, "max_steps": 2000},
+                "policy": {"num_basis": 200, "lengthscale_init": [], "centre_range": []},
+            },
+        ),
+        False,
+    ),
     "steps-4000": ({"optim": {"max_steps": 4000}}, False),
     "lr-0.003": ({"optim": {"lr": 0.003, "lr_min": 0.00075}}, False),
     "lr-0.001": ({"optim": {"lr": 0.001, "lr_min": 0.00025}}, False),
