@@ -127,8 +127,9 @@ def markdown(
                 f"{row['success_rate']:.2f} [{row['success_lo']:.2f}, {row['success_hi']:.2f}] | "
                 f"{np.median(s):.1f} [{np.quantile(s, 0.25):.1f}, {np.quantile(s, 0.75):.1f}] |"
             )
-    lines += ["", "Hosts of the model, policy and execute phases (\"not recorded\": run before "
-              "phases recorded their host):", ""]  # fmt: skip
+    lines += ["", "Hosts of the model, policy and execute phases, runs per host (a run resumed on "
+              "another host counts under each; \"not recorded\": phases from before phases "
+              "recorded their host):", ""]  # fmt: skip
     lines += [f"- `{sw.label}`: {hosts(sw)}" for sw in sweeps]
     return "\n".join(lines) + "\n"
 
