@@ -80,8 +80,15 @@ def cartpole_cost(x: torch.Tensor, l_theta: float = 3.0, l_p: float = 1.0) -> to
     Returns:
         ``[...]`` costs.
     """
-    a = (x[..., 1].abs() - math.pi) / l_theta
-    b = x[..., 0] / l_p
+    return _raw_upright(x[..., 1], l_theta, x[..., 0], l_p)
+
+
+def _raw_upright(
+    angle: torch.Tensor, l_angle: float, offset: torch.Tensor, l_offset: float
+) -> torch.Tensor:
+    """``1 - exp(-((|angle| - pi) / l_angle)^2 - (offset / l_offset)^2)`` (raw angle)."""
+    a = (angle.abs() - math.pi) / l_angle
+    b = offset / l_offset
     return -torch.expm1(-(a * a) - (b * b))
 
 
@@ -115,9 +122,7 @@ def furuta_cost(x: torch.Tensor, l_alpha: float = 2.0, l_theta: float = 2.0) -> 
     Returns:
         ``[...]`` costs.
     """
-    a = (x[..., 1].abs() - math.pi) / l_alpha
-    b = x[..., 0] / l_theta
-    return -torch.expm1(-(a * a) - (b * b))
+    return _raw_upright(x[..., 1], l_alpha, x[..., 0], l_theta)
 
 
 def trajectory_cost(
