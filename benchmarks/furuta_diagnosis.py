@@ -66,8 +66,8 @@ from mcpilco.costs import make_cost
 from mcpilco.optimize import expected_cost, optimize_policy
 from mcpilco.rollout import rollout
 from mcpilco.runs import RunDir, atomic_write_bytes
-from mcpilco.systems.base import rk4
-from mcpilco.systems.furuta import Furuta, furuta_dynamics, furuta_success
+from mcpilco.systems.base import ODESystem, rk4
+from mcpilco.systems.furuta import Furuta, furuta_success
 
 HERE = Path(__file__).resolve().parent
 INF = 1e308  # a cost lengthscale that removes the component (JSON has no inf)
@@ -233,17 +233,19 @@ def reoptimise(run: RunDir, trial: int, name: str, tmp: Path) -> dict:
 
 class PlantModel:
     """The plant's own equations in place of the learned model of a particle rollout: RK4 of
-    :func:`furuta_dynamics` over each sample (zero-order hold), ``substeps`` steps, noiseless
+    its ``dynamics`` (:func:`furuta_dynamics` here; any ODE plant whose dynamics take torch
+    tensors) over each sample (zero-order hold), ``substeps`` steps, noiseless
     (the particles differ by their initial states only). :func:`mcpilco.rollout.rollout` calls
     ``step``; it also draws model noise of width ``num_outputs``, which is ignored."""
 
     num_outputs = 2
 
-    def __init__(self, plant: Furuta, substeps: int) -> None:
-        self.params, self.dt, self.substeps = plant.params, plant.dt, substeps
+    def __init__(self, plant: ODESystem, substeps: int) -> None:
+        self.dynamics, self.params, self.dt = plant.dynamics, plant.params, plant.dt
+        self.substeps = substeps
 
     def step(self, x: torch.Tensor, u: torch.Tensor, eps=None) -> torch.Tensor:
-        return rk4(furuta_dynamics, x, u, self.params, self.dt, self.substeps)
+        return rk4(self.dynamics, x, u, self.params, self.dt, self.substeps)
 
 
 def plant_model_error(plant: Furuta, model: PlantModel, steps: int) -> float:

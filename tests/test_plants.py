@@ -16,12 +16,14 @@ from mcpilco.systems import (
     SYSTEMS,
     BallPlate,
     BallPlateParams,
+    CartPoleParams,
     Furuta,
     FurutaParams,
     ball_plate_dynamics,
     ball_plate_energy,
     ball_plate_success,
     build_system,
+    cartpole_dynamics,
     furuta_dynamics,
     furuta_energy,
     furuta_success,
@@ -85,17 +87,25 @@ def test_ball_plate_energy_conserved_on_a_fixed_tilted_plate():
     assert traj.true_states[-1, 4] < x0[4] and traj.true_states[-1, 5] > x0[5]
 
 
-def test_furuta_dynamics_on_torch_tensors():
+@pytest.mark.parametrize(
+    "dynamics, params, high",
+    [
+        (furuta_dynamics, FurutaParams(), [1, np.pi, 10, 25, 5]),
+        (cartpole_dynamics, CartPoleParams(), [2, np.pi, 5, 15, 10]),
+    ],
+    ids=["furuta", "cartpole"],
+)
+def test_dynamics_on_torch_tensors(dynamics, params, high):
     # the same equations on a torch batch (a differentiable simulation, used by
-    # benchmarks/furuta_diagnosis.py as an exact model)
+    # benchmarks/furuta_diagnosis.py and benchmarks/cartpole_plant_model.py as an exact model)
     import torch
 
     rng = np.random.default_rng(4)
-    x = rng.uniform([-1, -np.pi, -10, -25], [1, np.pi, 10, 25], (30, 4))
-    u = rng.uniform(-5, 5, (30, 1))
+    xu = rng.uniform(-np.array(high), high, (30, 5))
+    x, u = xu[:, :4], xu[:, 4:]
     xt = torch.tensor(x, requires_grad=True)
-    got = furuta_dynamics(xt, torch.tensor(u), FurutaParams())
-    np.testing.assert_allclose(got.detach().numpy(), furuta_dynamics(x, u, FurutaParams()))
+    got = dynamics(xt, torch.tensor(u), params)
+    np.testing.assert_allclose(got.detach().numpy(), dynamics(x, u, params))
     got.sum().backward()
     assert torch.isfinite(xt.grad).all() and xt.grad.abs().sum() > 0
 

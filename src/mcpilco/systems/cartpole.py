@@ -78,7 +78,8 @@ def cartpole_dynamics(x: np.ndarray, u: np.ndarray, params: CartPoleParams) -> n
     """Continuous-time cart-pole dynamics.
 
     Args:
-        x: ``[..., 4]`` states ``[p, theta, dp, dtheta]``.
+        x: ``[..., 4]`` states ``[p, theta, dp, dtheta]`` (numpy, or torch for a
+            differentiable batch).
         u: ``[..., 1]`` forces (N).
         params: Physical parameters.
 
@@ -86,13 +87,14 @@ def cartpole_dynamics(x: np.ndarray, u: np.ndarray, params: CartPoleParams) -> n
         ``[..., 4]`` time derivatives ``[dp, dtheta, ddp, ddtheta]``.
     """
     m, l, b, g, mt = params.m_pole, params.length, params.friction, params.g, params.total_mass
-    single = x.ndim == 1
+    single = x.ndim == 1 and isinstance(x, np.ndarray)
+    tensor = type(x).__module__.startswith("torch")
     if single:  # scalar fast path (same formula): the simulator's hot loop
         th, dp, dth, f = float(x[1]), float(x[2]), float(x[3]), float(u[0])
         s, c = math.sin(th), math.cos(th)
     else:
         th, dp, dth, f = x[..., 1], x[..., 2], x[..., 3], u[..., 0]
-        s, c = np.sin(th), np.cos(th)
+        s, c = (th.sin(), th.cos()) if tensor else (np.sin(th), np.cos(th))
     den = 4.0 * mt - 3.0 * m * c * c
     ddp = (2.0 * m * l * dth * dth * s + 3.0 * m * g * s * c + 4.0 * f - 4.0 * b * dp) / den
     ddth = (-3.0 * m * l * dth * dth * s * c - 6.0 * mt * g * s - 6.0 * (f - b * dp) * c) / (
@@ -100,6 +102,10 @@ def cartpole_dynamics(x: np.ndarray, u: np.ndarray, params: CartPoleParams) -> n
     )
     if single:
         return np.array([dp, dth, ddp, ddth])
+    if tensor:
+        import torch
+
+        return torch.stack(torch.broadcast_tensors(dp, dth, ddp, ddth), -1)
     return np.stack(np.broadcast_arrays(dp, dth, ddp, ddth), axis=-1)
 
 

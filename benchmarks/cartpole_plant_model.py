@@ -1,0 +1,96 @@
+"""Control for the Furuta diagnosis: does the policy search swing the cart-pole up when the model
+is the plant's own equations?
+
+    python benchmarks/cartpole_plant_model.py                      # 3 rounds, about 1 h of a core
+    python benchmarks/cartpole_plant_model.py --rounds 1 --particles 400 --steps 2000
+
+``furuta_diagnosis.py --part plant-model`` runs one policy search from a fresh policy on the
+Furuta's own equations and finds that it does not swing up. This runs the same kind of search on
+the ``cartpole`` preset, which the trial loop solves in every seed, so that the two can be read
+side by side: the preset's settings except ``--particles`` and ``--steps`` (default 100 and 1500,
+the Furuta probe's), the model the cart-pole's equations (RK4, 2 steps per sample, noiseless;
+:class:`furuta_diagnosis.PlantModel`), and ``--rounds`` policy optimisations one after the other,
+each warm-started from the last and seeded as that trial's policy phase, as the trial loop would
+run them (but with nothing new to learn between them). After each round the policy runs on the
+plant (noiseless start spread as the preset) and the round's row is written to
+``results/cartpole_plant_model.json`` (``--out``): steps, stop reason, seconds, predicted and
+real cost, success, largest pole angle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common import commit, machine
+from furuta_diagnosis import PlantModel, scratch
+from mcpilco import config
+from mcpilco.algorithms.mcpilco import phase_seed, torch_generator
+from mcpilco.optimize import optimize_policy
+from mcpilco.runs import atomic_write_bytes
+
+HERE = Path(__file__).resolve().parent
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--particles", type=int, default=100)
+    ap.add_argument("--steps", type=int, default=1500, help="optimisation steps per round")
+    ap.add_argument("--out", default=str(HERE / "results/cartpole_plant_model.json"))
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    over = {"optim": {"particles": args.particles, "max_steps": args.steps}}
+    cfg = config.load(HERE.parent / "configs/cartpole.toml", over)
+    result = {
+        "benchmark": "cartpole_plant_model",
+        "machine": machine(),
+        "commit": commit(),
+        "threads": 1,
+        "dtype": "float64",
+        "overrides": over,
+        "rounds": [],
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        alg, rd = scratch(cfg, Path(tmp), "cartpole")
+        model = PlantModel(alg.system, substeps=2)
+        for k in range(1, args.rounds + 1):
+            g = torch_generator(phase_seed(cfg.seed, k, "policy"), alg.device)
+            alg.policy.train()
+            t0 = time.perf_counter()
+            res = optimize_policy(
+                model, alg.policy, alg.initial, alg.cost_fn, cfg.episode_steps, cfg.optim,
+                cfg.optim.max_steps, g,
+            )  # fmt: skip
+            seconds = time.perf_counter() - t0
+            alg.policy.eval()
+            alg._episode(k, "execute", lambda x, t: alg.policy.act(x))
+            row = rd.metrics()[-1]
+            theta = rd.read_npz(f"trial_{k:03d}/data.npz")["true_states"][:, 1]
+            costs = [e["cost"] for e in res.trace]
+            result["rounds"].append(
+                {
+                    "round": k,
+                    "steps": res.steps,
+                    "stop_reason": res.stop_reason,
+                    "seconds": round(seconds, 1),
+                    "predicted_min": round(min(costs), 2),
+                    "predicted_last": round(costs[-1], 2),
+                    "real_cost": round(row["cost"], 2),
+                    "success": row["success"],
+                    "max_abs_theta": round(float(np.abs(theta).max()), 2),
+                }
+            )
+            out = Path(args.out)
+            atomic_write_bytes(out, (json.dumps(result, indent=1) + "\n").encode())
+            print(json.dumps(result["rounds"][-1]), flush=True)
+
+
+if __name__ == "__main__":
+    main()
