@@ -13,8 +13,9 @@ the Furuta probe's), the model the cart-pole's equations (RK4, 2 steps per sampl
 each warm-started from the last and seeded as that trial's policy phase, as the trial loop would
 run them (but with nothing new to learn between them). After each round the policy runs on the
 plant (noiseless start spread as the preset) and the round's row is written to
-``results/cartpole_plant_model.json`` (``--out``): steps, stop reason, seconds, predicted and
-real cost, success, largest pole angle.
+``results/cartpole_plant_model.json`` (``--out``): the row of ``furuta_diagnosis.on_plant``
+(steps, stop reason, restored step, seconds, predicted and real cost, success, largest pole
+angle).
 """
 
 from __future__ import annotations
@@ -25,11 +26,10 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from common import commit, machine
-from furuta_diagnosis import PlantModel, scratch
+from furuta_diagnosis import PlantModel, on_plant, scratch
 from mcpilco import config
 from mcpilco.algorithms.mcpilco import phase_seed, torch_generator
 from mcpilco.optimize import optimize_policy
@@ -69,24 +69,8 @@ def main() -> None:
                 cfg.optim.max_steps, g,
             )  # fmt: skip
             seconds = time.perf_counter() - t0
-            alg.policy.eval()
-            alg._episode(k, "execute", lambda x, t: alg.policy.act(x))
-            row = rd.metrics()[-1]
-            theta = rd.read_npz(f"trial_{k:03d}/data.npz")["true_states"][:, 1]
-            costs = [e["cost"] for e in res.trace]
-            result["rounds"].append(
-                {
-                    "round": k,
-                    "steps": res.steps,
-                    "stop_reason": res.stop_reason,
-                    "seconds": round(seconds, 1),
-                    "predicted_min": round(min(costs), 2),
-                    "predicted_last": round(costs[-1], 2),
-                    "real_cost": round(row["cost"], 2),
-                    "success": row["success"],
-                    "max_abs_theta": round(float(np.abs(theta).max()), 2),
-                }
-            )
+            row = on_plant(alg, rd, k, res, seconds, cfg, angle="theta")
+            result["rounds"].append({"round": k, **row})
             out = Path(args.out)
             atomic_write_bytes(out, (json.dumps(result, indent=1) + "\n").encode())
             print(json.dumps(result["rounds"][-1]), flush=True)

@@ -385,15 +385,15 @@ def gradients(run: RunDir, trial: int, tmp: Path, substeps: int, draws: int = 4)
     return rows
 
 
-def on_plant(alg, rd: RunDir, trial: int, res, seconds: float, run_cfg) -> dict:
+def on_plant(alg, rd: RunDir, trial: int, res, seconds: float, run_cfg, angle="alpha") -> dict:
     """Run ``alg``'s optimised policy on the plant as ``trial``'s execution; the optimisation
-    ``res`` and the plant's answer as a row."""
+    ``res`` and the plant's answer as a row (``max_abs_<angle>``: the largest state component 1,
+    the pendulum angle)."""
     alg.policy.eval()
     alg._episode(trial, "execute", lambda x, t: alg.policy.act(x))
     row = rd.metrics()[-1]
     true = rd.read_npz(f"trial_{trial:03d}/data.npz")["true_states"]
     run_cost = make_cost(run_cfg.cost.name, **run_cfg.cost.params)  # the run's own cost
-    alpha = true[:, 1]
     costs = [e["cost"] for e in res.trace]
     return {
         "steps": res.steps,
@@ -407,7 +407,7 @@ def on_plant(alg, rd: RunDir, trial: int, res, seconds: float, run_cfg) -> dict:
             float(run_cost(torch.as_tensor(true)[:, None, :]).sum()), 2
         ),
         "success": row["success"],
-        "max_abs_alpha": round(float(np.abs(alpha).max()), 2),
+        f"max_abs_{angle}": round(float(np.abs(true[:, 1]).max()), 2),
     }
 
 
