@@ -29,7 +29,9 @@ into it (scratch run directories go to a temporary folder).
   same variants) from a fresh policy with the plant's own equations as the model
   (:class:`PlantModel`: RK4 of ``furuta_dynamics`` on torch tensors, ``--substeps`` steps per
   sample, noiseless), then the policy on the plant. If this does not swing up either, the
-  optimiser, cost or policy are the obstacle whatever the model learns.
+  optimiser, cost or policy are the obstacle whatever the model learns. ``--rounds K`` repeats
+  the search K times warm-started, as K trials of the loop would (one round is too short a test:
+  see ``cartpole_plant_model.py``); rows are keyed by variant and number of rounds.
 * ``balance`` (only when asked for): the policy fitted to an LQR about upright, on the plant
   from upright; then optimised from there on the plant's equations and run again (can the
   policy class hold the pendulum up, and does the search keep a policy that does?).
@@ -259,27 +261,41 @@ def plant_model_error(plant: Furuta, model: PlantModel, steps: int) -> float:
     return float(np.abs(got - ref).max())
 
 
-def plant_search(run: RunDir, trial: int, name: str, tmp: Path, substeps: int) -> dict:
+def plant_search(
+    run: RunDir, trial: int, name: str, tmp: Path, substeps: int, rounds: int = 1
+) -> dict:
     """The policy search of ``trial``'s settings (variant ``name``) from a fresh policy, with
-    the plant's equations as the model: can this optimiser, cost and policy swing up at all?"""
+    the plant's equations as the model: can this optimiser, cost and policy swing up at all?
+
+    With ``rounds > 1`` the search is repeated warm-started from its last policy, round ``k``
+    seeded as the policy phase of trial ``trial + k - 1``, as the trial loop would run it (with
+    nothing new to learn between rounds; round 1 is the one-round search). The row is that of
+    the last round, with every round's row under ``"rounds"``."""
     over, _ = VARIANTS[name]
     cfg, run_cfg = load_cfg(run, over), load_cfg(run)
-    alg, rd = scratch(cfg, tmp, f"plant-{name}")
+    alg, rd = scratch(cfg, tmp, f"plant-{name}-{rounds}")
     model = PlantModel(alg.system, substeps)
-    g = torch_generator(phase_seed(cfg.seed, trial, "policy"), alg.device)
     oc = cfg.optim
-    t0 = time.perf_counter()
-    res = optimize_policy(
-        model, alg.policy, alg.initial, alg.cost_fn, cfg.episode_steps, oc, oc.max_steps, g
-    )
-    seconds = time.perf_counter() - t0
     head = {
         "variant": name,
         "overrides": over,
         "substeps": substeps,
         "model_error": plant_model_error(alg.system, model, cfg.episode_steps),
     }
-    return {**head, **on_plant(alg, rd, trial, res, seconds, run_cfg)}
+    rows = []
+    for k in range(trial, trial + rounds):
+        g = torch_generator(phase_seed(cfg.seed, k, "policy"), alg.device)
+        alg.policy.train()
+        t0 = time.perf_counter()
+        res = optimize_policy(
+            model, alg.policy, alg.initial, alg.cost_fn, cfg.episode_steps, oc, oc.max_steps, g
+        )
+        rows.append(on_plant(alg, rd, k, res, time.perf_counter() - t0, run_cfg))
+        print(json.dumps({"variant": name, "round": k - trial + 1, **rows[-1]}), flush=True)
+    out = {**head, **rows[-1]}
+    if rounds > 1:
+        out["rounds"] = rows
+    return out
 
 
 def balance(run: RunDir, trial: int, tmp: Path, substeps: int, steps: int = 600) -> dict:
@@ -500,6 +516,9 @@ def main() -> None:
         default="all",
     )
     ap.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample (plant-model)")
+    ap.add_argument(
+        "--rounds", type=int, default=1, help="warm-started searches one after the other"
+    )
     ap.add_argument("--variants", nargs="*", choices=list(VARIANTS), default=list(VARIANTS))
     ap.add_argument("--out", default=str(HERE / "results/furuta_diagnosis.json"))
     args = ap.parse_args()
@@ -546,12 +565,17 @@ def main() -> None:
             for r in result["gradients"]:
                 print(json.dumps(r), flush=True)
         if args.part == "plant-model":
-            done = {r["variant"]: r for r in result.get("plant_model", [])}
+
+            def key(r: dict) -> tuple:
+                return r["variant"], len(r.get("rounds", [r]))
+
+            done = {key(r): r for r in result.get("plant_model", [])}
             for name in args.variants:
-                done[name] = plant_search(run, args.trial, name, Path(tmp), args.substeps)
+                row = plant_search(run, args.trial, name, Path(tmp), args.substeps, args.rounds)
+                done[key(row)] = row
                 result["plant_model"] = list(done.values())
                 save()
-                print(json.dumps(done[name]), flush=True)
+                print(json.dumps(row), flush=True)
 
 
 if __name__ == "__main__":

@@ -307,11 +307,14 @@ def test_bad_inputs_named():
 @pytest.mark.parametrize("kernel", ["se", "poly1", "poly2", "poly3", "se+poly"])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("include_noise", [False, True])
-def test_fused_prediction_equals_generic_path(kernel, dtype, include_noise):
+@pytest.mark.parametrize("far", [False, True])
+def test_fused_prediction_equals_generic_path(kernel, dtype, include_noise, far):
     """The fused prediction node (values and query gradients, through mean and variance
     separately) agrees with the kernel-module path in float64, with per-GP subsets and
     different weights per polynomial factor; in float32 it stays within float32 accuracy of
-    the float64 result (closer than the generic float32 path, whose variance loses about 1e-4)."""
+    the float64 result (closer than the generic float32 path, whose variance loses about 1e-4).
+    ``far``: some queries so far from the data that their SE exponents lie below ``exp``'s
+    underflow bound, which the fused path clamps (``mcpilco.numerics``)."""
     g = torch.Generator().manual_seed(5)
     d, b, n = 4, 2, 30
     X = torch.randn(n, d, generator=g, dtype=torch.float64)
@@ -333,6 +336,8 @@ def test_fused_prediction_equals_generic_path(kernel, dtype, include_noise):
     post = post64 if dtype == torch.float64 else post64.to(dtype=dtype)
     assert post._fused is not None
     xq = torch.randn(25, d, generator=g, dtype=torch.float64)
+    if far:
+        xq[::3] *= 60.0
     w = torch.randn(25, b, generator=g, dtype=torch.float64)
     out = {}
     for fused, p, dt in ((True, post, dtype), (False, post64, torch.float64)):
@@ -360,3 +365,13 @@ def test_fused_prediction_only_for_supported_kernels():
         gp = ExactGP(k).double()
         gp.set_data(X, Y)
         assert (gp.posterior()._fused is not None) == supported
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_floored_exp_clamps_only_below_the_underflow_bound(dtype):
+    from mcpilco.numerics import exp_floor, floored_exp_
+
+    e = torch.tensor([0.0, -3.0, -50.0, exp_floor(dtype) + 1.0, -1e4], dtype=dtype)
+    out = floored_exp_(e.clone())
+    torch.testing.assert_close(out[:4], torch.exp(e[:4]), rtol=0, atol=0)
+    assert out[4] == torch.exp(torch.tensor(exp_floor(dtype), dtype=dtype)) < 1e-30

@@ -221,7 +221,10 @@ def test_sinusoid_policy():
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("masked", ["none", "float", "bool"])
-def test_fused_forward_and_backward_equal_plain_autograd(dtype, masked):
+@pytest.mark.parametrize("far", [False, True])
+def test_fused_forward_and_backward_equal_plain_autograd(dtype, masked, far):
+    """``far``: half the states so far from every centre that their exponents lie below
+    ``exp``'s underflow bound, which the fused path clamps (``mcpilco.numerics``)."""
     from mcpilco.spec import StateSpec
 
     spec = StateSpec(
@@ -231,7 +234,10 @@ def test_fused_forward_and_backward_equal_plain_autograd(dtype, masked):
     pol = RBFPolicy(
         spec, 2, u_max=[10.0, 3.0], num_basis=30, generator=g, dtype=dtype, weight_range=2.0
     )
-    x = torch.randn(50, 4, generator=g, dtype=dtype, requires_grad=True)
+    x = torch.randn(50, 4, generator=g, dtype=dtype)
+    if far:
+        x[::2, 2:] *= 100.0
+    x.requires_grad_()
     mask = pol.sample_dropout_mask((50,), 0.25, g) if masked != "none" else None
     w = torch.randn(50, 2, generator=g, dtype=dtype)
     grads = []

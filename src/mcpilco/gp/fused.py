@@ -43,6 +43,7 @@ import torch
 from torch import Tensor
 
 from mcpilco.gp.kernels import PolynomialKernel, SEKernel, SumKernel
+from mcpilco.numerics import exp_floor
 
 if TYPE_CHECKING:  # pragma: no cover
     from mcpilco.gp.exact import Posterior
@@ -72,7 +73,7 @@ class FusedPredictor:
 
     _tensors = (
         "y_mean", "y_std", "y_var", "noise_var",
-        "il", "s2", "log_s2", "c_aug_t", "c1", "w1",
+        "il", "s2", "log_s2", "log_floor", "c_aug_t", "c1t", "w1",
         "pick", "coef", "w2", "psi_alpha", "psi_kinv_psi",
     )  # fmt: skip
 
@@ -124,11 +125,13 @@ class FusedPredictor:
                 base = self.log_s2 - 0.5 * c.square().sum(-1, keepdim=True)
                 # [a, 1, -|a|^2/2] . [c, log s2 - |c|^2/2, 1] = log K_se
                 self.c_aug_t = torch.cat([c, base, ones], -1).transpose(-1, -2).contiguous()
-                self.c1 = torch.cat([c, ones], -1).contiguous()  # [B, N, D+1]
+                c1 = torch.cat([c, ones], -1)  # [B, N, D+1]
+                self.c1t = c1.transpose(-1, -2).contiguous()
+                self.log_floor = torch.full_like(self.log_s2, exp_floor(self.log_s2.dtype))
                 cols = [kinv, alpha]
                 if psi is not None:
                     cols.append(psi_kinv.transpose(-1, -2))
-                cols.append(alpha * self.c1)
+                cols.append(alpha * c1)
                 self.w1 = torch.cat(cols, -1).contiguous()  # [B, N, N + 1 (+ S) + D + 1]
                 if psi is not None:
                     zeros = torch.zeros(b, self.num_mono, d + 1, dtype=x2.dtype, device=x2.device)
@@ -158,6 +161,8 @@ class FusedPredictor:
                 setattr(out, name, [t.to(dtype=dtype, device=device) for t in v])
             elif v is not None:
                 setattr(out, name, v.to(dtype=dtype, device=device))
+        if out.log_floor is not None:
+            out.log_floor = torch.full_like(out.log_floor, exp_floor(out.log_floor.dtype))
         return out
 
     @property
@@ -189,13 +194,14 @@ def _se_part(xq: Tensor, phi: Tensor | None, fp: FusedPredictor):
     ones = torch.ones(a.shape[0], a.shape[1], 1, dtype=xq.dtype, device=xq.device)
     a_aug = torch.cat([a, ones, -0.5 * a.square().sum(-1, keepdim=True)], -1)
     kse = torch.bmm(a_aug, fp.c_aug_t)
-    torch.clamp(kse, max=fp.log_s2, out=kse).exp_()
+    torch.clamp(kse, min=fp.log_floor, max=fp.log_s2, out=kse).exp_()  # see exp_floor
     if phi is not None:
         r = torch.matmul(phi, fp.w2).baddbmm_(kse, fp.w1)
     else:
         r = torch.bmm(kse, fp.w1)
     ak = r[..., :n]
-    s = torch.bmm(kse.mul_(ak), fp.c1)  # (K_se * A) [c, 1]
+    # (K_se * A) [c, 1], computed transposed (few columns: 1.4-3.6x faster, see rbf_backward)
+    s = torch.bmm(fp.c1t, kse.mul_(ak).transpose(1, 2)).transpose(1, 2)
     g = None if phi is None else r[..., n + 1 : n + 1 + fp.num_mono]  # A Psi^T
     return a, r[..., n], r[..., -(d + 1) :], s, g
 

@@ -28,6 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mcpilco.numerics import floored_exp_
+
 __all__ = [
     "CrossKernel",
     "Kernel",
@@ -241,7 +243,7 @@ class _SEFunction(torch.autograd.Function):
         base = base - 0.5 * a.square().sum(-1).unsqueeze(-1)
         k = torch.baddbmm(base, a, c.transpose(-1, -2))
         torch.clamp(k, max=log_s2.view(-1, 1, 1), out=k)
-        k.exp_()
+        floored_exp_(k)
         ctx.save_for_backward(x1, x2, inv_l, s2, a, c, k)
         return k
 

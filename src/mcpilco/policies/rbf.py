@@ -15,6 +15,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 
+from mcpilco.numerics import floored_exp_
 from mcpilco.spec import StateSpec
 
 logger = logging.getLogger(__name__)
@@ -84,7 +85,7 @@ def rbf_forward(f, log_l, centres, weights, u_max, mask, scale):
     ones_c = torch.ones_like(cz[:, :1])
     za = torch.cat([z, ones_z, -0.5 * (z * z).sum(-1, keepdim=True)], 1)
     ca = torch.cat([cz, -0.5 * (cz * cz).sum(-1, keepdim=True), ones_c], 1)
-    p = torch.mm(za, ca.t()).exp_()
+    p = floored_exp_(torch.mm(za, ca.t()))
     if mask is not None:
         p.mul_(mask)
     w_eff = weights * scale
@@ -100,11 +101,14 @@ def rbf_backward(saved, scale, gu):
     du = w_eff.shape[1]
     ga = gu * (1.0 - su * su)  # [M, du]
     # R = [W'_k [c', 1] for k]: [nb, du (F+1)]; P R gives g_E [c', 1] per input k.
+    # Both products have few columns; MKL computes them 1.4-4.5x faster as the transposed
+    # products (R^T P^T, G^T P: few rows, many columns), whose results are read transposed.
     r = (w_eff.unsqueeze(-1) * c1.unsqueeze(1)).reshape(-1, du * k1)
-    s1 = (torch.mm(p, r).view(m, du, k1) * ga.unsqueeze(-1)).sum(1)  # [M, F+1]
+    pr = torch.mm(r.t(), p.t())  # (P R)^T [du (F+1), M]
+    s1 = (pr.view(du, k1, m) * ga.t().unsqueeze(1)).sum(0).t()  # [M, F+1]
     # G = [g_a, g_a[:, k] [z, 1] for k]: [M, du + du (F+1)]; P^T G gives g_W' and the rest.
     g = torch.cat([ga, (ga.unsqueeze(-1) * z1.unsqueeze(1)).reshape(m, du * k1)], 1)
-    v = torch.mm(p.t(), g)
+    v = torch.mm(g.t(), p).t()
     gw = v[:, :du] * scale
     s2 = (v[:, du:].view(-1, du, k1) * w_eff.unsqueeze(-1)).sum(1)  # [nb, F+1]
     z, cz = z1[:, :-1], c1[:, :-1]
