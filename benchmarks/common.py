@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import time
 
@@ -12,12 +11,13 @@ import torch
 from mcpilco import config
 from mcpilco.algorithms.mcpilco import MCPILCO
 from mcpilco.policies.exploration import RandomPolicy
-from mcpilco.runs import RunDir, cpu_model
+from mcpilco.runs import RunDir, host_description
 from mcpilco.systems import run_episode
 
 
 def machine() -> str:
-    return f"{cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}"
+    """The machine without its thread setting (the benchmarks record their threads apart)."""
+    return host_description(threads=False)
 
 
 def commit() -> str:

@@ -375,15 +375,16 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown CPU"
 
 
-def host_description() -> str:
-    """Where this process computes: CPU model, logical cores, torch version and its threads
-    (e.g. ``"AMD EPYC 7B13, 2 cores, torch 2.13.0+cpu, 1 thread"``). Every phase row of a run
-    carries it as ``host``, so wall times from runs resumed on other machines can be told apart.
+def host_description(threads: bool = True) -> str:
+    """Where this process computes: CPU model, logical cores, torch version and (``threads``)
+    its torch threads (e.g. ``"AMD EPYC 7B13, 2 cores, torch 2.13.0+cpu, 1 thread"``). Every
+    phase row of a run carries it as ``host``, so wall times from runs resumed on other machines
+    can be told apart.
     """
     import torch
 
-    n = torch.get_num_threads()
-    return (
-        f"{cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-        f"{n} thread{'s' if n != 1 else ''}"
-    )
+    out = f"{cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}"
+    if threads:
+        n = torch.get_num_threads()
+        out += f", {n} thread{'s' if n != 1 else ''}"
+    return out
