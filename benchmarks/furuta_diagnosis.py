@@ -262,7 +262,7 @@ def plant_model_error(plant: Furuta, model: PlantModel, steps: int) -> float:
 
 
 def plant_search(
-    run: RunDir, trial: int, name: str, tmp: Path, substeps: int, rounds: int = 1
+    run: RunDir, trial: int, name: str, tmp: Path, substeps: int, rounds: int = 1, on_round=None
 ) -> dict:
     """The policy search of ``trial``'s settings (variant ``name``) from a fresh policy, with
     the plant's equations as the model: can this optimiser, cost and policy swing up at all?
@@ -270,7 +270,8 @@ def plant_search(
     With ``rounds > 1`` the search is repeated warm-started from its last policy, round ``k``
     seeded as the policy phase of trial ``trial + k - 1``, as the trial loop would run it (with
     nothing new to learn between rounds; round 1 is the one-round search). The row is that of
-    the last round, with every round's row under ``"rounds"``."""
+    the last round, with every round's row under ``"rounds"``; ``on_round(row)`` gets the row
+    as it stands after each round (``rounds_asked`` tells a finished row from a partial one)."""
     over, _ = VARIANTS[name]
     cfg, run_cfg = load_cfg(run, over), load_cfg(run)
     alg, rd = scratch(cfg, tmp, f"plant-{name}-{rounds}")
@@ -281,6 +282,7 @@ def plant_search(
         "overrides": over,
         "substeps": substeps,
         "model_error": plant_model_error(alg.system, model, cfg.episode_steps),
+        "rounds_asked": rounds,
     }
     rows = []
     for k in range(trial, trial + rounds):
@@ -291,10 +293,11 @@ def plant_search(
             model, alg.policy, alg.initial, alg.cost_fn, cfg.episode_steps, oc, oc.max_steps, g
         )
         rows.append(on_plant(alg, rd, k, res, time.perf_counter() - t0, run_cfg))
-        print(json.dumps({"variant": name, "round": k - trial + 1, **rows[-1]}), flush=True)
-    out = {**head, **rows[-1]}
-    if rounds > 1:
-        out["rounds"] = rows
+        out = {**head, **rows[-1]}
+        if rounds > 1:
+            out["rounds"] = list(rows)
+        if on_round is not None:
+            on_round(out)
     return out
 
 
@@ -567,15 +570,18 @@ def main() -> None:
         if args.part == "plant-model":
 
             def key(r: dict) -> tuple:
-                return r["variant"], len(r.get("rounds", [r]))
+                return r["variant"], r.get("rounds_asked", len(r.get("rounds", [r])))
 
             done = {key(r): r for r in result.get("plant_model", [])}
-            for name in args.variants:
-                row = plant_search(run, args.trial, name, Path(tmp), args.substeps, args.rounds)
+
+            def keep(row: dict) -> None:  # after every round, so a long search is not lost
                 done[key(row)] = row
                 result["plant_model"] = list(done.values())
                 save()
                 print(json.dumps(row), flush=True)
+
+            for name in args.variants:
+                plant_search(run, args.trial, name, Path(tmp), args.substeps, args.rounds, keep)
 
 
 if __name__ == "__main__":
