@@ -9,25 +9,32 @@ from mcpilco.runs import RunDir
 
 
 def fake_run(path, preset, steps=12):
+    """A run directory with one trial whose angle (or ball position) moves steadily."""
     cfg = config.load(preset)
     run = RunDir.create(path, config.to_toml(cfg))
     t = np.arange(steps + 1) * cfg.system.dt
-    dim = 4 if preset == "cartpole" else 2
+    dim = {"pendulum": 2, "ball-plate": 8}.get(preset, 4)
     true = np.zeros((steps + 1, dim))
-    true[:, 0 if dim == 2 else 1] = np.linspace(0, np.pi, steps + 1)
-    if dim == 4:
-        true[:, 0] = np.linspace(0, 0.5, steps + 1)
+    ramp = np.linspace(0, 1, steps + 1)
+    if preset == "pendulum":
+        true[:, 0] = np.pi * ramp
+    elif preset == "ball-plate":
+        true[:, :4] = np.outer(1 - ramp, [0.1, 0.1, 0.02, -0.02])
+    else:  # cartpole: p, theta; furuta: theta (arm), alpha (pendulum)
+        true[:, 0] = 0.5 * ramp
+        true[:, 1] = np.pi * ramp
+    du = 2 if preset == "ball-plate" else 1
     run.write_npz(
         "trial_001/data.npz",
         states=true + 0.01,
         true_states=true,
-        inputs=np.ones((steps, 1)),
+        inputs=np.ones((steps, du)),
         times=t,
     )
     return run.path
 
 
-@pytest.mark.parametrize("preset", ["pendulum", "cartpole"])
+@pytest.mark.parametrize("preset", ["pendulum", "cartpole", "furuta", "ball-plate"])
 def test_gif_has_one_frame_per_time_step(tmp_path, preset):
     path = fake_run(tmp_path / "run", preset)
     out = animate_run(path, 1)

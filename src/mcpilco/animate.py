@@ -1,4 +1,5 @@
-"""GIF of the real (noiseless) trajectory of one trial: cart-pole or pendulum, with matplotlib.
+"""GIF of the real (noiseless) trajectory of one trial, with matplotlib: cart-pole, pendulum,
+Furuta pendulum (an oblique view of arm and pendulum) or ball and plate (a top view).
 
 Reads ``RUN_DIR/config.toml`` (system and its parameters) and ``trial_KKK/data.npz``
 (``true_states``, ``inputs``, ``times``); writes one frame per time step with
@@ -17,11 +18,19 @@ from mcpilco.runs import RunDir
 from mcpilco.systems import SYSTEM_PARAMS
 
 
-def _length(cfg: config_mod.ExperimentConfig) -> float:
+def _params(cfg: config_mod.ExperimentConfig):
     cls = SYSTEM_PARAMS[cfg.system.name]
     init = {f.name for f in dataclasses.fields(cls) if f.init}
-    params = cls(**{k: v for k, v in cfg.system.params.items() if k in init})
-    return float(params.length)
+    return cls(**{k: v for k, v in cfg.system.params.items() if k in init})
+
+
+def _inputs_per_frame(inputs: np.ndarray | None, n: int, du: int = 1) -> np.ndarray:
+    """``[n, du]`` inputs, one per frame (the last input held on the final state's frame)."""
+    u = np.zeros((n, du))
+    if inputs is not None and len(inputs):
+        u[: len(inputs)] = np.asarray(inputs, dtype=float).reshape(len(inputs), -1)[:, :du]
+        u[len(inputs) :] = u[len(inputs) - 1]
+    return u
 
 
 def make_animation(
@@ -58,10 +67,7 @@ def make_animation(
         p, th = np.zeros(n), x[:, 0]
     else:
         raise ValueError(f"cannot animate system {system!r}; known: cartpole, pendulum")
-    u = np.zeros(n)
-    if inputs is not None and len(inputs):
-        u[: len(inputs)] = np.asarray(inputs, dtype=float).reshape(len(inputs), -1)[:, 0]
-        u[len(inputs) :] = u[len(inputs) - 1]
+    u = _inputs_per_frame(inputs, n)[:, 0]
     tip_x, tip_y = p + length * np.sin(th), -length * np.cos(th)
 
     fig, ax = plt.subplots(figsize=(5, 4) if system == "cartpole" else (4, 4))
@@ -87,7 +93,7 @@ def make_animation(
     (trace,) = ax.plot([], [], color="tab:red", lw=0.8, alpha=0.4)
     (force,) = ax.plot([], [], color="tab:green", lw=2)
     text = ax.text(0.02, 0.95, "", transform=ax.transAxes, va="top", fontsize=9)
-    arrow_scale = 0.5 * length / max(u_max, 1e-9)
+    arrow_scale = 0.5 * length / max(float(np.max(u_max)), 1e-9)
 
     def draw(i: int):
         cart.set_xy((p[i] - cart_w / 2, -cart_h / 2))
@@ -102,6 +108,120 @@ def make_animation(
             force.set_data(0.3 * length * np.cos(a), 0.3 * length * np.sin(a))
         text.set_text(f"t = {i * dt:.2f} s   u = {u[i]:+.2f}")
         return cart, pole, pivot, bob, trace, force, text
+
+    anim = FuncAnimation(fig, draw, frames=n, interval=1000 * dt, blit=False)
+    return fig, anim
+
+
+def make_furuta_animation(
+    true_states: np.ndarray,
+    inputs: np.ndarray,
+    dt: float,
+    l_arm: float,
+    l_pend: float,
+    u_max: float,
+    title: str = "",
+):
+    """Build the animation of a Furuta trajectory (state ``theta, alpha, dtheta, dalpha``; alpha
+    = 0 hangs down), seen obliquely from above: the arm turns in the horizontal plane about the
+    motor axis, the pendulum swings in the vertical plane across the arm's tip. Returns
+    ``(figure, FuncAnimation)``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation
+
+    x = np.asarray(true_states, dtype=float)
+    n = x.shape[0]
+    th, al = x[:, 0], x[:, 1]
+    u = _inputs_per_frame(inputs, n)[:, 0]
+    u_max = float(np.max(u_max))  # a system's u_max is an array, a config's a number
+    az, el = np.deg2rad(35.0), np.deg2rad(25.0)
+
+    def project(px, py, pz):  # orthographic view, turned by az about the vertical, tilted by el
+        return px * np.cos(az) - py * np.sin(az), pz * np.cos(el) + (
+            px * np.sin(az) + py * np.cos(az)
+        ) * np.sin(el)
+
+    arm = np.stack([l_arm * np.cos(th), l_arm * np.sin(th), np.zeros(n)])  # arm tip
+    tangent = np.stack([-np.sin(th), np.cos(th), np.zeros(n)])
+    tip = arm + l_pend * (np.sin(al) * tangent + np.stack([0 * al, 0 * al, -np.cos(al)]))
+    ax_, ay_ = project(*arm)
+    tx, ty = project(*tip)
+    ring = np.linspace(0, 2 * np.pi, 60)
+    rx, ry = project(l_arm * np.cos(ring), l_arm * np.sin(ring), 0 * ring)
+
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    pad = 1.15 * (l_arm + l_pend)
+    ax.set_xlim(-pad, pad)
+    ax.set_ylim(-pad, pad)
+    ax.set_aspect("equal")
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=9)
+    ax.plot(rx, ry, color="0.8", lw=1)
+    ax.plot(*project(np.zeros(2), np.zeros(2), np.array([0.0, -0.6 * l_pend])), color="0.5", lw=6)
+    (arm_line,) = ax.plot([], [], lw=4, color="tab:blue", solid_capstyle="round")
+    (pend,) = ax.plot([], [], lw=3, color="tab:orange", solid_capstyle="round")
+    (bob,) = ax.plot([], [], "o", color="tab:red", ms=7)
+    (trace,) = ax.plot([], [], color="tab:red", lw=0.8, alpha=0.4)
+    text = ax.text(0.02, 0.97, "", transform=ax.transAxes, va="top", fontsize=9)
+
+    def draw(i: int):
+        arm_line.set_data([0, ax_[i]], [0, ay_[i]])
+        pend.set_data([ax_[i], tx[i]], [ay_[i], ty[i]])
+        bob.set_data([tx[i]], [ty[i]])
+        trace.set_data(tx[: i + 1], ty[: i + 1])
+        text.set_text(
+            f"t = {i * dt:.2f} s   u = {u[i]:+.2f} of {u_max:g}\n"
+            f"arm {th[i]:+.2f} rad   pendulum {al[i]:+.2f} rad"
+        )
+        return arm_line, pend, bob, trace, text
+
+    anim = FuncAnimation(fig, draw, frames=n, interval=1000 * dt, blit=False)
+    return fig, anim
+
+
+def make_ball_plate_animation(
+    true_states: np.ndarray, inputs: np.ndarray, dt: float, half_width: float, title: str = ""
+):
+    """Build the animation of a ball-and-plate trajectory (state ``x, y, a, b, ...``) seen from
+    above: the plate, its centre (the target), the ball and its path; the tilts as text. Returns
+    ``(figure, FuncAnimation)``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation
+    from matplotlib.patches import Rectangle
+
+    x = np.asarray(true_states, dtype=float)
+    n = x.shape[0]
+    u = _inputs_per_frame(inputs, n, 2)
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    pad = 1.1 * half_width
+    ax.set_xlim(-pad, pad)
+    ax.set_ylim(-pad, pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title, fontsize=9)
+    ax.add_patch(
+        Rectangle((-half_width, -half_width), 2 * half_width, 2 * half_width, color="0.92")
+    )
+    ax.plot([0], [0], "+", color="0.4", ms=12)
+    (trace,) = ax.plot([], [], color="tab:red", lw=0.8, alpha=0.5)
+    (ball,) = ax.plot([], [], "o", color="tab:red", ms=10)
+    text = ax.text(0.02, 0.97, "", transform=ax.transAxes, va="top", fontsize=8)
+
+    def draw(i: int):
+        ball.set_data([x[i, 0]], [x[i, 1]])
+        trace.set_data(x[: i + 1, 0], x[: i + 1, 1])
+        text.set_text(
+            f"t = {i * dt:.2f} s   tilts {x[i, 2]:+.3f}, {x[i, 3]:+.3f} rad\n"
+            f"rates {u[i, 0]:+.2f}, {u[i, 1]:+.2f} rad/s"
+        )
+        return ball, trace, text
 
     anim = FuncAnimation(fig, draw, frames=n, interval=1000 * dt, blit=False)
     return fig, anim
@@ -133,15 +253,19 @@ def animate_run(run_dir: Path, trial: int, out: Path | None = None) -> Path:
 
     if cfg.system.name in RENDERED_SYSTEMS:  # MuJoCo scenes, rendered offscreen
         return render_run_trial(cfg, data["true_states"], out)
-    fig, anim = make_animation(
-        cfg.system.name,
-        data["true_states"],
-        data["inputs"],
-        cfg.system.dt,
-        _length(cfg),
-        cfg.system.u_max,
-        title=f"{run.path.name}: trial {trial}",
-    )
+    states, inputs, dt, u_max = data["true_states"], data["inputs"], cfg.system.dt, cfg.system.u_max
+    title = f"{run.path.name}: trial {trial}"
+    params = _params(cfg)
+    if cfg.system.name == "furuta":
+        fig, anim = make_furuta_animation(
+            states, inputs, dt, params.l_arm, params.l_pend, u_max, title
+        )
+    elif cfg.system.name == "ball-plate":
+        fig, anim = make_ball_plate_animation(states, inputs, dt, params.half_width, title)
+    else:
+        fig, anim = make_animation(
+            cfg.system.name, states, inputs, dt, params.length, u_max, title=title
+        )
     tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
     try:
         anim.save(tmp, writer=PillowWriter(fps=max(1, round(1 / cfg.system.dt))))
