@@ -66,7 +66,10 @@ def make_animation(
     elif system == "pendulum":
         p, th = np.zeros(n), x[:, 0]
     else:
-        raise ValueError(f"cannot animate system {system!r}; known: cartpole, pendulum")
+        raise ValueError(
+            f"cannot animate system {system!r} here; known: cartpole, pendulum (furuta and "
+            "ball-plate: make_furuta_animation, make_ball_plate_animation)"
+        )
     u = _inputs_per_frame(inputs, n)[:, 0]
     tip_x, tip_y = p + length * np.sin(th), -length * np.cos(th)
 
