@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import abc
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -308,6 +308,26 @@ class ODESystem(System):
         x = np.asarray(x, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
         return rk4(self.dynamics, x, u, self.params, self.dt, self.substeps)
+
+
+def _is_tensor(x: Any) -> bool:
+    return type(x).__module__.startswith("torch")
+
+
+def sin_cos(a: Any) -> tuple[Any, Any]:
+    """``sin(a), cos(a)`` of a numpy array or a torch tensor (the batch path of the plants'
+    dynamics, which also run on torch tensors as a differentiable simulation)."""
+    return (a.sin(), a.cos()) if _is_tensor(a) else (np.sin(a), np.cos(a))
+
+
+def stack_last(parts: Sequence[Any]) -> Any:
+    """``parts`` broadcast against each other and stacked along a new last axis, in numpy or
+    torch as they come."""
+    if _is_tensor(parts[0]):
+        import torch
+
+        return torch.stack(torch.broadcast_tensors(*parts), -1)
+    return np.stack(np.broadcast_arrays(*parts), axis=-1)
 
 
 def rk4(f: Callable, x: Any, u: Any, params: Any, dt: float, substeps: int) -> Any:

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mcpilco.spec import StateSpec
-from mcpilco.systems.base import ODESystem
+from mcpilco.systems.base import ODESystem, sin_cos, stack_last
 
 CARTPOLE_SPEC = StateSpec(
     names=("p", "theta", "dp", "dtheta"), angles=(1,), positions=(0, 1), velocities=(2, 3)
@@ -88,13 +88,12 @@ def cartpole_dynamics(x: np.ndarray, u: np.ndarray, params: CartPoleParams) -> n
     """
     m, l, b, g, mt = params.m_pole, params.length, params.friction, params.g, params.total_mass
     single = x.ndim == 1 and isinstance(x, np.ndarray)
-    tensor = type(x).__module__.startswith("torch")
     if single:  # scalar fast path (same formula): the simulator's hot loop
         th, dp, dth, f = float(x[1]), float(x[2]), float(x[3]), float(u[0])
         s, c = math.sin(th), math.cos(th)
     else:
         th, dp, dth, f = x[..., 1], x[..., 2], x[..., 3], u[..., 0]
-        s, c = (th.sin(), th.cos()) if tensor else (np.sin(th), np.cos(th))
+        s, c = sin_cos(th)
     den = 4.0 * mt - 3.0 * m * c * c
     ddp = (2.0 * m * l * dth * dth * s + 3.0 * m * g * s * c + 4.0 * f - 4.0 * b * dp) / den
     ddth = (-3.0 * m * l * dth * dth * s * c - 6.0 * mt * g * s - 6.0 * (f - b * dp) * c) / (
@@ -102,11 +101,7 @@ def cartpole_dynamics(x: np.ndarray, u: np.ndarray, params: CartPoleParams) -> n
     )
     if single:
         return np.array([dp, dth, ddp, ddth])
-    if tensor:
-        import torch
-
-        return torch.stack(torch.broadcast_tensors(dp, dth, ddp, ddth), -1)
-    return np.stack(np.broadcast_arrays(dp, dth, ddp, ddth), axis=-1)
+    return stack_last((dp, dth, ddp, ddth))
 
 
 def cartpole_energy(x: np.ndarray, params: CartPoleParams) -> np.ndarray:

@@ -66,7 +66,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mcpilco.spec import StateSpec
-from mcpilco.systems.base import ODESystem
+from mcpilco.systems.base import ODESystem, sin_cos, stack_last
 from mcpilco.systems.cartpole import _last_samples, angular_distance
 
 FURUTA_SPEC = StateSpec(
@@ -145,13 +145,12 @@ def furuta_dynamics(x: np.ndarray, u: np.ndarray, params: FurutaParams) -> np.nd
     """
     p = params
     single = x.ndim == 1 and isinstance(x, np.ndarray)
-    tensor = type(x).__module__.startswith("torch")
     if single:  # scalar fast path (same formula): the simulator's hot loop
         al, dth, dal, v = float(x[1]), float(x[2]), float(x[3]), float(u[0])
         s, c = math.sin(al), math.cos(al)
     else:
         al, dth, dal, v = x[..., 1], x[..., 2], x[..., 3], u[..., 0]
-        s, c = (al.sin(), al.cos()) if tensor else (np.sin(al), np.cos(al))
+        s, c = sin_cos(al)
     coupling = p.m_pend * p.l_arm * p.l_com
     m11 = p.j_arm + p.m_pend * p.l_arm**2 + p.j_pend * s * s
     m12 = coupling * c
@@ -164,11 +163,7 @@ def furuta_dynamics(x: np.ndarray, u: np.ndarray, params: FurutaParams) -> np.nd
     ddal = (m11 * r2 - m12 * r1) / det
     if single:
         return np.array([dth, dal, ddth, ddal])
-    if tensor:
-        import torch
-
-        return torch.stack(torch.broadcast_tensors(dth, dal, ddth, ddal), -1)
-    return np.stack(np.broadcast_arrays(dth, dal, ddth, ddal), axis=-1)
+    return stack_last((dth, dal, ddth, ddal))
 
 
 def furuta_energy(x: np.ndarray, params: FurutaParams) -> np.ndarray:
