@@ -23,16 +23,13 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-import time
 from pathlib import Path
 
 import torch
 
 from common import commit, machine
-from furuta_diagnosis import PlantModel, on_plant, scratch
+from furuta_diagnosis import PlantModel, scratch, search_rounds
 from mcpilco import config
-from mcpilco.algorithms.mcpilco import phase_seed, torch_generator
-from mcpilco.optimize import optimize_policy
 from mcpilco.runs import atomic_write_bytes
 
 HERE = Path(__file__).resolve().parent
@@ -60,16 +57,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         alg, rd = scratch(cfg, Path(tmp), "cartpole")
         model = PlantModel(alg.system, substeps=2)
-        for k in range(1, args.rounds + 1):
-            g = torch_generator(phase_seed(cfg.seed, k, "policy"), alg.device)
-            alg.policy.train()
-            t0 = time.perf_counter()
-            res = optimize_policy(
-                model, alg.policy, alg.initial, alg.cost_fn, cfg.episode_steps, cfg.optim,
-                cfg.optim.max_steps, g,
-            )  # fmt: skip
-            seconds = time.perf_counter() - t0
-            row = on_plant(alg, rd, k, res, seconds, cfg, angle="theta")
+        rounds = search_rounds(alg, rd, model, cfg, cfg, range(1, args.rounds + 1), "theta")
+        for k, row in rounds:
             result["rounds"].append({"round": k, **row})
             out = Path(args.out)
             atomic_write_bytes(out, (json.dumps(result, indent=1) + "\n").encode())

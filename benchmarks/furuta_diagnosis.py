@@ -261,6 +261,21 @@ def plant_model_error(plant: Furuta, model: PlantModel, steps: int) -> float:
     return float(np.abs(got - ref).max())
 
 
+def search_rounds(alg, rd: RunDir, model, cfg, run_cfg, trials, angle: str = "alpha"):
+    """Warm-started policy searches of ``alg``'s policy on ``model``, one per trial in ``trials``
+    (seeded as that trial's policy phase, as the trial loop would run them), each followed by the
+    policy on the plant; yields ``(trial, on_plant row)``."""
+    for k in trials:
+        g = torch_generator(phase_seed(cfg.seed, k, "policy"), alg.device)
+        alg.policy.train()
+        t0 = time.perf_counter()
+        res = optimize_policy(
+            model, alg.policy, alg.initial, alg.cost_fn, cfg.episode_steps, cfg.optim,
+            cfg.optim.max_steps, g,
+        )  # fmt: skip
+        yield k, on_plant(alg, rd, k, res, time.perf_counter() - t0, run_cfg, angle)
+
+
 def plant_search(
     run: RunDir, trial: int, name: str, tmp: Path, substeps: int, rounds: int = 1, on_round=None
 ) -> dict:
@@ -276,7 +291,6 @@ def plant_search(
     cfg, run_cfg = load_cfg(run, over), load_cfg(run)
     alg, rd = scratch(cfg, tmp, f"plant-{name}-{rounds}")
     model = PlantModel(alg.system, substeps)
-    oc = cfg.optim
     head = {
         "variant": name,
         "overrides": over,
@@ -285,15 +299,9 @@ def plant_search(
         "rounds_asked": rounds,
     }
     rows = []
-    for k in range(trial, trial + rounds):
-        g = torch_generator(phase_seed(cfg.seed, k, "policy"), alg.device)
-        alg.policy.train()
-        t0 = time.perf_counter()
-        res = optimize_policy(
-            model, alg.policy, alg.initial, alg.cost_fn, cfg.episode_steps, oc, oc.max_steps, g
-        )
-        rows.append(on_plant(alg, rd, k, res, time.perf_counter() - t0, run_cfg))
-        out = {**head, **rows[-1]}
+    for _, row in search_rounds(alg, rd, model, cfg, run_cfg, range(trial, trial + rounds)):
+        rows.append(row)
+        out = {**head, **row}
         if rounds > 1:
             out["rounds"] = list(rows)
         if on_round is not None:
