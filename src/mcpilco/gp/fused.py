@@ -73,7 +73,7 @@ class FusedPredictor:
 
     _tensors = (
         "y_mean", "y_std", "y_var", "noise_var",
-        "il", "s2", "log_s2", "log_floor", "c_aug_t", "c1t", "w1",
+        "il", "s2", "log_s2", "c_aug_t", "c1t", "w1",
         "pick", "coef", "w2", "psi_alpha", "psi_kinv_psi",
     )  # fmt: skip
 
@@ -161,8 +161,8 @@ class FusedPredictor:
                 setattr(out, name, [t.to(dtype=dtype, device=device) for t in v])
             elif v is not None:
                 setattr(out, name, v.to(dtype=dtype, device=device))
-        if out.log_floor is not None:
-            out.log_floor = torch.full_like(out.log_floor, exp_floor(out.log_floor.dtype))
+        if out.log_s2 is not None:  # derived from the dtype, not converted
+            out.log_floor = torch.full_like(out.log_s2, exp_floor(out.log_s2.dtype))
         return out
 
     @property
