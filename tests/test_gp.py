@@ -12,6 +12,7 @@ from mcpilco.gp import (
     JITTER_LEVELS,
     ExactGP,
     GPNumericalError,
+    LinearFeatureKernel,
     PolynomialKernel,
     Posterior,
     SEKernel,
@@ -304,17 +305,24 @@ def test_bad_inputs_named():
         gp.posterior([torch.arange(3)])
 
 
-@pytest.mark.parametrize("kernel", ["se", "poly1", "poly2", "poly3", "se+poly"])
+def _features(z):
+    """A nonlinear feature map of 4 inputs (semi-parametric kernels' kind: products, sines)."""
+    return torch.stack([z[..., 0], torch.sin(z[..., 1]) * z[..., 2], z[..., 3] * z[..., 0]], -1)
+
+
+@pytest.mark.parametrize(
+    "kernel", ["se", "poly1", "poly2", "poly3", "se+poly", "features", "se+features"]
+)
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("include_noise", [False, True])
 @pytest.mark.parametrize("far", [False, True])
 def test_fused_prediction_equals_generic_path(kernel, dtype, include_noise, far):
     """The fused prediction node (values and query gradients, through mean and variance
-    separately) agrees with the kernel-module path in float64, with per-GP subsets and
-    different weights per polynomial factor; in float32 it stays within float32 accuracy of
-    the float64 result (closer than the generic float32 path, whose variance loses about 1e-4).
-    ``far``: some queries so far from the data that their SE exponents lie below ``exp``'s
-    underflow bound, which the fused path clamps (``mcpilco.numerics``)."""
+    separately) agrees with the kernel-module path in float64, with per-GP subsets,
+    different weights per polynomial factor and per feature; in float32 it stays within float32
+    accuracy of the float64 result (closer than the generic float32 path, whose variance loses
+    about 1e-4). ``far``: some queries so far from the data that their SE exponents lie below
+    ``exp``'s underflow bound, which the fused path clamps (``mcpilco.numerics``)."""
     g = torch.Generator().manual_seed(5)
     d, b, n = 4, 2, 30
     X = torch.randn(n, d, generator=g, dtype=torch.float64)
@@ -325,11 +333,13 @@ def test_fused_prediction_equals_generic_path(kernel, dtype, include_noise, far)
         "poly2": lambda: PolynomialKernel(d, 2, b),
         "poly3": lambda: PolynomialKernel(d, 3, b),
         "se+poly": lambda: SEKernel(d, b) + PolynomialKernel(d, 2, b),
+        "features": lambda: LinearFeatureKernel(_features, 3, b),
+        "se+features": lambda: SEKernel(d, b) + LinearFeatureKernel(_features, 3, b),
     }[kernel]()
     gp = ExactGP(k).double()
     with torch.no_grad():
         for name, p in gp.named_parameters():
-            if "kernel" in name and p.dim() >= 2:  # per-factor, per-GP polynomial weights
+            if "kernel" in name and p.dim() >= 2:  # per-factor, per-GP or per-feature weights
                 p.add_(0.5 * torch.randn(p.shape, generator=g, dtype=p.dtype))
     gp.set_data(X, Y)
     post64 = gp.posterior([torch.arange(20), torch.arange(n)])
@@ -361,6 +371,8 @@ def test_fused_prediction_only_for_supported_kernels():
         (SEKernel(3, 1) * PolynomialKernel(3, 1, 1), False),
         (SEKernel(3, 1) + SEKernel(3, 1), False),
         (SEKernel(3, 1) + PolynomialKernel(3, 2, 1), True),
+        (SEKernel(3, 1) + LinearFeatureKernel(lambda z: z[..., :2] ** 2, 2, 1), True),
+        (PolynomialKernel(3, 1, 1) + LinearFeatureKernel(lambda z: z[..., :2] ** 2, 2, 1), False),
     ]:
         gp = ExactGP(k).double()
         gp.set_data(X, Y)

@@ -36,12 +36,22 @@ def _data(order=(0, 1, 2, 3), du=1):
     return [(t.states[:, list(order)], t.inputs) for t in trajs]
 
 
+class _Features:
+    """Semi-parametric regressors of the cart-pole's GP inputs [p, dp, dtheta, sin, cos, u]."""
+
+    num_features = 3
+
+    def __call__(self, z):
+        return torch.stack([z[..., 5] * z[..., 4], z[..., 2] * z[..., 3], z[..., 3]], -1)
+
+
 def _setup(model_cls, spec, kernel, dtype, order=(0, 1, 2, 3), du=1):
+    features = _Features() if kernel == "se+features" else None
     model = model_cls(
         spec,
         du,
         0.05,
-        make_kernel_factory(kernel),
+        make_kernel_factory(kernel, features=features),
         ModelConfig(fit_iterations=30, fit_lr=0.05, sod=False),
         dtype=dtype,
     )
@@ -69,6 +79,7 @@ def _run(model, policy, fused, dtype, dropout, sample):
         (SpeedIntegrationModel, SHUFFLED, "se", (3, 0, 1, 2), 1),
         (DeltaStateModel, NO_ANGLES, "poly", (0, 1, 2, 3), 1),
         (SpeedIntegrationModel, CARTPOLE, "se+poly", (0, 1, 2, 3), 2),
+        (SpeedIntegrationModel, CARTPOLE, "se+features", (0, 1, 2, 3), 1),
     ],
 )
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])

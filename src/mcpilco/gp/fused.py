@@ -1,6 +1,7 @@
 """One fused autograd node for the particle-prediction hot path of :class:`Posterior`.
 
-For the kernels of the dynamics models (``SE``, ``MPK`` or ``SE + MPK``) the predictive mean
+For the kernels of the dynamics models (``SE``, ``MPK``, ``SE + MPK``, a linear kernel on
+features or ``SE`` plus one: the semi-parametric models) the predictive mean
 and variance of all B GPs at M shared query points, and their gradient with respect to the
 queries, are computed by :class:`_FusedPredict` with a hand-written backward. Everything the
 backward needs is reduced to ``B x M x (D + S)``-sized terms in the forward (S monomials,
@@ -28,21 +29,29 @@ Backward, with ``g_K = g_mean alpha^T - 2 g_var A`` (``Kinv`` symmetric) and ``a
 ``c = X / l``: through ``K_se`` (``d K_se[m, n] / d a_m = K_se[m, n] (c_n - a_m)``),
 ``g_a = g_mean (Q_c - a Q_1) - 2 g_var (S_c - a S_1)``; through the monomials
 ``g_phi = g_mean Psi alpha - 2 g_var G + 2 g_diag coef phi``. A polynomial-only kernel needs no
-``N``-sized term at all: ``A Psi^T = phi Psi Kinv Psi^T``. The precomputed matrices are formed
-in the posterior's dtype (float64 from a fit) and converted by :meth:`FusedPredictor.to`, so a
-float32 rollout does not lose their precision. ``tests/test_gp.py`` checks values and gradients
+``N``-sized term at all: ``A Psi^T = phi Psi Kinv Psi^T``.
+
+A linear kernel on features, ``phi(x) . (w * phi(X))``
+(:class:`mcpilco.gp.kernels.LinearFeatureKernel`), has the same form with the feature map in
+place of the monomials and ``coef = w``: everything above holds, and the backward takes
+``g_phi`` back to the queries through the feature map by autograd (the map is any
+differentiable callable; it is evaluated again there on ``M x D`` queries).
+
+The precomputed matrices are formed in the posterior's dtype (float64 from a fit) and
+converted by :meth:`FusedPredictor.to`, so a float32 rollout does not lose their precision. ``tests/test_gp.py`` checks values and gradients
 against the generic path.
 """
 
 from __future__ import annotations
 
+import copy
 import itertools
 from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
 
-from mcpilco.gp.kernels import PolynomialKernel, SEKernel, SumKernel
+from mcpilco.gp.kernels import LinearFeatureKernel, PolynomialKernel, SEKernel, SumKernel
 from mcpilco.numerics import exp_floor
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -77,7 +86,12 @@ class FusedPredictor:
         "pick", "coef", "w2", "psi_alpha", "psi_kinv_psi",
     )  # fmt: skip
 
-    def __init__(self, post: Posterior, se: SEKernel | None, poly: PolynomialKernel | None):
+    def __init__(
+        self,
+        post: Posterior,
+        se: SEKernel | None,
+        poly: PolynomialKernel | LinearFeatureKernel | None,
+    ):
         x2 = post.train_x  # [B, N, D]
         b, n, d = x2.shape
         ones = torch.ones(b, n, 1, dtype=x2.dtype, device=x2.device)
@@ -94,10 +108,16 @@ class FusedPredictor:
         self.poly = poly is not None
         self.degree = 0
         self.num_mono = 0
+        self.feature_fn = None
         kinv, alpha = post.kinv, post.alpha.unsqueeze(-1)  # [B, N, N], [B, N, 1]
         with torch.no_grad():
             psi = None
-            if poly is not None:
+            if isinstance(poly, LinearFeatureKernel):
+                self.feature_fn = poly.feature_fn
+                self.num_mono = poly.num_features
+                self.coef = poly.weight.detach()  # [B, F]
+                psi = poly.features(x2).to(x2) * self.coef.unsqueeze(1)
+            elif poly is not None:
                 self.degree = poly.degree
                 idx, perms, owner = _monomials(d + 1, poly.degree)
                 self.num_mono = idx.shape[0]
@@ -113,6 +133,7 @@ class FusedPredictor:
                     for k in range(poly.degree)
                 ]
                 psi = _phi(torch.cat([x2, ones], -1), self.pick)[0] * self.coef.unsqueeze(1)
+            if psi is not None:
                 psi = psi.transpose(-1, -2)  # [B, S, N]
                 self.psi_alpha = torch.bmm(psi, alpha).squeeze(-1)  # [B, S]
                 psi_kinv = torch.bmm(psi, kinv)  # [B, S, N]
@@ -144,7 +165,7 @@ class FusedPredictor:
         k = post.kernel
         parts = list(k.kernels) if isinstance(k, SumKernel) else [k]
         se = [p for p in parts if type(p) is SEKernel]
-        poly = [p for p in parts if type(p) is PolynomialKernel]
+        poly = [p for p in parts if type(p) in (PolynomialKernel, LinearFeatureKernel)]
         if len(se) + len(poly) != len(parts) or len(se) > 1 or len(poly) > 1:
             return None
         if post.train_x.dim() != 3:
@@ -161,6 +182,8 @@ class FusedPredictor:
                 setattr(out, name, [t.to(dtype=dtype, device=device) for t in v])
             elif v is not None:
                 setattr(out, name, v.to(dtype=dtype, device=device))
+        if isinstance(self.feature_fn, torch.nn.Module):
+            out.feature_fn = copy.deepcopy(self.feature_fn).to(dtype=dtype, device=device)
         if out.log_s2 is not None:  # derived from the dtype, not converted
             out.log_floor = torch.full_like(out.log_s2, exp_floor(out.log_s2.dtype))
         return out
@@ -215,9 +238,12 @@ def predict_forward(
     a = q = s = phi = g = None
     cols: list[Tensor] = []
     diag = None
-    if fp.poly:
+    if fp.feature_fn is not None:
+        phi, cols = fp.feature_fn(xq), [xq]  # [M, F]; the backward differentiates it again
+    elif fp.poly:
         xt = torch.cat([xq, torch.ones(m, 1, dtype=xq.dtype, device=xq.device)], 1)
         phi, cols = _phi(xt, fp.pick)  # [M, S], p x [M, S]
+    if fp.poly:
         diag = torch.mm(phi.square(), fp.coef.t()).t()  # [B, M]
     if fp.se:
         a, mean, q, s, g = _se_part(xq, phi, fp)
@@ -258,15 +284,20 @@ def predict_backward(
         gphi = torch.mm(gm.t(), fp.psi_alpha)
         gphi = gphi + (gv2 * g).sum(0)
         gphi = gphi + 2.0 * phi * torch.mm(gv.t(), fp.coef)
-        gxt = None
-        for k, pk in enumerate(fp.pick):
-            h = gphi
-            for j, c in enumerate(cols):
-                if j != k:
-                    h = h * c
-            t = torch.mm(h, pk.t())
-            gxt = t if gxt is None else gxt + t
-        gp = gxt[:, :d]
+        if fp.feature_fn is not None:
+            with torch.enable_grad():  # the feature map is any differentiable callable
+                xl = cols[0].detach().requires_grad_()
+                (gp,) = torch.autograd.grad(fp.feature_fn(xl), xl, gphi)
+        else:
+            gxt = None
+            for k, pk in enumerate(fp.pick):
+                h = gphi
+                for j, c in enumerate(cols):
+                    if j != k:
+                        h = h * c
+                t = torch.mm(h, pk.t())
+                gxt = t if gxt is None else gxt + t
+            gp = gxt[:, :d]
         gx = gp if gx is None else gx + gp
     return gx
 
