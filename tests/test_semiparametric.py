@@ -13,7 +13,7 @@ import torch
 from mcpilco import config
 from mcpilco.cli import main
 from mcpilco.deploy import load_policy
-from mcpilco.gp.features import FEATURE_MAPS, make_feature_map, model_feature_map
+from mcpilco.gp.features import FEATURE_MAPS, feature_vjp, make_feature_map, model_feature_map
 from mcpilco.gp.kernels import LinearFeatureKernel, SumKernel
 from mcpilco.models.dynamics import SpeedIntegrationModel, make_kernel_factory
 from mcpilco.spec import StateSpec
@@ -89,6 +89,20 @@ def test_feature_map_reads_columns_by_name():
     with pytest.raises(ValueError, match="unknown feature map 'cartpole'"):
         make_feature_map("cartpole", CARTPOLE_SPEC, 1)
     assert set(FEATURE_MAPS) >= {"furuta", "furuta-full"}
+
+
+@pytest.mark.parametrize("name", list(FEATURE_MAPS))
+def test_feature_vjp_equals_autograd(name):
+    """The gradient the fused GP prediction takes through a feature map (hand-written for
+    ``furuta``, autograd for the others) equals autograd's, at states with any angles."""
+    fm = make_feature_map(name, FURUTA_SPEC, 1)
+    g = torch.Generator().manual_seed(4)
+    z = torch.randn(50, 7, generator=g, dtype=torch.float64) * 3.0
+    gphi = torch.randn(50, fm.num_features, generator=g, dtype=torch.float64)
+    zl = z.clone().requires_grad_()
+    (want,) = torch.autograd.grad(fm(zl), zl, gphi)
+    torch.testing.assert_close(feature_vjp(fm, z, gphi), want, rtol=1e-12, atol=1e-12)
+    assert (fm.vjp_fn is not None) == (name == "furuta")
 
 
 def test_semiparametric_kernel_and_model_fit():

@@ -29,7 +29,7 @@ from torch import Tensor
 
 from mcpilco.spec import StateSpec
 
-__all__ = ["FEATURE_MAPS", "FeatureMap", "make_feature_map", "model_feature_map"]
+__all__ = ["FEATURE_MAPS", "FeatureMap", "feature_vjp", "make_feature_map", "model_feature_map"]
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,10 @@ class FeatureMap:
         columns: Index into ``z`` of every named quantity the map reads.
         fn: ``fn(columns, z) -> [..., F]``.
         feature_names: One readable name per feature.
+        vjp_fn: Optional hand-written ``vjp_fn(columns, z [M, D], g [M, F]) -> [M, D]``, the
+            gradient that ``g`` on the features sends to ``z``; the fused GP prediction uses it
+            instead of autograd (:func:`feature_vjp`; ``tests/test_semiparametric.py``
+            compares the two).
     """
 
     name: str
@@ -49,9 +53,21 @@ class FeatureMap:
     columns: dict[str, int]
     fn: Callable[[dict[str, int], Tensor], Tensor]
     feature_names: tuple[str, ...]
+    vjp_fn: Callable[[dict[str, int], Tensor, Tensor], Tensor] | None = None
 
     def __call__(self, z: Tensor) -> Tensor:
         return self.fn(self.columns, z)
+
+
+def feature_vjp(fn: Callable[[Tensor], Tensor], z: Tensor, g: Tensor) -> Tensor:
+    """``g [M, F]``, a gradient on the features ``fn(z)``, taken back to ``z [M, D]``: by the
+    map's ``vjp_fn`` where it has one, else by autograd (any differentiable callable)."""
+    vjp_fn = getattr(fn, "vjp_fn", None)
+    if vjp_fn is not None:
+        return vjp_fn(fn.columns, z, g)  # type: ignore[attr-defined]
+    with torch.enable_grad():
+        zl = z.detach().requires_grad_()
+        return torch.autograd.grad(fn(zl), zl, g)[0]
 
 
 def _columns(spec: StateSpec, input_dim: int, needed: Sequence[str], name: str) -> dict[str, int]:
@@ -97,6 +113,29 @@ def _furuta_fn(quadratic: bool) -> Callable[[dict[str, int], Tensor], Tensor]:
     return fn
 
 
+def _furuta_linear_vjp(c: dict[str, int], z: Tensor, g: Tensor) -> Tensor:
+    """Hand-written gradient of the ``furuta`` map: with ``base = [u, dtheta, dalpha, s]``,
+    ``h = [base, co base, s^2 base[2:]]`` and ``r = 1 / (1 + s^2)``, ``phi = r h``."""
+    s, co = z[:, c["sin(alpha)"]], z[:, c["cos(alpha)"]]
+    base = z[:, [c["u0"], c["dtheta"], c["dalpha"], c["sin(alpha)"]]]
+    s2 = s * s
+    r = 1.0 / (1.0 + s2)
+    gr = g * r.unsqueeze(-1)  # d phi / d h = r
+    g0, g1, g2 = gr[:, :4], gr[:, 4:8], gr[:, 8:]
+    g_base = g0 + g1 * co.unsqueeze(-1)
+    g_base[:, 2:] += g2 * s2.unsqueeze(-1)
+    g_co = (g1 * base).sum(-1)
+    g_sq = (g2 * base[:, 2:]).sum(-1)  # r g . d h / d(s^2)
+    rgh = (g0 * base).sum(-1) + co * g_co + s2 * g_sq  # r g . h
+    # through s^2 in h (2 s g_sq) and through r (d r / d s = -2 s r^2: -2 s r rgh)
+    g_s = 2.0 * s * (g_sq - r * rgh)
+    out = torch.zeros_like(z)
+    out[:, [c["u0"], c["dtheta"], c["dalpha"], c["sin(alpha)"]]] = g_base
+    out[:, c["sin(alpha)"]] += g_s
+    out[:, c["cos(alpha)"]] += g_co
+    return out
+
+
 def _furuta_names(quadratic: bool) -> tuple[str, ...]:
     a = [n for n, q in _R1 if quadratic or not q]
     b = [n for n, q in _R2 if quadratic or not q]
@@ -107,7 +146,8 @@ def _furuta_builder(name: str, quadratic: bool) -> Callable[[StateSpec, int], Fe
     def build(spec: StateSpec, input_dim: int) -> FeatureMap:
         cols = _columns(spec, input_dim, _FURUTA_NEEDS, name)
         names = _furuta_names(quadratic)
-        return FeatureMap(name, len(names), cols, _furuta_fn(quadratic), names)
+        vjp = None if quadratic else _furuta_linear_vjp
+        return FeatureMap(name, len(names), cols, _furuta_fn(quadratic), names, vjp)
 
     return build
 

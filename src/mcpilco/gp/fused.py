@@ -34,12 +34,12 @@ Backward, with ``g_K = g_mean alpha^T - 2 g_var A`` (``Kinv`` symmetric) and ``a
 A linear kernel on features, ``phi(x) . (w * phi(X))``
 (:class:`mcpilco.gp.kernels.LinearFeatureKernel`), has the same form with the feature map in
 place of the monomials and ``coef = w``: everything above holds, and the backward takes
-``g_phi`` back to the queries through the feature map by autograd (the map is any
-differentiable callable; it is evaluated again there on ``M x D`` queries).
+``g_phi`` back to the queries through the feature map (:func:`mcpilco.gp.features.feature_vjp`:
+its hand-written gradient where it has one, else autograd on the ``M x D`` queries).
 
 The precomputed matrices are formed in the posterior's dtype (float64 from a fit) and
-converted by :meth:`FusedPredictor.to`, so a float32 rollout does not lose their precision. ``tests/test_gp.py`` checks values and gradients
-against the generic path.
+converted by :meth:`FusedPredictor.to`, so a float32 rollout does not lose their precision.
+``tests/test_gp.py`` checks values and gradients against the generic path.
 """
 
 from __future__ import annotations
@@ -51,6 +51,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
+from mcpilco.gp.features import feature_vjp
 from mcpilco.gp.kernels import LinearFeatureKernel, PolynomialKernel, SEKernel, SumKernel
 from mcpilco.numerics import exp_floor
 
@@ -285,9 +286,7 @@ def predict_backward(
         gphi = gphi + (gv2 * g).sum(0)
         gphi = gphi + 2.0 * phi * torch.mm(gv.t(), fp.coef)
         if fp.feature_fn is not None:
-            with torch.enable_grad():  # the feature map is any differentiable callable
-                xl = cols[0].detach().requires_grad_()
-                (gp,) = torch.autograd.grad(fp.feature_fn(xl), xl, gphi)
+            gp = feature_vjp(fp.feature_fn, cols[0], gphi)
         else:
             gxt = None
             for k, pk in enumerate(fp.pick):
