@@ -310,8 +310,18 @@ def _features(z):
     return torch.stack([z[..., 0], torch.sin(z[..., 1]) * z[..., 2], z[..., 3] * z[..., 0]], -1)
 
 
+def _feature_module(d, g):
+    """A feature map with parameters of its own, drawn from ``g``."""
+    lin = torch.nn.Linear(d, 3)
+    with torch.no_grad():
+        lin.weight.copy_(torch.randn(3, d, generator=g))
+        lin.bias.copy_(torch.randn(3, generator=g))
+    return torch.nn.Sequential(lin, torch.nn.Tanh())
+
+
 @pytest.mark.parametrize(
-    "kernel", ["se", "poly1", "poly2", "poly3", "se+poly", "features", "se+features"]
+    "kernel",
+    ["se", "poly1", "poly2", "poly3", "se+poly", "features", "se+features", "se+module"],
 )
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("include_noise", [False, True])
@@ -335,6 +345,8 @@ def test_fused_prediction_equals_generic_path(kernel, dtype, include_noise, far)
         "se+poly": lambda: SEKernel(d, b) + PolynomialKernel(d, 2, b),
         "features": lambda: LinearFeatureKernel(_features, 3, b),
         "se+features": lambda: SEKernel(d, b) + LinearFeatureKernel(_features, 3, b),
+        # a feature map with parameters of its own (converted with the posterior)
+        "se+module": lambda: SEKernel(d, b) + LinearFeatureKernel(_feature_module(d, g), 3, b),
     }[kernel]()
     gp = ExactGP(k).double()
     with torch.no_grad():
