@@ -103,7 +103,7 @@ def _furuta_fn(quadratic: bool) -> Callable[[dict[str, int], Tensor], Tensor]:
             r2 = [dal, sc * dth * dth, s]
             base = torch.stack(r1 + r2, dim=-1)
         else:  # (u, dtheta, dalpha, sin alpha): one gather instead of a stack
-            base = z[..., [c["u0"], c["dtheta"], c["dalpha"], c["sin(alpha)"]]]
+            base = z.index_select(-1, _linear_base(c, z.device))
         s2 = (s * s).unsqueeze(-1)
         # adj(M) has entries J_p, -m12 (~ cos alpha) and m11 (~ const + J_p sin^2 alpha): the
         # terms of r1 and r2, their cos multiples, and the sin^2 multiples of r2
@@ -113,11 +113,18 @@ def _furuta_fn(quadratic: bool) -> Callable[[dict[str, int], Tensor], Tensor]:
     return fn
 
 
+def _linear_base(c: dict[str, int], device: torch.device) -> Tensor:
+    """Columns of ``(u, dtheta, dalpha, sin alpha)`` (``index_select`` with an index tensor
+    takes a quarter of the time of indexing with a list)."""
+    return torch.tensor([c["u0"], c["dtheta"], c["dalpha"], c["sin(alpha)"]], device=device)
+
+
 def _furuta_linear_vjp(c: dict[str, int], z: Tensor, g: Tensor) -> Tensor:
     """Hand-written gradient of the ``furuta`` map: with ``base = [u, dtheta, dalpha, s]``,
     ``h = [base, co base, s^2 base[2:]]`` and ``r = 1 / (1 + s^2)``, ``phi = r h``."""
     s, co = z[:, c["sin(alpha)"]], z[:, c["cos(alpha)"]]
-    base = z[:, [c["u0"], c["dtheta"], c["dalpha"], c["sin(alpha)"]]]
+    sel = _linear_base(c, z.device)
+    base = z.index_select(1, sel)
     s2 = s * s
     r = 1.0 / (1.0 + s2)
     gr = g * r.unsqueeze(-1)  # d phi / d h = r
@@ -129,8 +136,7 @@ def _furuta_linear_vjp(c: dict[str, int], z: Tensor, g: Tensor) -> Tensor:
     rgh = (g0 * base).sum(-1) + co * g_co + s2 * g_sq  # r g . h
     # through s^2 in h (2 s g_sq) and through r (d r / d s = -2 s r^2: -2 s r rgh)
     g_s = 2.0 * s * (g_sq - r * rgh)
-    out = torch.zeros_like(z)
-    out[:, [c["u0"], c["dtheta"], c["dalpha"], c["sin(alpha)"]]] = g_base
+    out = torch.zeros_like(z).index_add_(1, sel, g_base)
     out[:, c["sin(alpha)"]] += g_s
     out[:, c["cos(alpha)"]] += g_co
     return out
