@@ -75,7 +75,8 @@ def _monomials(d1: int, degree: int) -> tuple[Tensor, Tensor, Tensor]:
 
 
 class FusedPredictor:
-    """Precomputed training-side terms of a posterior whose kernel is SE, MPK or SE + MPK.
+    """Precomputed training-side terms of a posterior whose kernel is SE, MPK, a linear kernel
+    on features, or SE plus one of the other two (``poly`` below stands for either of them).
 
     Build with :meth:`build`, which returns ``None`` for any other kernel structure (the
     caller then uses the generic path).
@@ -240,7 +241,7 @@ def predict_forward(
     cols: list[Tensor] = []
     diag = None
     if fp.feature_fn is not None:
-        phi, cols = fp.feature_fn(xq), [xq]  # [M, F]; the backward differentiates it again
+        phi, cols = fp.feature_fn(xq), [xq]  # [M, F]; the backward needs the queries
     elif fp.poly:
         xt = torch.cat([xq, torch.ones(m, 1, dtype=xq.dtype, device=xq.device)], 1)
         phi, cols = _phi(xt, fp.pick)  # [M, S], p x [M, S]
