@@ -21,6 +21,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -116,7 +117,13 @@ def _furuta_fn(quadratic: bool) -> Callable[[dict[str, int], Tensor], Tensor]:
 def _linear_base(c: dict[str, int], device: torch.device) -> Tensor:
     """Columns of ``(u, dtheta, dalpha, sin alpha)`` (``index_select`` with an index tensor
     takes a quarter of the time of indexing with a list)."""
-    return torch.tensor([c["u0"], c["dtheta"], c["dalpha"], c["sin(alpha)"]], device=device)
+    return _index((c["u0"], c["dtheta"], c["dalpha"], c["sin(alpha)"]), device)
+
+
+@functools.lru_cache(maxsize=64)
+def _index(cols: tuple[int, ...], device: torch.device) -> Tensor:
+    """An index tensor on ``device``, made once (no host-to-device copy per call on a GPU)."""
+    return torch.tensor(cols, device=device)
 
 
 def _furuta_linear_vjp(c: dict[str, int], z: Tensor, g: Tensor) -> Tensor:
