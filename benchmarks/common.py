@@ -1,4 +1,4 @@
-"""Shared set-up for the benchmarks: a cart-pole model with a chosen number of kept points."""
+"""Shared set-up for the benchmarks: a preset's model with a chosen number of kept points."""
 
 from __future__ import annotations
 
@@ -41,13 +41,19 @@ def gemm_rate(dtype: torch.dtype, n: int = 512, repeats: int = 20) -> float:
     return 2 * n**3 / float(np.median(times))
 
 
-def cartpole_setup(
-    n_points: int, dtype: torch.dtype, tmp: str, seed: int = 0, fit_iterations: int = 100
+def model_setup(
+    n_points: int,
+    dtype: torch.dtype,
+    tmp: str,
+    seed: int = 0,
+    fit_iterations: int = 100,
+    preset: str = "cartpole",
 ):
-    """An MCPILCO object on the reference config whose model keeps exactly ``n_points`` points
-    per GP (random-input cart-pole data, SoD off, hyper-parameters fitted briefly)."""
+    """An MCPILCO object on ``preset`` (default the reference config) whose model keeps exactly
+    ``n_points`` points per GP (random-input data of its system, SoD off, hyper-parameters
+    fitted briefly)."""
     cfg = config.load(
-        "cartpole",
+        preset,
         {
             "dtype": {torch.float32: "float32", torch.float64: "float64"}[dtype],
             "model": {"sod": False, "fit_iterations": fit_iterations},

@@ -3,12 +3,12 @@ preset (one process, round robin, one torch thread).
 
     python benchmarks/fused_vs_generic.py --preset furuta-semiparametric --points 60 300
 
-For each N the preset's model is fitted on N random-input transitions of its system (subset of
-data off, 100 fit iterations) and the same optimisation step (rollout forward + backward + Adam,
-the preset's particles, horizon, policy and dropout) is timed with ``Posterior.fused`` on (the
-fused GP node and, where the policy is an RBF policy, the fused rollout time step) and off (the
-kernel modules and separate policy and model calls). Results go to
-``benchmarks/results/fused_vs_generic_<preset>.json``.
+For each N the preset's model is fitted on N random-input transitions of its system
+(``common.model_setup``: subset of data off, 100 fit iterations; float64) and the same
+optimisation step (rollout forward + backward + Adam, the preset's particles, horizon, policy
+and dropout) is timed with ``Posterior.fused`` on (the fused GP node and, where the policy is an
+RBF policy, the fused rollout time step) and off (the kernel modules and separate policy and
+model calls). Results go to ``benchmarks/results/fused_vs_generic_<preset>.json``.
 """
 
 from __future__ import annotations
@@ -21,29 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import commit, machine
-from mcpilco import config
-from mcpilco.algorithms import MCPILCO
-from mcpilco.policies.exploration import RandomPolicy
-from mcpilco.runs import RunDir, atomic_write_bytes
-from mcpilco.systems import run_episode
+from common import commit, machine, model_setup
+from mcpilco.runs import atomic_write_bytes
 from policy_step import round_robin, stepper
-
-
-def setup(preset: str, n_points: int, tmp: str, seed: int = 0) -> MCPILCO:
-    """An MCPILCO object on ``preset`` whose model keeps ``n_points`` points per GP."""
-    cfg = config.load(preset, {"model": {"sod": False, "fit_iterations": 100}})
-    if n_points % cfg.episode_steps:
-        raise ValueError(f"--points: {n_points} is not a multiple of {cfg.episode_steps} steps")
-    algo = MCPILCO(cfg, RunDir.create(tmp, config.to_toml(cfg)))
-    rng = np.random.default_rng(seed)
-    policy = RandomPolicy(algo.system.u_max, rng)
-    trajs = [
-        run_episode(algo.system, policy, cfg.episode_steps, rng)
-        for _ in range(n_points // cfg.episode_steps)
-    ]
-    algo.model.fit([(t.states, t.inputs) for t in trajs])
-    return algo
 
 
 def main() -> None:
@@ -57,7 +37,7 @@ def main() -> None:
     steps, keys = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.points:
-            algo = setup(args.preset, n, f"{tmp}/run{n}")
+            algo = model_setup(n, torch.float64, f"{tmp}/run{n}", preset=args.preset)
             post = algo.model.posterior
             if post._fused is None:
                 raise SystemExit(f"{args.preset}: its kernel has no fused path to compare")
@@ -82,7 +62,7 @@ def main() -> None:
         "preset": args.preset,
         "machine": machine(),
         "threads": 1,
-        "dtype": config.load(args.preset).dtype,
+        "dtype": "float64",
         "commit": commit(),
         "repeats": args.repeats,
         "results": rows,

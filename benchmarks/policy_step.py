@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import cartpole_setup, commit, gemm_rate, machine
+from common import commit, gemm_rate, machine, model_setup
 from mcpilco.optimize import expected_cost
 from mcpilco.rollout import rollout
 
@@ -95,7 +95,7 @@ def main() -> None:
     for dname in args.dtypes:
         dtype = getattr(torch, dname)
         with tempfile.TemporaryDirectory() as tmp:
-            algos = {n: cartpole_setup(n, dtype, f"{tmp}/run{n}") for n in points}
+            algos = {n: model_setup(n, dtype, f"{tmp}/run{n}") for n in points}
             steps = {n: stepper(a) for n, a in algos.items()}
             # Round robin over N (the GEMM rate alone moved between 50 and 80 GFLOP/s float64
             # within minutes on this shared machine); the GEMM rate is measured between rounds

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import cartpole_setup, commit, machine
+from common import commit, machine, model_setup
 from policy_step import round_robin, stepper
 
 HERE = Path(__file__).resolve().parent
@@ -31,7 +31,7 @@ def measure(configs: list[tuple[int, int]], repeats: int) -> list[float]:
     with tempfile.TemporaryDirectory() as tmp:
         steps = []
         for i, (n, m) in enumerate(configs):
-            algo = cartpole_setup(n, torch.float64, f"{tmp}/run{i}", fit_iterations=50)
+            algo = model_setup(n, torch.float64, f"{tmp}/run{i}", fit_iterations=50)
             algo.cfg.optim.particles = m
             steps.append(stepper(algo))
         times = round_robin(steps, repeats, warmup=1)
