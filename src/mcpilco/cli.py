@@ -369,6 +369,69 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _clock(seconds: float) -> str:
+    s = round(seconds)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def status_lines(dirs: list[Path], now: float | None = None) -> list[str]:
+    """The table of ``mcpilco status``: one line per run, then one summary line per folder."""
+    from mcpilco.status import statuses
+
+    now = time.time() if now is None else now
+    head = ("run", "state", "trials", "success", "last cost", "solved", "next", "time")
+    rows: list[tuple[str, ...]] = []
+    sums: list[str] = []
+    for d in dirs:
+        sts = statuses(d)
+        single = len(sts) == 1 and sts[0].path == d
+        for st in sts:
+            state = st.state if st.writer is None else f"{st.state} (pid {st.writer})"
+            nxt = "-"
+            if st.next_phase is not None:
+                nxt = f"trial {st.next_phase[0]} {st.next_phase[1]}"
+                if st.updated is not None and st.state in ("running", "unfinished"):
+                    nxt += f" ({(now - st.updated) / 60:.0f} min)"
+            rows.append(
+                (
+                    str(d) if single else f"{d.name}/{st.path.name}",
+                    state,
+                    f"{len(st.cost)}/{st.planned}",
+                    "".join("S" if s else "." for s in st.success) or "-",
+                    f"{st.cost[-1]:.2f}" if st.cost else "-",
+                    "-" if st.solved_by is None else str(st.solved_by),
+                    nxt,
+                    _clock(st.seconds),
+                )
+            )
+            if st.state == "failed":
+                rows.append(("", f"error: {st.error}", "", "", "", "", "", ""))
+        if not single:
+            count = {k: sum(st.state == k for st in sts) for k in ("done", "running", "stopped")}
+            done_ok = sum(st.state == "done" and bool(st.success) and st.success[-1] for st in sts)
+            other = len(sts) - sum(count.values())
+            sums.append(
+                f"{d}: {len(sts)} runs, {count['done']} done ({done_ok} with a successful last "
+                f"trial), {count['running']} running, {count['stopped']} stopped"
+                + (f", {other} failed or unfinished" if other else "")
+            )
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(head, widths)).rstrip()]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
+    return lines + sums
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    dirs = [Path(d) for d in args.dirs]
+    if args.json:
+        from mcpilco.status import statuses
+
+        print(json.dumps([st.to_dict() for d in dirs for st in statuses(d)], indent=1))
+    else:
+        print("\n".join(status_lines(dirs)))
+    return 0
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     from mcpilco.runs import RunDir
     from mcpilco.serve import make_served
@@ -497,6 +560,16 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("dirs", nargs="+", metavar="DIR", help="sweep directories (seed_*/ runs)")
     rp.add_argument("--out", required=True, help="output folder")
     rp.set_defaults(func=cmd_report)
+
+    st = sub.add_parser(
+        "status",
+        help="where runs and sweeps stand (reads their directories only)",
+        description="One line per run: state (done, running, stopped, failed), trials finished, "
+        "success per trial, last real cost, first successful trial, next phase, time spent.",
+    )
+    st.add_argument("dirs", nargs="+", metavar="DIR", help="run or sweep directories")
+    st.add_argument("--json", action="store_true", help="print a JSON list instead")
+    st.set_defaults(func=cmd_status)
 
     an = sub.add_parser("animate", help="GIF of the real trajectory of one trial")
     an.add_argument("run_dir")

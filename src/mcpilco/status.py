@@ -1,0 +1,164 @@
+"""Where runs and sweeps stand, read from their directories (reads only, never locks).
+
+:func:`statuses` takes a run directory or a sweep directory (every sub-folder with a
+``config.toml``) and returns one :class:`RunStatus` per run: its real cost and success per
+finished trial, the next phase to run, and its state:
+
+* ``done``: every phase of its config has finished;
+* ``running``: a process holds its writer lock (``RUN_DIR/.lock``, see :mod:`mcpilco.runs`);
+* ``failed``: not running, and a sweep recorded its error (``error.txt``);
+* ``stopped``: not running and not done: ``mcpilco resume`` continues it.
+
+Whether the lock is held is read from ``/proc/locks`` (Linux) without taking the lock, so asking
+never gets in the way of a writer that is starting. Where that file does not exist a run that is
+neither done nor failed is ``unfinished`` (running or stopped: this module cannot tell).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any
+
+from mcpilco import config as config_mod
+from mcpilco.runs import LOCK_NAME, RunDir
+from mcpilco.sweep import ERROR_TXT, expected_phases
+
+PROC_LOCKS = Path("/proc/locks")
+PHASE_ORDER = {"explore": 0, "model": 1, "policy": 2, "execute": 3}
+
+
+@dataclasses.dataclass
+class RunStatus:
+    """One run as its directory stands.
+
+    ``cost`` and ``success`` have one entry per finished real trial (trial 0 is the exploration);
+    ``planned`` is the number of real trials the config asks for; ``next_phase`` is the
+    ``(trial, phase)`` to run next (None when done); ``seconds`` sums the finished phases;
+    ``updated`` is when the last phase finished (epoch seconds); ``writer`` is the process id
+    holding the writer lock (None: none, or not known).
+    """
+
+    path: Path
+    name: str
+    seed: int
+    state: str
+    planned: int
+    cost: list[float]
+    success: list[bool]
+    solved_by: int | None
+    next_phase: tuple[int, str] | None
+    seconds: float
+    updated: float | None
+    writer: int | None
+    error: str | None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["path"] = str(self.path)
+        return d
+
+
+def lock_holder(run_dir: Path, locks: Path = PROC_LOCKS) -> int | None:
+    """Process id holding ``run_dir``'s writer lock, from ``locks`` (``/proc/locks``); None when
+    no process holds it.
+
+    Raises:
+        FileNotFoundError: ``locks`` does not exist (not Linux).
+    """
+    text = locks.read_text()
+    try:
+        st = (Path(run_dir) / LOCK_NAME).stat()
+        written = (Path(run_dir) / LOCK_NAME).read_text().strip()
+    except FileNotFoundError:
+        return None  # never written (or written only on another OS)
+    dev = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}"
+    for line in text.splitlines():
+        f = line.split()
+        # "1: FLOCK  ADVISORY  WRITE 12934 fe:00:5644477 0 EOF"; waiters are marked "->"
+        if len(f) < 6 or f[1] != "FLOCK":
+            continue
+        pid, where = f[4], f[5].rsplit(":", 1)
+        if len(where) != 2 or where[1] != str(st.st_ino):
+            continue
+        # the device numbers can differ from st_dev on overlay file systems: then the pid the
+        # writer put in the file must match
+        if where[0] == dev or pid == written:
+            return int(pid)
+    return None
+
+
+def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
+    """The status of the run directory ``path``.
+
+    Raises:
+        FileNotFoundError: ``path`` holds no ``config.toml``.
+        ValueError: its config or its ``metrics.jsonl`` cannot be read (the message names it).
+    """
+    run = RunDir.open(path)
+    cfg = config_mod.load(run.path / "config.toml")
+    rows = run.metrics()
+    real = sorted(
+        (m for m in rows if m["phase"] in ("explore", "execute")), key=lambda m: m["trial"]
+    )
+    todo = sorted(
+        expected_phases(cfg) - {(int(m["trial"]), str(m["phase"])) for m in rows},
+        key=lambda tp: (tp[0], PHASE_ORDER.get(tp[1], len(PHASE_ORDER))),
+    )
+    try:
+        writer = lock_holder(run.path, locks)
+        known = True
+    except FileNotFoundError:
+        writer, known = None, False
+    err_file = run.path / ERROR_TXT
+    error = None
+    if err_file.is_file():
+        lines = err_file.read_text(errors="replace").strip().splitlines()
+        error = lines[-1] if lines else "(empty error.txt)"
+    if not todo:
+        state = "done"
+    elif writer is not None:
+        state = "running"
+    elif error is not None:
+        state = "failed"
+    else:
+        state = "stopped" if known else "unfinished"
+    success = [bool(m.get("success")) for m in real]
+    return RunStatus(
+        path=run.path,
+        name=cfg.name,
+        seed=cfg.seed,
+        state=state,
+        planned=cfg.exploration_trials + cfg.trials,
+        cost=[float(m["cost"]) for m in real],
+        success=success,
+        solved_by=next((int(m["trial"]) for m in real if m.get("success")), None),
+        next_phase=todo[0] if todo else None,
+        seconds=float(sum(float(m.get("seconds", 0.0)) for m in rows)),
+        updated=run.metrics_path.stat().st_mtime if run.metrics_path.is_file() else None,
+        writer=writer,
+        error=error if state == "failed" else None,
+    )
+
+
+def statuses(path: Path, locks: Path = PROC_LOCKS) -> list[RunStatus]:
+    """:func:`run_status` of ``path`` if it is a run directory, else of every run directory
+    directly inside it (a sweep), in name order.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: it is neither a run nor holds any.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: no such run or sweep directory")
+    if (path / "config.toml").is_file():
+        return [run_status(path, locks)]
+    runs = sorted(p.parent for p in path.glob("*/config.toml"))
+    if not runs:
+        raise ValueError(
+            f"{path}: holds no runs (a run directory has a config.toml; a sweep directory holds "
+            "run directories such as seed_000/)"
+        )
+    return [run_status(p, locks) for p in runs]

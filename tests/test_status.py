@@ -1,0 +1,102 @@
+import json
+import shutil
+
+import pytest
+
+from mcpilco import config
+from mcpilco import sweep as sweep_mod
+from mcpilco.algorithms.mcpilco import MCPILCO
+from mcpilco.cli import main, status_lines
+from mcpilco.runs import RunDir, read_jsonl
+from mcpilco.status import PROC_LOCKS, lock_holder, run_status, statuses
+
+TINY = {
+    "trials": 1,
+    "episode_steps": 20,
+    "model": {"fit_iterations": 30},
+    "policy": {"num_basis": 10},
+    "optim": {"particles": 10, "max_steps_first": 10, "min_steps": 5, "particles_saved": 2},
+}
+
+
+class Stop(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def sweep_dir(tmp_path_factory):
+    """A sweep with a finished seed 0, seed 1 stopped after its trial-1 model phase and seed 2
+    failed (an error.txt)."""
+    out = tmp_path_factory.mktemp("status") / "sw"
+    sweep_mod.sweep("pendulum", 1, out, TINY)
+    cfg = config.load("pendulum", {**TINY, "seed": 1})
+
+    def crash(kind, info):
+        if kind == "phase_end" and info["phase"] == "model":
+            raise Stop
+
+    with pytest.raises(Stop):
+        MCPILCO(cfg, RunDir.create(out / "seed_001", config.to_toml(cfg)), crash).run()
+    shutil.copytree(out / "seed_001", out / "seed_002")
+    text = (out / "seed_002" / "config.toml").read_text().replace("seed = 1", "seed = 2")
+    (out / "seed_002" / "config.toml").write_text(text)
+    (out / "seed_002" / "error.txt").write_text("Traceback ...\nRuntimeError: boom on seed 2\n")
+    return out
+
+
+def test_states_costs_and_next_phase(sweep_dir):
+    done, stopped, failed = statuses(sweep_dir)
+    rows = read_jsonl(sweep_dir / "seed_000" / "metrics.jsonl")
+    real = [r for r in rows if r["phase"] in ("explore", "execute")]
+    assert done.state == "done" and done.next_phase is None and done.seed == 0
+    assert done.name == "pendulum" and done.planned == 2
+    assert done.cost == [r["cost"] for r in real]
+    assert done.success == [bool(r["success"]) for r in real]
+    assert done.seconds == pytest.approx(sum(r["seconds"] for r in rows))
+    assert done.solved_by == next((r["trial"] for r in real if r["success"]), None)
+    assert stopped.state == "stopped" and stopped.seed == 1
+    assert stopped.next_phase == (1, "policy") and len(stopped.cost) == 1
+    assert stopped.error is None and stopped.writer is None
+    assert failed.state == "failed" and failed.error == "RuntimeError: boom on seed 2"
+    # a run directory given directly is the one run
+    assert [s.path for s in statuses(sweep_dir / "seed_001")] == [stopped.path]
+
+
+@pytest.mark.skipif(not PROC_LOCKS.exists(), reason="needs /proc/locks (Linux)")
+def test_a_run_whose_lock_is_held_is_running(sweep_dir):
+    import os
+
+    run = RunDir.open(sweep_dir / "seed_002")
+    with run.lock():
+        st = run_status(run.path)
+        assert st.state == "running" and st.writer == os.getpid() and st.error is None
+    assert run_status(run.path).state == "failed"  # released: the recorded error shows again
+    assert lock_holder(sweep_dir / "seed_000") is None
+
+
+def test_without_proc_locks_an_unfinished_run_is_unfinished(sweep_dir, tmp_path):
+    st = run_status(sweep_dir / "seed_001", locks=tmp_path / "no-such-file")
+    assert st.state == "unfinished" and st.writer is None
+    assert run_status(sweep_dir / "seed_000", locks=tmp_path / "no-such-file").state == "done"
+
+
+def test_cli_table_and_json(sweep_dir, capsys):
+    lines = status_lines([sweep_dir])
+    assert lines[0].split()[:3] == ["run", "state", "trials"]
+    assert lines[1].startswith("sw/seed_000") and " done " in lines[1]
+    assert "trial 1 policy" in lines[2] and "stopped" in lines[2]
+    assert "failed" in lines[3] and "error: RuntimeError: boom on seed 2" in lines[4]
+    assert lines[-1].startswith(f"{sweep_dir}: 3 runs, 1 done (")
+    assert lines[-1].endswith("0 running, 1 stopped, 1 failed or unfinished")
+    assert main(["status", str(sweep_dir), "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert [g["state"] for g in got] == ["done", "stopped", "failed"]
+    assert got[1]["next_phase"] == [1, "policy"]
+
+
+def test_bad_folders_are_named(tmp_path, capsys):
+    assert main(["status", str(tmp_path / "missing")]) == 2
+    assert "missing: no such run or sweep directory" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["status", str(tmp_path / "empty")]) == 2
+    assert "empty: holds no runs" in capsys.readouterr().err
