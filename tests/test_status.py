@@ -9,14 +9,7 @@ from mcpilco.algorithms.mcpilco import MCPILCO
 from mcpilco.cli import main, status_lines
 from mcpilco.runs import RunDir, read_jsonl
 from mcpilco.status import PROC_LOCKS, lock_holder, run_status, statuses
-
-TINY = {
-    "trials": 1,
-    "episode_steps": 20,
-    "model": {"fit_iterations": 30},
-    "policy": {"num_basis": 10},
-    "optim": {"particles": 10, "max_steps_first": 10, "min_steps": 5, "particles_saved": 2},
-}
+from test_sweep import TINY
 
 
 class Stop(Exception):
