@@ -51,8 +51,9 @@ def test_states_costs_and_next_phase(sweep_dir):
     assert stopped.next_phase == (1, "policy") and len(stopped.cost) == 1
     assert stopped.error is None and stopped.writer is None
     assert failed.state == "failed" and failed.error == "RuntimeError: boom on seed 2"
-    # a run directory given directly is the one run
+    # a run directory given directly is the one run; a folder of sweeps gives all their runs
     assert [s.path for s in statuses(sweep_dir / "seed_001")] == [stopped.path]
+    assert [s.path for s in statuses(sweep_dir.parent)] == [done.path, stopped.path, failed.path]
 
 
 @pytest.mark.skipif(not PROC_LOCKS.exists(), reason="needs /proc/locks (Linux)")

@@ -375,17 +375,20 @@ def _clock(seconds: float) -> str:
 
 
 def status_lines(dirs: list[Path], now: float | None = None) -> list[str]:
-    """The table of ``mcpilco status``: one line per run, then one summary line per folder."""
+    """The table of ``mcpilco status``: one line per run, then one summary line per sweep."""
     from mcpilco.status import statuses
 
     now = time.time() if now is None else now
     head = ("run", "state", "trials", "success", "last cost", "solved", "next", "time")
     rows: list[tuple[str, ...]] = []
-    sums: list[str] = []
+    sweeps: dict[Path, list] = {}
     for d in dirs:
-        sts = statuses(d)
-        single = len(sts) == 1 and sts[0].path == d
-        for st in sts:
+        for st in statuses(d):
+            if st.path == d:
+                label = str(d)
+            else:
+                sweeps.setdefault(st.path.parent, []).append(st)
+                label = str(st.path.relative_to(d.parent))
             state = st.state if st.writer is None else f"{st.state} (pid {st.writer})"
             nxt = "-"
             if st.next_phase is not None:
@@ -394,7 +397,7 @@ def status_lines(dirs: list[Path], now: float | None = None) -> list[str]:
                     nxt += f" ({(now - st.updated) / 60:.0f} min)"
             rows.append(
                 (
-                    str(d) if single else f"{d.name}/{st.path.name}",
+                    label,
                     state,
                     f"{len(st.cost)}/{st.planned}",
                     "".join("S" if s else "." for s in st.success) or "-",
@@ -406,15 +409,16 @@ def status_lines(dirs: list[Path], now: float | None = None) -> list[str]:
             )
             if st.state == "failed":
                 rows.append(("", f"error: {st.error}", "", "", "", "", "", ""))
-        if not single:
-            count = {k: sum(st.state == k for st in sts) for k in ("done", "running", "stopped")}
-            done_ok = sum(st.state == "done" and bool(st.success) and st.success[-1] for st in sts)
-            other = len(sts) - sum(count.values())
-            sums.append(
-                f"{d}: {len(sts)} runs, {count['done']} done ({done_ok} with a successful last "
-                f"trial), {count['running']} running, {count['stopped']} stopped"
-                + (f", {other} failed or unfinished" if other else "")
-            )
+    sums = []
+    for where, sts in sweeps.items():
+        count = {k: sum(st.state == k for st in sts) for k in ("done", "running", "stopped")}
+        done_ok = sum(st.state == "done" and bool(st.success) and st.success[-1] for st in sts)
+        other = len(sts) - sum(count.values())
+        sums.append(
+            f"{where}: {len(sts)} run{'s' if len(sts) > 1 else ''}, {count['done']} done "
+            f"({done_ok} with a successful last trial), {count['running']} running, "
+            f"{count['stopped']} stopped" + (f", {other} failed or unfinished" if other else "")
+        )
     widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(head, widths)).rstrip()]
     lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]

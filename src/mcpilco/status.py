@@ -1,8 +1,8 @@
 """Where runs and sweeps stand, read from their directories (reads only, never locks).
 
-:func:`statuses` takes a run directory or a sweep directory (every sub-folder with a
-``config.toml``) and returns one :class:`RunStatus` per run: its real cost and success per
-finished trial, the next phase to run, and its state:
+:func:`statuses` takes a run directory, a sweep directory (every sub-folder with a
+``config.toml``) or a folder of sweeps and returns one :class:`RunStatus` per run: its real
+cost and success per finished trial, the next phase to run, and its state:
 
 * ``done``: every phase of its config has finished;
 * ``running``: a process holds its writer lock (``RUN_DIR/.lock``, see :mod:`mcpilco.runs`);
@@ -144,21 +144,22 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
 
 def statuses(path: Path, locks: Path = PROC_LOCKS) -> list[RunStatus]:
     """:func:`run_status` of ``path`` if it is a run directory, else of every run directory
-    directly inside it (a sweep), in name order.
+    directly inside it (a sweep) and of every run of every sweep inside it (a folder of sweeps),
+    in path order.
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        ValueError: it is neither a run nor holds any.
+        ValueError: it holds no runs at those depths.
     """
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"{path}: no such run or sweep directory")
     if (path / "config.toml").is_file():
         return [run_status(path, locks)]
-    runs = sorted(p.parent for p in path.glob("*/config.toml"))
-    if not runs:
-        raise ValueError(
-            f"{path}: holds no runs (a run directory has a config.toml; a sweep directory holds "
-            "run directories such as seed_000/)"
-        )
-    return [run_status(p, locks) for p in runs]
+    runs = sorted(p.parent for pat in ("*/config.toml", "*/*/config.toml") for p in path.glob(pat))
+    if runs:
+        return [run_status(p, locks) for p in runs]
+    raise ValueError(
+        f"{path}: holds no runs (a run directory has a config.toml; a sweep directory holds "
+        "run directories such as seed_000/)"
+    )
