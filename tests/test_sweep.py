@@ -90,6 +90,26 @@ def test_failing_seed_is_recorded_and_others_finish(tmp_path, monkeypatch):
     assert not (out / "seed_001" / "error.txt").exists()
 
 
+def test_seed_written_by_another_process_is_left_to_it(tmp_path, capsys):
+    out = tmp_path / "sw"
+    cfg = config.load("pendulum", {**TINY, "seed": 1})
+    run = RunDir.create(out / "seed_001", config.to_toml(cfg))
+    with run.lock():  # another writer of seed 1 (a second sweep on the same directory)
+        res = sweep_mod.sweep("pendulum", 3, out, TINY)
+        assert [r.status for r in res] == ["done", "busy", "done"]
+        assert "another process" in res[1].error and not (run.path / "error.txt").exists()
+        assert [r["seed"] for r in read_jsonl(out / "sweep.jsonl")] == [0, 2]
+        s = sweep_mod.summarise(res)
+        assert s["seeds"] == 2 and s["busy"] == 1 and s["failed"] == 0
+        assert main(["resume", str(out)]) == 0
+        assert (
+            "seeds left to the processes writing them (not counted above): 1;"
+            in capsys.readouterr().out
+        )
+    res = sweep_mod.sweep("pendulum", 3, out, TINY)  # released: seed 1 runs now
+    assert [r.status for r in res] == ["skipped", "done", "skipped"]
+
+
 def test_sweep_of_another_config_is_refused(tmp_path):
     out = tmp_path / "sw"
     sweep_mod.sweep("pendulum", 1, out, TINY)

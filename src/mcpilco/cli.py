@@ -300,6 +300,8 @@ class _SweepProgress:
             self.bar.set_postfix(post)
             if r.status == "failed":
                 tqdm.write(f"  seed {r.seed} failed: {r.error}")
+            elif r.status == "busy":
+                tqdm.write(f"  seed {r.seed} left to the process writing it ({r.error})")
             elif r.status == "done":
                 solved = f"solved by trial {r.solved_by}" if r.solved_by is not None else "unsolved"
                 tqdm.write(f"  seed {r.seed}: {solved}, last trial cost {r.cost[-1]:.2f}")
@@ -356,6 +358,12 @@ def _sweep_summary(out: Path, results: list[Any], quiet: bool) -> int:
             f"mcpilco: seed {r.seed} failed: {r.error} (see {sweep_mod.seed_dir(out, r.seed)}/"
             f"{sweep_mod.ERROR_TXT})",
             file=sys.stderr,
+        )
+    busy = [r.seed for r in results if r.status == "busy"]
+    if busy and not quiet:
+        print(
+            f"seeds left to the processes writing them (not counted above): "
+            f"{', '.join(map(str, busy))}; 'mcpilco status {out}' shows where they stand"
         )
     return 1 if failed else 0
 

@@ -36,7 +36,7 @@ import numpy as np
 
 from mcpilco import config as config_mod
 from mcpilco.config import ConfigError, ExperimentConfig
-from mcpilco.runs import RunDir, atomic_write_bytes, dumps_jsonl, read_jsonl
+from mcpilco.runs import RunDir, RunInUseError, atomic_write_bytes, dumps_jsonl, read_jsonl
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +53,9 @@ class SeedResult:
     """The outcome of one seed.
 
     ``status`` is ``done`` (every phase finished), ``failed`` (``error`` holds the message; the
-    traceback is in ``seed_SSS/error.txt``) or ``skipped`` (already finished before this call).
+    traceback is in ``seed_SSS/error.txt``), ``skipped`` (already finished before this call) or
+    ``busy`` (another process, such as a second sweep on the same directory, is writing the
+    seed's run: it was left to that process, nothing was written, ``error`` says which pid).
     ``success`` and ``cost`` have one entry per trial (trial 0 is the exploration);
     ``solved_by`` is the first trial whose real trajectory succeeded (None: never).
     """
@@ -191,6 +193,9 @@ def run_seed(out: str, seed: int, base: dict[str, Any]) -> dict[str, Any]:
             run = RunDir.create(path, config_mod.to_toml(cfg))
         metrics = make_algorithm(cfg, run).run()
         res = result_from_metrics(seed, metrics, "done")
+    except RunInUseError as e:  # not a failure of the seed: its writer goes on
+        metrics = read_jsonl(path / "metrics.jsonl") if (path / "metrics.jsonl").exists() else []
+        res = result_from_metrics(seed, metrics, "busy", str(e))
     except Exception as e:
         path.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(err_path, traceback.format_exc().encode())
@@ -302,14 +307,17 @@ def summarise(results: Sequence[SeedResult]) -> dict[str, Any]:
     Only seeds with every trial (done or skipped) are counted.
     """
     ok = [r for r in results if r.status in ("done", "skipped")]
+    failed = sum(r.status == "failed" for r in results)
+    busy = sum(r.status == "busy" for r in results)
     if not ok:
-        return {"seeds": 0, "failed": len(results), "success_rate_per_trial": []}
+        return {"seeds": 0, "failed": failed, "busy": busy, "success_rate_per_trial": []}
     n = min(len(r.success) for r in ok)
     succ = np.array([[bool(s) for s in r.success[:n]] for r in ok])
     cost = np.array([r.cost[:n] for r in ok])
     return {
         "seeds": len(ok),
-        "failed": sum(r.status == "failed" for r in results),
+        "failed": failed,
+        "busy": busy,
         "successes": sum(r.succeeded for r in ok),
         "success_rate_per_trial": succ.mean(axis=0).tolist(),
         "solved_by_trial_rate": (np.cumsum(succ, axis=1) > 0).mean(axis=0).tolist(),
@@ -486,12 +494,14 @@ def _sweep(
         rows = {int(r["seed"]): r for r in read_jsonl(out / SWEEP_JSONL)}
         for k, v in results.items():
             row = v.to_dict()
-            if v.status == "skipped" and k in rows:
-                continue
+            if (v.status == "skipped" and k in rows) or v.status == "busy":
+                continue  # a busy seed's row is its writer's to write
             rows[k] = {**row, "status": "done" if v.status == "skipped" else v.status}
         atomic_write_bytes(out / SWEEP_JSONL, dumps_jsonl(rows[k] for k in sorted(rows)).encode())
         if res.status == "failed":
             log.warning("seed %d failed: %s", res.seed, res.error)
+        elif res.status == "busy":
+            log.warning("seed %d left to the process writing it: %s", res.seed, res.error)
         events("seed_end", {"result": res})
 
     for s in seed_list:
