@@ -11,10 +11,11 @@ import torch
 
 from conftest import TINY_PMS
 from mcpilco import config
-from mcpilco.cli import main
+from mcpilco.cli import main, status_lines
 from mcpilco.deploy import load_policy
 from mcpilco.runs import RunDir
 from mcpilco.serve import DataError, make_served, read_trial_file
+from mcpilco.status import run_status
 
 # A simulated rig in its own process: it reads requests from RUN_DIR/outbox, runs the cart-pole
 # (positions measured with noise, the policy fed by the online estimator it was sent), and writes
@@ -157,7 +158,18 @@ def test_cli_serve_times_out_then_resumes(tmp_path):
     assert main([*args, *over, "--timeout", "0.1"]) == 3
     assert (out / "outbox" / "trial_000.json").is_file()
     assert RunDir.open(out).metrics() == []
+    st = run_status(out)
+    assert (st.state, st.next_phase, st.waiting_for) == (
+        "stopped",
+        (0, "explore"),
+        "inbox/trial_000.csv",
+    )
+    assert st.refused is None
     assert main([*args, "--timeout", "1"]) == 2  # a preset with an existing run is refused
+    _write_csv(out / "inbox" / "trial_000.csv", ["0.0,0.0,nan,0.0", *_good_rows()[1:]])
+    assert main(["serve", "--out", str(out), "--poll", "0.02", "--timeout", "0.1", "-q"]) == 3
+    assert "row 1" in run_status(out).refused
+    assert any("refused: " in line for line in status_lines([out]))
     rig = start_rig(tmp_path, out, "good")
     try:
         assert main(["serve", "--out", str(out), "--poll", "0.02", "--timeout", "90", "-q"]) == 0

@@ -417,6 +417,10 @@ def status_lines(dirs: list[Path], now: float | None = None) -> list[str]:
             )
             if st.state == "failed":
                 rows.append(("", f"error: {st.error}", "", "", "", "", "", ""))
+            if st.waiting_for is not None:
+                rows.append(("", f"waiting for {st.waiting_for} (or .npz)", "", "", "", "", "", ""))
+            if st.refused is not None:
+                rows.append(("", f"last file refused: {st.refused}", "", "", "", "", "", ""))
     sums = []
     for where, sts in sweeps.items():
         count = {k: sum(st.state == k for st in sts) for k in ("done", "running", "stopped")}

@@ -48,6 +48,8 @@ except ImportError:  # pragma: no cover - not POSIX: runs are not locked
     fcntl = None  # type: ignore[assignment]
 
 LOCK_NAME = ".lock"
+INBOX = "inbox"  # a served run (mcpilco.serve): the rig's data files
+OUTBOX = "outbox"  # ... and the requests and policies for the rig
 
 
 class RunExistsError(FileExistsError):

@@ -48,12 +48,10 @@ from mcpilco.algorithms.mcpilco import phase_seed
 from mcpilco.config import ExperimentConfig
 from mcpilco.measurement import MeasuredSystem, offline_process
 from mcpilco.policies.exploration import make_exploration
-from mcpilco.runs import RunDir, atomic_write_bytes
+from mcpilco.runs import INBOX, OUTBOX, RunDir, atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
-INBOX = "inbox"
-OUTBOX = "outbox"
 DONE = "done.json"
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from mcpilco import config as config_mod
-from mcpilco.runs import LOCK_NAME, RunDir
+from mcpilco.runs import INBOX, LOCK_NAME, OUTBOX, RunDir
 from mcpilco.sweep import ERROR_TXT, expected_phases
 
 PROC_LOCKS = Path("/proc/locks")
@@ -37,7 +37,9 @@ class RunStatus:
     ``planned`` is the number of real trials the config asks for; ``next_phase`` is the
     ``(trial, phase)`` to run next (None when done); ``seconds`` sums the finished phases;
     ``updated`` is when the last phase finished (epoch seconds); ``writer`` is the process id
-    holding the writer lock (None: none, or not known).
+    holding the writer lock (None: none, or not known). For a run served to a rig
+    (:mod:`mcpilco.serve`) whose next phase waits for the rig, ``waiting_for`` is the data
+    file it waits for and ``refused`` the reason the last file for that trial was refused.
     """
 
     path: Path
@@ -53,6 +55,8 @@ class RunStatus:
     updated: float | None
     writer: int | None
     error: str | None
+    waiting_for: str | None = None
+    refused: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -124,6 +128,17 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
         state = "failed"
     else:
         state = "stopped" if known else "unfinished"
+    waiting_for = refused = None
+    if todo and todo[0][1] in ("explore", "execute"):
+        name = f"trial_{todo[0][0]:03d}"
+        if (run.path / OUTBOX / f"{name}.json").is_file():  # requested from the rig
+            waiting_for = f"{INBOX}/{name}.csv"
+            why = sorted(
+                (run.path / INBOX).glob(f"{name}.*.rejected.txt"), key=lambda p: p.stat().st_mtime
+            )
+            if why:
+                lines = why[-1].read_text(errors="replace").strip().splitlines()
+                refused = lines[-1] if lines else why[-1].name
     success = [bool(m.get("success")) for m in real]
     return RunStatus(
         path=run.path,
@@ -139,6 +154,8 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
         updated=run.metrics_path.stat().st_mtime if run.metrics_path.is_file() else None,
         writer=writer,
         error=error if state == "failed" else None,
+        waiting_for=waiting_for,
+        refused=refused,
     )
 
 
