@@ -76,6 +76,22 @@ def test_dropout_keep_rate_and_scale():
     assert torch.equal(a, b)
 
 
+@pytest.mark.parametrize("p", [1 / 256, 0.125, 0.25, 0.3, 0.5, 0.9])
+def test_dropout_keep_decisions_are_byte_comparisons(p):
+    """The AND-and-cast shortcut for power-of-two thresholds gives the decisions of comparing
+    each random byte with the threshold (and other thresholds still compare)."""
+    shape = (7, 50, 33)  # not a multiple of 8 entries
+    keep, scale = dropout_keep(shape, p, torch.Generator().manual_seed(3), torch.device("cpu"))
+    n = math.prod(shape)
+    words = torch.randint(
+        -(2**63), 2**63 - 1, ((n + 7) // 8,), dtype=torch.int64,
+        generator=torch.Generator().manual_seed(3),
+    )  # fmt: skip
+    thr = round(256 * p)
+    assert torch.equal(keep, words.view(torch.uint8)[:n].view(shape) >= thr)
+    assert math.isclose(scale, 256 / (256 - thr))
+
+
 @pytest.fixture(scope="module")
 def setup():
     system, trajs = pendulum_data(2)
