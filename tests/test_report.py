@@ -1,4 +1,5 @@
 import csv
+import json
 import statistics
 
 import numpy as np
@@ -66,11 +67,28 @@ def test_report_files_and_table_numbers(tmp_path):
         assert float(r["median_cost"]) == pytest.approx(statistics.median(cost), rel=1e-5)
         lo, hi = hand_ci(succ, lambda x: sum(x) / len(x))
         assert (float(r["success_lo"]), float(r["success_hi"])) == pytest.approx((lo, hi), abs=1e-5)
+        solved = [float(any(seeds[s][1][: k + 1])) for s in sorted(seeds)]
+        assert float(r["solved_rate"]) == pytest.approx(sum(solved) / len(solved), abs=1e-6)
+        lo, hi = hand_ci(solved, lambda x: sum(x) / len(x))
+        assert (float(r["solved_lo"]), float(r["solved_hi"])) == pytest.approx((lo, hi), abs=1e-5)
         lo, hi = hand_ci(cost, lambda x: float(np.median(x)))
         assert (float(r["cost_lo"]), float(r["cost_hi"])) == pytest.approx((lo, hi), rel=1e-5)
     # Trial 2 of sweep a: 3 of 4 runs succeeded, median cost of 9, 10, 11, 20 is 10.5.
     md = (out / "table.md").read_text()
     assert "| a | 2 | 4 | 0.75 [" in md and "| 10.50 [" in md
+    # first successful trials: a: 2, -, 1, 2 (median 2); b: -, 1
+    assert (
+        "a: first successful trial per run: seed_000 2, seed_001 -, seed_002 1, seed_003 2 "
+        "(median 2 over the 3 solved)" in md
+    )
+    assert (
+        "b: first successful trial per run: seed_000 -, seed_001 1 (median 1 over the 1 solved)"
+        in md
+    )
+    assert json.loads((out / "report.json").read_text())["first_success"]["b"] == {
+        "seed_000": None,
+        "seed_001": 1,
+    }
 
 
 def test_report_of_folder_without_runs(tmp_path, capsys):

@@ -40,6 +40,11 @@ class RunRecord:
     success: list[bool]
     error: str | None = None
 
+    @property
+    def first_success(self) -> int | None:
+        """The first trial whose real trajectory succeeded (None: none so far)."""
+        return next((k for k, ok in enumerate(self.success) if ok), None)
+
 
 @dataclasses.dataclass
 class Sweep:
@@ -108,14 +113,17 @@ def bootstrap_ci(
 
 
 def table_rows(sweeps: Sequence[Sweep]) -> list[dict[str, float | int | str]]:
-    """One row per sweep and trial: runs, success rate and median cost with their CIs."""
+    """One row per sweep and trial: runs, success rate, the fraction of runs solved by then (a
+    success at this trial or an earlier one) and median cost, each with its CI."""
     rows: list[dict[str, float | int | str]] = []
     for sw in sweeps:
         for k in range(sw.trials):
             have = [r for r in sw.runs if len(r.cost) > k]
             succ = np.array([r.success[k] for r in have], dtype=float)
+            solved = np.array([any(r.success[: k + 1]) for r in have], dtype=float)
             cost = np.array([r.cost[k] for r in have], dtype=float)
             s_lo, s_hi = bootstrap_ci(succ, np.mean, np.random.default_rng(BOOTSTRAP_SEED))
+            v_lo, v_hi = bootstrap_ci(solved, np.mean, np.random.default_rng(BOOTSTRAP_SEED))
             c_lo, c_hi = bootstrap_ci(cost, np.median, np.random.default_rng(BOOTSTRAP_SEED))
             rows.append(
                 {
@@ -125,12 +133,28 @@ def table_rows(sweeps: Sequence[Sweep]) -> list[dict[str, float | int | str]]:
                     "success_rate": float(succ.mean()),
                     "success_lo": s_lo,
                     "success_hi": s_hi,
+                    "solved_rate": float(solved.mean()),
+                    "solved_lo": v_lo,
+                    "solved_hi": v_hi,
                     "median_cost": float(np.median(cost)),
                     "cost_lo": c_lo,
                     "cost_hi": c_hi,
                 }
             )
     return rows
+
+
+def first_successes(sweeps: Sequence[Sweep]) -> list[str]:
+    """Per sweep one line: the first successful trial of every run (``-``: none so far) and their
+    median over the runs that have one."""
+    lines = []
+    for sw in sweeps:
+        first = [r.first_success for r in sw.runs]
+        got = [k for k in first if k is not None]
+        med = f"median {np.median(got):g} over the {len(got)} solved" if got else "none solved"
+        cells = ", ".join(f"{r.name} {'-' if k is None else k}" for r, k in zip(sw.runs, first))
+        lines.append(f"{sw.label}: first successful trial per run: {cells} ({med})")
+    return lines
 
 
 COLUMNS = [
@@ -140,6 +164,9 @@ COLUMNS = [
     "success_rate",
     "success_lo",
     "success_hi",
+    "solved_rate",
+    "solved_lo",
+    "solved_hi",
     "median_cost",
     "cost_lo",
     "cost_hi",
@@ -161,16 +188,26 @@ def _md_cells(r: dict) -> list[str]:
         str(r["trial"]),
         str(r["runs"]),
         f"{r['success_rate']:.2f} [{r['success_lo']:.2f}, {r['success_hi']:.2f}]",
+        f"{r['solved_rate']:.2f} [{r['solved_lo']:.2f}, {r['solved_hi']:.2f}]",
         f"{r['median_cost']:.2f} [{r['cost_lo']:.2f}, {r['cost_hi']:.2f}]",
     ]
 
 
-MD_HEAD = ["sweep", "trial", "runs", "success rate [95 % CI]", "median cost [95 % CI]"]
+MD_HEAD = [
+    "sweep",
+    "trial",
+    "runs",
+    "success rate [95 % CI]",
+    "solved by this trial [95 % CI]",
+    "median cost [95 % CI]",
+]
 
 
-def to_markdown(rows: Sequence[dict]) -> str:
+def to_markdown(rows: Sequence[dict], notes: Sequence[str] = ()) -> str:
     lines = ["| " + " | ".join(MD_HEAD) + " |", "|" + "---|" * len(MD_HEAD)]
     lines += ["| " + " | ".join(_md_cells(r)) + " |" for r in rows]
+    if notes:
+        lines += [""] + [f"- {n}" for n in notes]
     return "\n".join(lines) + "\n"
 
 
@@ -219,7 +256,8 @@ def cost_figure(sweeps: Sequence[Sweep]) -> bytes:
 
 
 def success_figure(rows: Sequence[dict], sweeps: Sequence[Sweep]) -> bytes:
-    """Success rate per trial with its 95 % bootstrap interval, one curve per sweep."""
+    """Success rate per trial with its 95 % bootstrap interval, one curve per sweep, and the
+    fraction of runs solved by each trial (dashed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -237,10 +275,17 @@ def success_figure(rows: Sequence[dict], sweeps: Sequence[Sweep]) -> bytes:
             color=line.get_color(),
             alpha=0.15,
         )
+        ax.plot(
+            k,
+            [r["solved_rate"] for r in rs],
+            ls="--",
+            color=line.get_color(),
+            label=f"{sw.label}: solved by trial",
+        )
     ax.set_xlabel("trial")
     ax.set_ylabel("success rate")
     ax.set_ylim(-0.05, 1.05)
-    ax.set_title("success rate per trial (95 % bootstrap CI)")
+    ax.set_title("success rate per trial (95 % bootstrap CI); dashed: solved by then")
     ax.xaxis.get_major_locator().set_params(integer=True)
     ax.legend()
     ax.grid(alpha=0.3)
@@ -287,7 +332,7 @@ def write_report(dirs: Sequence[Path], out: Path) -> list[Path]:
     files = {
         "cost.png": cost_png,
         "success.png": succ_png,
-        "table.md": to_markdown(rows).encode(),
+        "table.md": to_markdown(rows, first_successes(sweeps)).encode(),
         "table.csv": to_csv(rows).encode(),
     }
     parts = [
@@ -308,6 +353,7 @@ def write_report(dirs: Sequence[Path], out: Path) -> list[Path]:
         f"<p>95 % percentile bootstrap intervals, {BOOTSTRAP_SAMPLES} resamples of the runs "
         f"(numpy default_rng({BOOTSTRAP_SEED})). Trial 0 is the exploration.</p>",
         _to_html_table(rows),
+        "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in first_successes(sweeps)) + "</ul>",
     ]
     for sw in sweeps:
         parts.append(f"<h2>Runs of {html.escape(sw.label)}</h2><div class='runs'>")
@@ -319,7 +365,9 @@ def write_report(dirs: Sequence[Path], out: Path) -> list[Path]:
         parts.append("</div>")
     parts.append("</body></html>\n")
     files["report.html"] = "\n".join(parts).encode()
-    files["report.json"] = (json.dumps({"rows": rows}, indent=1) + "\n").encode()
+    first = {sw.label: {r.name: r.first_success for r in sw.runs} for sw in sweeps}
+    doc = {"rows": rows, "first_success": first}
+    files["report.json"] = (json.dumps(doc, indent=1) + "\n").encode()
     paths = []
     for name, data in files.items():
         atomic_write_bytes(out / name, data)
