@@ -112,8 +112,8 @@ def markdown(
         f"![cost and success per trial]({name}.png)",
         "",
         "| method | trial | runs | median cost [25 %, 75 %] | success rate [95 % CI] | "
-        "wall time s, median [25 %, 75 %] |",
-        "|---|---|---|---|---|---|",
+        "solved by this trial [95 % CI] | wall time s, median [25 %, 75 %] |",
+        "|---|---|---|---|---|---|---|",
     ]
     for sw in sweeps:
         secs = [trial_seconds(r.path) for r in sw.runs]
@@ -125,8 +125,10 @@ def markdown(
                 f"| {sw.label} | {k} | {row['runs']} | {np.median(c):.2f} "
                 f"[{np.quantile(c, 0.25):.2f}, {np.quantile(c, 0.75):.2f}] | "
                 f"{row['success_rate']:.2f} [{row['success_lo']:.2f}, {row['success_hi']:.2f}] | "
+                f"{row['solved_rate']:.2f} [{row['solved_lo']:.2f}, {row['solved_hi']:.2f}] | "
                 f"{np.median(s):.1f} [{np.quantile(s, 0.25):.1f}, {np.quantile(s, 0.75):.1f}] |"
             )
+    lines += [""] + [f"- {n}" for n in report.first_successes(sweeps)]
     lines += ["", "Hosts of the model, policy and execute phases, runs per host (a run resumed on "
               "another host counts under each; \"not recorded\": phases from before phases "
               "recorded their host):", ""]  # fmt: skip
