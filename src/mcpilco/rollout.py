@@ -11,7 +11,7 @@ from torch import Tensor
 
 from mcpilco.gp.fused import predict_backward, predict_forward
 from mcpilco.models.dynamics import DeltaStateModel, DynamicsModel, SpeedIntegrationModel
-from mcpilco.policies.rbf import RBFPolicy, rbf_backward, rbf_forward
+from mcpilco.policies.rbf import RBFConstants, RBFPolicy, rbf_backward, rbf_constants, rbf_forward
 
 
 def dropout_keep(
@@ -60,8 +60,9 @@ class FusedStep:
     at ``[features, u]``, the reparameterised sample and the integration, with a hand-written
     backward that chains the policy's and the GP's (:func:`mcpilco.policies.rbf.rbf_backward`,
     :func:`mcpilco.gp.fused.predict_backward`). Per time step (forward and backward) that is two
-    Python functions and about 210 dispatched tensor operations instead of about 20 graph nodes
-    and 250 operations, and the features are computed once for policy and model. The policy
+    Python functions and about 200 dispatched tensor operations instead of about 20 graph nodes
+    and 250 operations, and the features are computed once for policy and model; what the
+    policy needs of its parameters is made once per rollout (:meth:`constants`). The policy
     may see another state than the model (``xp``: the online estimate of MC-PILCO4PMS, see
     :func:`mcpilco.algorithms.pms.pms_rollout`); then the gradient reaches both. Build with
     :meth:`build`, which returns ``None`` when the pair does not qualify (then the rollout calls
@@ -102,20 +103,23 @@ class FusedStep:
             return None
         return cls(model, policy)
 
+    def constants(self, scale: float) -> RBFConstants:
+        """The policy's per-rollout constants (:func:`mcpilco.policies.rbf.rbf_constants`)."""
+        pol = self.policy
+        return rbf_constants(pol.log_lengthscales, pol.centres, pol.weights, scale)
+
     def __call__(
         self,
         x: Tensor,
         keep: Tensor | None,
-        scale: float,
+        k: RBFConstants,
         eps: Tensor | None,
         xp: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
-        """One step from ``x`` ``[M, dx]``; the policy sees ``xp`` (default: ``x``)."""
-        pol = self.policy
+        """One step from ``x`` ``[M, dx]`` with the policy constants ``k`` of
+        :meth:`constants`; the policy sees ``xp`` (default: ``x``)."""
         mask = None if keep is None else keep.view(torch.uint8)
-        return _FusedStepFn.apply(
-            x, xp, pol.log_lengthscales, pol.centres, pol.weights, self, mask, scale, eps
-        )
+        return _FusedStepFn.apply(x, xp, k.inv, k.cz, k.w_eff, self, k, mask, eps)
 
     def features(self, x: Tensor) -> tuple[Tensor, Tensor | None, Tensor | None]:
         """Features ``[M, F]`` of ``x`` and the sines and cosines of its angles."""
@@ -140,10 +144,10 @@ class FusedStep:
 
 class _FusedStepFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, xp, log_l, centres, weights, st: FusedStep, mask, scale, eps):  # type: ignore[override]
+    def forward(ctx, x, xp, inv, cz, w_eff, st: FusedStep, k: RBFConstants, mask, eps):  # type: ignore[override]
         f, sa, ca = st.features(x)
         fp, spa, cpa = (f, None, None) if xp is None else st.features(xp)
-        u, rbf_saved = rbf_forward(fp, log_l, centres, weights, st.policy.u_max, mask, scale)
+        u, rbf_saved = rbf_forward(fp, k, st.policy.u_max, mask)
         mean, var, gp_saved = predict_forward(torch.cat([f, u], 1), st.fp, True)
         sd = None
         if eps is None:
@@ -152,7 +156,7 @@ class _FusedStepFn(torch.autograd.Function):
             sd = var.sqrt()
             d = torch.addcmul(mean, sd, eps)
         x_next = torch.mm(x, st.a.t()).addmm_(d, st.b.t())
-        ctx.st, ctx.scale, ctx.split = st, scale, xp is not None
+        ctx.st, ctx.k, ctx.split = st, k, xp is not None  # k: per-rollout, shared by the steps
         ctx.n_rbf = len(rbf_saved)
         ctx.save_for_backward(sa, ca, spa, cpa, sd, eps, *rbf_saved, *gp_saved)
         return x_next, u
@@ -172,14 +176,14 @@ class _FusedStepFn(torch.autograd.Function):
         g_q = predict_backward(st.fp, gp_saved, g_d, g_var)
         nf = st.num_features
         g_pol = g_q[:, nf:] if g_u is None else g_q[:, nf:] + g_u
-        g_fp, g_logl, g_c, g_w = rbf_backward(rbf_saved, ctx.scale, g_pol)
+        g_fp, g_inv, g_cz, g_w = rbf_backward(rbf_saved, ctx.k, g_pol)
         if ctx.split:
             g_xp = st.features_backward(g_fp, spa, cpa, None)
             g_x = st.features_backward(g_q[:, :nf], sa, ca, g_x)
         else:
             g_xp = None
             g_x = st.features_backward(g_fp + g_q[:, :nf], sa, ca, g_x)
-        return g_x, g_xp, g_logl, g_c, g_w, None, None, None, None
+        return g_x, g_xp, g_inv, g_cz, g_w, None, None, None, None
 
 
 def rollout(
@@ -235,11 +239,12 @@ def rollout(
     xp = None if observe is None else observe(0, x0)
     timed = bool(getattr(policy, "time_varying", False))
     step = FusedStep.build(model, policy, x0.dtype) if fused and not timed else None
+    k = None if step is None else step.constants(1.0 if masks is None else masks[1])
     for t in range(steps):
         e = None if eps is None else eps[t]
         if step is not None:
             keep = None if masks is None else masks[0][t]
-            x, u = step(x, keep, 1.0 if masks is None else masks[1], e, xp=xp)
+            x, u = step(x, keep, k, e, xp=xp)
         else:
             kw = {"t": t} if timed else {}
             seen = x if xp is None else xp

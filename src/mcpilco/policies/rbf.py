@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -65,58 +66,87 @@ class _RBFFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, f, log_l, centres, weights, u_max, mask, scale):  # type: ignore[override]
-        u, saved = rbf_forward(f, log_l, centres, weights, u_max, mask, scale)
+        k = rbf_constants(log_l, centres, weights, scale)
+        u, saved = rbf_forward(f, k, u_max, mask)
         ctx.scale = scale
-        ctx.save_for_backward(*saved)
+        ctx.save_for_backward(*saved, *k)
         return u
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gu):  # type: ignore[override]
-        return (*rbf_backward(ctx.saved_tensors, ctx.scale, gu), None, None, None)
+        *saved, inv, cz, w_eff, ca, c1, r = ctx.saved_tensors
+        k = RBFConstants(inv, cz, w_eff, ca, c1, r)
+        gf, g_inv, g_cz, g_w = rbf_backward(saved, k, gu)
+        # through inv = exp(-log_l), cz = centres * inv and w_eff = scale * weights
+        g_inv = g_inv + (g_cz * cz).sum(0) / inv
+        return gf, -g_inv * inv, g_cz * inv, g_w * ctx.scale, None, None, None
 
 
-def rbf_forward(f, log_l, centres, weights, u_max, mask, scale):
-    """Forward of :class:`_RBFFunction`: ``u`` and the tensors :func:`rbf_backward` needs."""
+class RBFConstants(NamedTuple):
+    """What the RBF network's forward and backward need of its parameters, for one rollout.
+
+    ``inv = 1 / lambda`` ``[F]``, ``cz = c / lambda`` ``[nb, F]`` and ``w_eff = scale W``
+    ``[nb, du]`` (inverted dropout folded in) keep the autograd graph to the parameters; ``ca =
+    [cz, -|cz|^2/2, 1]``, ``c1 = [cz, 1]`` and ``r = [w_eff_k c1 for k]`` ``[nb, du (F+1)]`` are
+    constants of the forward and backward formulas (no graph). Made once per rollout by
+    :func:`rbf_constants` instead of at every time step; the hand-written backward returns
+    gradients with respect to ``inv``, ``cz`` and ``w_eff``, which autograd sums over the steps
+    and takes back to the parameters once.
+    """
+
+    inv: torch.Tensor
+    cz: torch.Tensor
+    w_eff: torch.Tensor
+    ca: torch.Tensor
+    c1: torch.Tensor
+    r: torch.Tensor
+
+
+def rbf_constants(log_l, centres, weights, scale) -> RBFConstants:
     inv = torch.exp(-log_l)
-    z = f * inv
     cz = centres * inv
+    w_eff = weights * scale
+    with torch.no_grad():
+        c, w = cz.detach(), w_eff.detach()
+        ones = torch.ones_like(c[:, :1])
+        ca = torch.cat([c, -0.5 * (c * c).sum(-1, keepdim=True), ones], 1)
+        c1 = torch.cat([c, ones], 1)
+        r = (w.unsqueeze(-1) * c1.unsqueeze(1)).reshape(w.shape[0], -1)
+    return RBFConstants(inv, cz, w_eff, ca, c1, r)
+
+
+def rbf_forward(f, k: RBFConstants, u_max, mask):
+    """Forward of :class:`_RBFFunction`: ``u`` and the tensors :func:`rbf_backward` needs."""
+    z = f * k.inv
     ones_z = torch.ones_like(z[:, :1])
-    ones_c = torch.ones_like(cz[:, :1])
     za = torch.cat([z, ones_z, -0.5 * (z * z).sum(-1, keepdim=True)], 1)
-    ca = torch.cat([cz, -0.5 * (cz * cz).sum(-1, keepdim=True), ones_c], 1)
-    p = floored_exp_(torch.mm(za, ca.t()))
+    p = floored_exp_(torch.mm(za, k.ca.t()))
     if mask is not None:
         p.mul_(mask)
-    w_eff = weights * scale
-    su = torch.tanh(torch.mm(p, w_eff) / u_max)
-    saved = (f, inv, torch.cat([z, ones_z], 1), torch.cat([cz, ones_c], 1), w_eff, p, su)
-    return u_max * su, saved
+    su = torch.tanh(torch.mm(p, k.w_eff) / u_max)
+    return u_max * su, (f, torch.cat([z, ones_z], 1), p, su)
 
 
-def rbf_backward(saved, scale, gu):
-    """Gradients with respect to ``f``, ``log_l``, ``centres`` and ``weights``."""
-    f, inv, z1, c1, w_eff, p, su = saved
+def rbf_backward(saved, k: RBFConstants, gu):
+    """Gradients with respect to ``f``, ``k.inv``, ``k.cz`` and ``k.w_eff``."""
+    f, z1, p, su = saved
     m, k1 = z1.shape  # k1 = F + 1
-    du = w_eff.shape[1]
+    du = k.w_eff.shape[1]
     ga = gu * (1.0 - su * su)  # [M, du]
     # R = [W'_k [c', 1] for k]: [nb, du (F+1)]; P R gives g_E [c', 1] per input k.
     # Both products have few columns; MKL computes them 1.4-4.5x faster as the transposed
     # products (R^T P^T, G^T P: few rows, many columns), whose results are read transposed.
-    r = (w_eff.unsqueeze(-1) * c1.unsqueeze(1)).reshape(-1, du * k1)
-    pr = torch.mm(r.t(), p.t())  # (P R)^T [du (F+1), M]
+    pr = torch.mm(k.r.t(), p.t())  # (P R)^T [du (F+1), M]
     s1 = (pr.view(du, k1, m) * ga.t().unsqueeze(1)).sum(0).t()  # [M, F+1]
     # G = [g_a, g_a[:, k] [z, 1] for k]: [M, du + du (F+1)]; P^T G gives g_W' and the rest.
     g = torch.cat([ga, (ga.unsqueeze(-1) * z1.unsqueeze(1)).reshape(m, du * k1)], 1)
     v = torch.mm(g.t(), p).t()
-    gw = v[:, :du] * scale
-    s2 = (v[:, du:].view(-1, du, k1) * w_eff.unsqueeze(-1)).sum(1)  # [nb, F+1]
-    z, cz = z1[:, :-1], c1[:, :-1]
+    s2 = (v[:, du:].view(-1, du, k1) * k.w_eff.unsqueeze(-1)).sum(1)  # [nb, F+1]
+    z, cz = z1[:, :-1], k.c1[:, :-1]
     gz = s1[:, :-1] - z * s1[:, -1:]
     gcz = s2[:, :-1] - cz * s2[:, -1:]
-    gf = gz * inv
-    ginv = (gz * f).sum(0) + (gcz * (cz / inv)).sum(0)
-    return gf, -ginv * inv, gcz * inv, gw
+    return gz * k.inv, (gz * f).sum(0), gcz, v[:, :du]
 
 
 class RBFPolicy(torch.nn.Module):
