@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 _EXP_FLOOR = {torch.float64: -700.0, torch.float32: -80.0}
@@ -23,3 +25,10 @@ def exp_floor(dtype: torch.dtype) -> float:
 def floored_exp_(t: torch.Tensor) -> torch.Tensor:
     """``exp`` in place of ``t`` with the exponent clamped below at :func:`exp_floor`."""
     return t.clamp_min_(exp_floor(t.dtype)).exp_()
+
+
+@functools.lru_cache(maxsize=64)
+def cached_ones(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """A tensor of ones made once per shape, dtype and device (the hot paths concatenate such
+    columns at every time step). Shared: never modify it in place."""
+    return torch.ones(shape, dtype=dtype, device=device)

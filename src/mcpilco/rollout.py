@@ -84,6 +84,8 @@ class FusedStep:
         self.num_lin = len(spec._non_angles)
         self.num_features = spec.feature_dim
         self.a, self.b = model.integration_matrices()  # x_next = x A^T + d B^T
+        self.a_t, self.b_t = self.a.t(), self.b.t()
+        self.p_lin_t, self.p_ang_t = self.p_lin.t(), self.p_ang.t()
 
     @classmethod
     def build(cls, model: DynamicsModel, policy: Any, dtype: torch.dtype) -> FusedStep | None:
@@ -138,8 +140,8 @@ class FusedStep:
         nl, na = self.num_lin, sa.shape[1]
         g_a = g_f[:, nl : nl + na] * ca - g_f[:, nl + na :] * sa
         if g_x is None:
-            return torch.mm(g_f[:, :nl], self.p_lin.t()).addmm_(g_a, self.p_ang.t())
-        return g_x.addmm_(g_f[:, :nl], self.p_lin.t()).addmm_(g_a, self.p_ang.t())
+            return torch.mm(g_f[:, :nl], self.p_lin_t).addmm_(g_a, self.p_ang_t)
+        return g_x.addmm_(g_f[:, :nl], self.p_lin_t).addmm_(g_a, self.p_ang_t)
 
 
 class _FusedStepFn(torch.autograd.Function):
@@ -155,7 +157,7 @@ class _FusedStepFn(torch.autograd.Function):
         else:
             sd = var.sqrt()
             d = torch.addcmul(mean, sd, eps)
-        x_next = torch.mm(x, st.a.t()).addmm_(d, st.b.t())
+        x_next = torch.mm(x, st.a_t).addmm_(d, st.b_t)
         ctx.st, ctx.k, ctx.split = st, k, xp is not None  # k: per-rollout, shared by the steps
         ctx.n_rbf = len(rbf_saved)
         ctx.save_for_backward(sa, ca, spa, cpa, sd, eps, *rbf_saved, *gp_saved)

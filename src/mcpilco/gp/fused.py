@@ -53,7 +53,7 @@ from torch import Tensor
 
 from mcpilco.gp.features import feature_vjp
 from mcpilco.gp.kernels import LinearFeatureKernel, PolynomialKernel, SEKernel, SumKernel
-from mcpilco.numerics import exp_floor
+from mcpilco.numerics import cached_ones, exp_floor
 
 if TYPE_CHECKING:  # pragma: no cover
     from mcpilco.gp.exact import Posterior
@@ -161,6 +161,18 @@ class FusedPredictor:
                     self.w2 = torch.cat(
                         [psi_kinv, self.psi_alpha.unsqueeze(-1), self.psi_kinv_psi, zeros], -1
                     ).contiguous()  # [B, S, same width]
+        self._views()
+
+    def _views(self) -> None:
+        """Broadcast views of the constants, made once instead of at every call."""
+        self.y_mean_c = self.y_mean.unsqueeze(-1)  # [B, 1]
+        self.y_std_c = self.y_std.unsqueeze(-1)
+        self.y_var_c = self.y_var.unsqueeze(-1)
+        self.noise_var_c = self.noise_var.unsqueeze(-1)
+        self.s2_c = None if self.s2 is None else self.s2.unsqueeze(-1)
+        self.il_b = None if self.il is None else self.il.unsqueeze(1)  # [B, 1, D]
+        self.coef_t = None if self.coef is None else self.coef.t()
+        self.pick_t = None if self.pick is None else [pk.t() for pk in self.pick]
 
     @classmethod
     def build(cls, post: Posterior) -> FusedPredictor | None:
@@ -188,6 +200,7 @@ class FusedPredictor:
             out.feature_fn = copy.deepcopy(self.feature_fn).to(dtype=dtype, device=device)
         if out.log_s2 is not None:  # derived from the dtype, not converted
             out.log_floor = torch.full_like(out.log_s2, exp_floor(out.log_s2.dtype))
+        out._views()
         return out
 
     @property
@@ -215,9 +228,9 @@ def _se_part(xq: Tensor, phi: Tensor | None, fp: FusedPredictor):
     (Splitting the particles into chunks whose ``N``-sized intermediates fit the L2 cache was
     tried: 0.93x at N = 300, not kept.)"""
     n, d = fp.n, fp.d
-    a = xq.unsqueeze(0) * fp.il.unsqueeze(1)  # [B, m, D]
-    ones = torch.ones(a.shape[0], a.shape[1], 1, dtype=xq.dtype, device=xq.device)
-    a_aug = torch.cat([a, ones, -0.5 * a.square().sum(-1, keepdim=True)], -1)
+    a = xq.unsqueeze(0) * fp.il_b  # [B, m, D]
+    one = cached_ones((a.shape[0], a.shape[1], 1), xq.dtype, xq.device)
+    a_aug = torch.cat([a, one, -0.5 * a.square().sum(-1, keepdim=True)], -1)
     kse = torch.bmm(a_aug, fp.c_aug_t)
     torch.clamp(kse, min=fp.log_floor, max=fp.log_s2, out=kse).exp_()  # see exp_floor
     if phi is not None:
@@ -236,35 +249,33 @@ def predict_forward(
 ) -> tuple[Tensor, Tensor, tuple]:
     """``mean [M, B]``, ``var [M, B]`` and the tensors :func:`predict_backward` needs."""
     m, d = xq.shape[0], fp.d
-    b = fp.y_std.shape[0]
     a = q = s = phi = g = None
     cols: list[Tensor] = []
     diag = None
     if fp.feature_fn is not None:
         phi, cols = fp.feature_fn(xq), [xq]  # [M, F]; the backward needs the queries
     elif fp.poly:
-        xt = torch.cat([xq, torch.ones(m, 1, dtype=xq.dtype, device=xq.device)], 1)
+        xt = torch.cat([xq, cached_ones((m, 1), xq.dtype, xq.device)], 1)
         phi, cols = _phi(xt, fp.pick)  # [M, S], p x [M, S]
     if fp.poly:
-        diag = torch.mm(phi.square(), fp.coef.t()).t()  # [B, M]
+        diag = torch.mm(phi.square(), fp.coef_t).t()  # [B, M]
     if fp.se:
         a, mean, q, s, g = _se_part(xq, phi, fp)
         quad = s[..., d]
         if fp.poly:
             quad = quad + torch.linalg.vecdot(g, phi)
-        s2 = fp.s2.unsqueeze(-1).expand(b, m)
-        diag = s2 if diag is None else diag + s2
+        diag = fp.s2_c if diag is None else diag + fp.s2_c  # broadcast to [B, M] below
     else:
         mean = torch.mm(phi, fp.psi_alpha.t()).t()  # [B, M]
         g = torch.matmul(phi, fp.psi_kinv_psi)  # [B, M, S]
         quad = torch.linalg.vecdot(g, phi)
     var = diag - quad
     if include_noise:
-        var = var + fp.noise_var.unsqueeze(-1)
+        var = var + fp.noise_var_c
     keep = var > fp.var_floor
     var = var.clamp_min(fp.var_floor)
-    mean = torch.addcmul(fp.y_mean.unsqueeze(-1), mean, fp.y_std.unsqueeze(-1))
-    return mean.t(), (var * fp.y_var.unsqueeze(-1)).t(), (a, q, s, phi, g, keep, *cols)
+    mean = torch.addcmul(fp.y_mean_c, mean, fp.y_std_c)
+    return mean.t(), (var * fp.y_var_c).t(), (a, q, s, phi, g, keep, *cols)
 
 
 def predict_backward(
@@ -274,13 +285,13 @@ def predict_backward(
     a, q, s, phi, g, keep, *cols = saved
     d = fp.d
     zero = torch.zeros_like(keep, dtype=fp.y_std.dtype) if gvar is None or gmean is None else None
-    gv = zero if gvar is None else gvar.t() * fp.y_var.unsqueeze(-1) * keep  # [B, M]
-    gm = zero if gmean is None else gmean.t() * fp.y_std.unsqueeze(-1)
+    gv = zero if gvar is None else gvar.t() * fp.y_var_c * keep  # [B, M]
+    gm = zero if gmean is None else gmean.t() * fp.y_std_c
     gv2 = (-2.0 * gv).unsqueeze(-1)
     gx = None
     if fp.se:
         ga = gm.unsqueeze(-1) * (q[..., :d] - a * q[..., d:]) + gv2 * (s[..., :d] - a * s[..., d:])
-        gx = (ga * fp.il.unsqueeze(1)).sum(0)  # [M, D]
+        gx = (ga * fp.il_b).sum(0)  # [M, D]
     if fp.poly:
         # d/d phi of mean, of -quad and of the diagonal, summed over the GPs: [M, S]
         gphi = torch.mm(gm.t(), fp.psi_alpha)
@@ -290,12 +301,12 @@ def predict_backward(
             gp = feature_vjp(fp.feature_fn, cols[0], gphi)
         else:
             gxt = None
-            for k, pk in enumerate(fp.pick):
+            for k, pk_t in enumerate(fp.pick_t):
                 h = gphi
                 for j, c in enumerate(cols):
                     if j != k:
                         h = h * c
-                t = torch.mm(h, pk.t())
+                t = torch.mm(h, pk_t)
                 gxt = t if gxt is None else gxt + t
             gp = gxt[:, :d]
         gx = gp if gx is None else gx + gp

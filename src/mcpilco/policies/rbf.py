@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from mcpilco.numerics import floored_exp_
+from mcpilco.numerics import cached_ones, floored_exp_
 from mcpilco.spec import StateSpec
 
 logger = logging.getLogger(__name__)
@@ -75,8 +75,8 @@ class _RBFFunction(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gu):  # type: ignore[override]
-        *saved, inv, cz, w_eff, ca, c1, r = ctx.saved_tensors
-        k = RBFConstants(inv, cz, w_eff, ca, c1, r)
+        *saved, inv, cz, w_eff, ca_t, c1, r = ctx.saved_tensors
+        k = RBFConstants(inv, cz, w_eff, ca_t, c1, r)
         gf, g_inv, g_cz, g_w = rbf_backward(saved, k, gu)
         # through inv = exp(-log_l), cz = centres * inv and w_eff = scale * weights
         g_inv = g_inv + (g_cz * cz).sum(0) / inv
@@ -87,8 +87,9 @@ class RBFConstants(NamedTuple):
     """What the RBF network's forward and backward need of its parameters, for one rollout.
 
     ``inv = 1 / lambda`` ``[F]``, ``cz = c / lambda`` ``[nb, F]`` and ``w_eff = scale W``
-    ``[nb, du]`` (inverted dropout folded in) keep the autograd graph to the parameters; ``ca =
-    [cz, -|cz|^2/2, 1]``, ``c1 = [cz, 1]`` and ``r = [w_eff_k c1 for k]`` ``[nb, du (F+1)]`` are
+    ``[nb, du]`` (inverted dropout folded in) keep the autograd graph to the parameters; ``ca_t
+    = [cz, -|cz|^2/2, 1]^T`` (contiguous), ``c1 = [cz, 1]`` and ``r = [w_eff_k c1 for k]``
+    ``[nb, du (F+1)]`` are
     constants of the forward and backward formulas (no graph). Made once per rollout by
     :func:`rbf_constants` instead of at every time step; the hand-written backward returns
     gradients with respect to ``inv``, ``cz`` and ``w_eff``, which autograd sums over the steps
@@ -98,7 +99,7 @@ class RBFConstants(NamedTuple):
     inv: torch.Tensor
     cz: torch.Tensor
     w_eff: torch.Tensor
-    ca: torch.Tensor
+    ca_t: torch.Tensor
     c1: torch.Tensor
     r: torch.Tensor
 
@@ -110,18 +111,18 @@ def rbf_constants(log_l, centres, weights, scale) -> RBFConstants:
     with torch.no_grad():
         c, w = cz.detach(), w_eff.detach()
         ones = torch.ones_like(c[:, :1])
-        ca = torch.cat([c, -0.5 * (c * c).sum(-1, keepdim=True), ones], 1)
+        ca_t = torch.cat([c, -0.5 * (c * c).sum(-1, keepdim=True), ones], 1).t().contiguous()
         c1 = torch.cat([c, ones], 1)
         r = (w.unsqueeze(-1) * c1.unsqueeze(1)).reshape(w.shape[0], -1)
-    return RBFConstants(inv, cz, w_eff, ca, c1, r)
+    return RBFConstants(inv, cz, w_eff, ca_t, c1, r)
 
 
 def rbf_forward(f, k: RBFConstants, u_max, mask):
     """Forward of :class:`_RBFFunction`: ``u`` and the tensors :func:`rbf_backward` needs."""
     z = f * k.inv
-    ones_z = torch.ones_like(z[:, :1])
+    ones_z = cached_ones((z.shape[0], 1), z.dtype, z.device)
     za = torch.cat([z, ones_z, -0.5 * (z * z).sum(-1, keepdim=True)], 1)
-    p = floored_exp_(torch.mm(za, k.ca.t()))
+    p = floored_exp_(torch.mm(za, k.ca_t))
     if mask is not None:
         p.mul_(mask)
     su = torch.tanh(torch.mm(p, k.w_eff) / u_max)
