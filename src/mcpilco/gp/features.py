@@ -128,25 +128,29 @@ def _index(cols: tuple[int, ...], device: torch.device) -> Tensor:
 
 def _furuta_linear_vjp(c: dict[str, int], z: Tensor, g: Tensor) -> Tensor:
     """Hand-written gradient of the ``furuta`` map: with ``base = [u, dtheta, dalpha, s]``,
-    ``h = [base, co base, s^2 base[2:]]`` and ``r = 1 / (1 + s^2)``, ``phi = r h``."""
-    s, co = z[:, c["sin(alpha)"]], z[:, c["cos(alpha)"]]
-    sel = _linear_base(c, z.device)
-    base = z.index_select(1, sel)
+    ``h = [base, co base, s^2 base[2:]]`` and ``r = 1 / (1 + s^2)``, ``phi = r h``.
+
+    Written for few dispatched operations (it runs at every time step of every rollout): the
+    gradients on ``base``, ``s`` and ``co`` are scattered into the queries' columns by one
+    ``index_add_``."""
+    sc = z.index_select(1, _index((c["sin(alpha)"], c["cos(alpha)"]), z.device))
+    s, co = sc[:, :1], sc[:, 1:]
+    base = z.index_select(1, _linear_base(c, z.device))
     s2 = s * s
-    r = 1.0 / (1.0 + s2)
-    gr = g * r.unsqueeze(-1)  # d phi / d h = r
+    r = torch.reciprocal(s2 + 1.0)
+    gr = g * r  # d phi / d h = r
     g0, g1, g2 = gr[:, :4], gr[:, 4:8], gr[:, 8:]
-    g_base = g0 + g1 * co.unsqueeze(-1)
-    g_base[:, 2:] += g2 * s2.unsqueeze(-1)
-    g_co = (g1 * base).sum(-1)
-    g_sq = (g2 * base[:, 2:]).sum(-1)  # r g . d h / d(s^2)
-    rgh = (g0 * base).sum(-1) + co * g_co + s2 * g_sq  # r g . h
+    g_base = torch.addcmul(g0, g1, co)
+    g_base[:, 2:].addcmul_(g2, s2)
+    g_co = (g1 * base).sum(1, keepdim=True)
+    g_sq = (g2 * base[:, 2:]).sum(1, keepdim=True)  # r g . d h / d(s^2)
+    rgh = (g0 * base).sum(1, keepdim=True).addcmul_(co, g_co).addcmul_(s2, g_sq)  # r g . h
     # through s^2 in h (2 s g_sq) and through r (d r / d s = -2 s r^2: -2 s r rgh)
-    g_s = 2.0 * s * (g_sq - r * rgh)
-    out = torch.zeros_like(z).index_add_(1, sel, g_base)
-    out[:, c["sin(alpha)"]] += g_s
-    out[:, c["cos(alpha)"]] += g_co
-    return out
+    g_s = torch.addcmul(g_sq, r, rgh, value=-1.0).mul_(s).mul_(2.0)
+    cols = (c["u0"], c["dtheta"], c["dalpha"], c["sin(alpha)"], c["sin(alpha)"], c["cos(alpha)"])
+    return torch.zeros_like(z).index_add_(
+        1, _index(cols, z.device), torch.cat([g_base, g_s, g_co], 1)
+    )
 
 
 def _furuta_names(quadratic: bool) -> tuple[str, ...]:
