@@ -60,7 +60,7 @@ class FusedStep:
     at ``[features, u]``, the reparameterised sample and the integration, with a hand-written
     backward that chains the policy's and the GP's (:func:`mcpilco.policies.rbf.rbf_backward`,
     :func:`mcpilco.gp.fused.predict_backward`). Per time step (forward and backward) that is two
-    Python functions and about 200 dispatched tensor operations instead of about 20 graph nodes
+    Python functions and about 185 dispatched tensor operations instead of about 20 graph nodes
     and 250 operations, and the features are computed once for policy and model; what the
     policy needs of its parameters is made once per rollout (:meth:`constants`). The policy
     may see another state than the model (``xp``: the online estimate of MC-PILCO4PMS, see

@@ -87,13 +87,12 @@ class RBFConstants(NamedTuple):
     """What the RBF network's forward and backward need of its parameters, for one rollout.
 
     ``inv = 1 / lambda`` ``[F]``, ``cz = c / lambda`` ``[nb, F]`` and ``w_eff = scale W``
-    ``[nb, du]`` (inverted dropout folded in) keep the autograd graph to the parameters; ``ca_t
-    = [cz, -|cz|^2/2, 1]^T`` (contiguous), ``c1 = [cz, 1]`` and ``r = [w_eff_k c1 for k]``
-    ``[nb, du (F+1)]`` are
-    constants of the forward and backward formulas (no graph). Made once per rollout by
-    :func:`rbf_constants` instead of at every time step; the hand-written backward returns
-    gradients with respect to ``inv``, ``cz`` and ``w_eff``, which autograd sums over the steps
-    and takes back to the parameters once.
+    ``[nb, du]`` (inverted dropout folded in) keep the autograd graph to the parameters;
+    ``ca_t = [cz, -|cz|^2/2, 1]^T`` (contiguous), ``c1 = [cz, 1]`` and ``r = [w_eff_k c1 for
+    k]`` ``[nb, du (F+1)]`` are constants of the forward and backward formulas (no graph). Made
+    once per rollout by :func:`rbf_constants` instead of at every time step; the hand-written
+    backward returns gradients with respect to ``inv``, ``cz`` and ``w_eff``, which autograd
+    sums over the steps and takes back to the parameters once.
     """
 
     inv: torch.Tensor
