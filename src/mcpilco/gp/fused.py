@@ -234,7 +234,7 @@ def _se_part(xq: Tensor, phi: Tensor | None, fp: FusedPredictor):
     kse = torch.bmm(a_aug, fp.c_aug_t)
     torch.clamp(kse, min=fp.log_floor, max=fp.log_s2, out=kse).exp_()  # see exp_floor
     if phi is not None:
-        r = torch.matmul(phi, fp.w2).baddbmm_(kse, fp.w1)
+        r = torch.bmm(phi.expand(kse.shape[0], -1, -1), fp.w2).baddbmm_(kse, fp.w1)
     else:
         r = torch.bmm(kse, fp.w1)
     ak = r[..., :n]
@@ -267,7 +267,7 @@ def predict_forward(
         diag = fp.s2_c if diag is None else diag + fp.s2_c  # broadcast to [B, M] below
     else:
         mean = torch.mm(phi, fp.psi_alpha.t()).t()  # [B, M]
-        g = torch.matmul(phi, fp.psi_kinv_psi)  # [B, M, S]
+        g = torch.bmm(phi.expand(fp.psi_kinv_psi.shape[0], -1, -1), fp.psi_kinv_psi)  # [B, M, S]
         quad = torch.linalg.vecdot(g, phi)
     var = diag - quad
     if include_noise:
