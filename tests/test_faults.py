@@ -32,7 +32,7 @@ import torch
 
 from conftest import TINY
 from mcpilco import config, faults
-from mcpilco.runs import RunDir, is_temporary
+from mcpilco.runs import NOT_RECORDED, RunDir, is_temporary
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
 
@@ -115,7 +115,7 @@ def assert_valid(run: Path) -> None:
     files = {
         p.relative_to(run).as_posix()
         for p in run.rglob("*")
-        if p.is_file() and p.relative_to(run).parts[0] != "figures" and p.name != ".lock"
+        if p.is_file() and p.relative_to(run).parts[0] != "figures" and p.name not in NOT_RECORDED
     }
     assert not [f for f in files if is_temporary(Path(f))], files
     # metrics.jsonl is the commit record (rewritten atomically per phase): it must parse, with

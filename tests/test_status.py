@@ -94,3 +94,26 @@ def test_bad_folders_are_named(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["status", str(tmp_path / "empty")]) == 2
     assert "empty: holds no runs" in capsys.readouterr().err
+
+
+def test_progress_of_a_running_phase(tmp_path, monkeypatch):
+    import mcpilco.algorithms.mcpilco as algo_mod
+
+    monkeypatch.setattr(algo_mod, "PROGRESS_EVERY_S", 0.0)  # a record at every step
+    cfg = config.load("pendulum", {**TINY, "seed": 0})
+    run = RunDir.create(tmp_path / "r", config.to_toml(cfg))
+    seen = []
+
+    def events(kind, info):
+        if kind == "optim_step" and info["step"] == 3:  # the record of step 2 is on disk
+            seen.extend([run_status(run.path), status_lines([run.path])])
+
+    MCPILCO(cfg, run, events).run()
+    st, lines = seen
+    assert st.state in ("running", "unfinished") and st.next_phase == (1, "policy")
+    assert st.progress["step"] == 2 and st.max_steps == 10
+    assert "trial 1 policy (step 3/10, cost " in lines[1]
+    done = run_status(run.path)
+    assert done.state == "done" and done.progress is None
+    assert (run.path / ".progress.json").is_file()  # left, but not part of the record
+    assert ".progress.json" not in RunDir.open(run.path).checksums()

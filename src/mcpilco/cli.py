@@ -382,6 +382,27 @@ def _clock(seconds: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
+def _next_phase(st: Any, now: float) -> str:
+    """``trial K PHASE``, and for a running run how far the phase is (from its progress record:
+    step and cost or loss, minutes since it started) or, without one, minutes since the last
+    phase finished."""
+    text = f"trial {st.next_phase[0]} {st.next_phase[1]}"
+    if st.state not in ("running", "unfinished"):
+        return text
+    p = st.progress
+    if p is None:
+        return text if st.updated is None else f"{text} ({(now - st.updated) / 60:.0f} min)"
+    parts = []
+    if "step" in p:
+        of = f"/{st.max_steps}" if st.max_steps else ""
+        parts.append(f"step {p['step'] + 1}{of}")
+        for key in ("cost", "loss"):
+            if isinstance(p.get(key), int | float):
+                parts.append(f"{key} {p[key]:.4g}")
+    parts.append(f"{(now - p['started']) / 60:.0f} min")
+    return f"{text} ({', '.join(parts)})"
+
+
 def status_lines(dirs: list[Path], now: float | None = None) -> list[str]:
     """The table of ``mcpilco status``: one line per run, then one summary line per sweep."""
     from mcpilco.status import statuses
@@ -398,11 +419,7 @@ def status_lines(dirs: list[Path], now: float | None = None) -> list[str]:
                 sweeps.setdefault(st.path.parent, []).append(st)
                 label = str(st.path.relative_to(d.parent))
             state = st.state if st.writer is None else f"{st.state} (pid {st.writer})"
-            nxt = "-"
-            if st.next_phase is not None:
-                nxt = f"trial {st.next_phase[0]} {st.next_phase[1]}"
-                if st.updated is not None and st.state in ("running", "unfinished"):
-                    nxt += f" ({(now - st.updated) / 60:.0f} min)"
+            nxt = "-" if st.next_phase is None else _next_phase(st, now)
             rows.append(
                 (
                     label,

@@ -14,6 +14,8 @@ Layout::
       metrics.jsonl        one line per finished phase
       checksums.json       SHA-256 of every file written, recorded when written
       .lock                held (flock) by the process writing the run; no content to trust
+      .progress.json       where the writer is inside its current phase (step, cost), rewritten
+                           every few seconds; not part of the run's record (no checksum)
 
 Every file is written to a temporary name in the same folder, flushed to disk and renamed into
 place, so a file is either absent or complete. A phase counts as finished only when its line is
@@ -29,6 +31,7 @@ import functools
 import hashlib
 import io
 import json
+import logging
 import math
 import os
 import platform
@@ -42,12 +45,17 @@ import numpy as np
 
 from mcpilco import faults
 
+log = logging.getLogger(__name__)
+
 try:
     import fcntl
 except ImportError:  # pragma: no cover - not POSIX: runs are not locked
     fcntl = None  # type: ignore[assignment]
 
 LOCK_NAME = ".lock"
+PROGRESS_NAME = ".progress.json"
+NOT_RECORDED = (LOCK_NAME, PROGRESS_NAME)
+"""Files of a run directory that are not part of its record (no checksum, never read back)."""
 INBOX = "inbox"  # a served run (mcpilco.serve): the rig's data files
 OUTBOX = "outbox"  # ... and the requests and policies for the rig
 
@@ -225,6 +233,26 @@ class RunDir:
             yield self
         finally:
             os.close(fd)  # releases the lock
+
+    # -- progress -------------------------------------------------------------------------
+    def write_progress(self, info: dict[str, Any]) -> None:
+        """Replace ``.progress.json`` with ``info`` (best effort: renamed into place, but
+        neither checksummed nor a fault point, and a failed write is only logged, since a full
+        disk must stop the run at its next real write, not here)."""
+        tmp = self.path / f".{PROGRESS_NAME}{TEMP_SUFFIX}"
+        try:
+            tmp.write_text(json.dumps(_json_safe(info)))
+            os.replace(tmp, self.path / PROGRESS_NAME)
+        except OSError as e:
+            log.debug("%s: progress not written: %s", self.path, e)
+
+    def read_progress(self) -> dict[str, Any] | None:
+        """The last :meth:`write_progress` record, or None (none, or unreadable)."""
+        try:
+            info = json.loads((self.path / PROGRESS_NAME).read_text())
+        except (OSError, ValueError):
+            return None
+        return info if isinstance(info, dict) else None
 
     # -- files ----------------------------------------------------------------------------
     def write_bytes(self, rel: str, data: bytes) -> Path:

@@ -40,6 +40,10 @@ class RunStatus:
     holding the writer lock (None: none, or not known). For a run served to a rig
     (:mod:`mcpilco.serve`) whose next phase waits for the rig, ``waiting_for`` is the data
     file it waits for and ``refused`` the reason the last file for that trial was refused.
+    ``progress`` is the writer's last record of the next phase (``RUN_DIR/.progress.json``:
+    ``started``, ``updated``, and ``step`` with ``cost`` or ``loss`` once it has some; None
+    when the run is done or the record is of another phase) and ``max_steps`` the policy
+    phase's step budget.
     """
 
     path: Path
@@ -57,6 +61,8 @@ class RunStatus:
     error: str | None
     waiting_for: str | None = None
     refused: str | None = None
+    progress: dict[str, Any] | None = None
+    max_steps: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -139,6 +145,14 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
             if why:
                 lines = why[-1].read_text(errors="replace").strip().splitlines()
                 refused = lines[-1] if lines else why[-1].name
+    progress = max_steps = None
+    if todo:
+        rec = run.read_progress()
+        if rec is not None and (rec.get("trial"), rec.get("phase")) == todo[0]:
+            progress = rec
+        if todo[0][1] == "policy":
+            first = todo[0][0] == cfg.exploration_trials
+            max_steps = cfg.optim.max_steps_first if first else cfg.optim.max_steps
     success = [bool(m.get("success")) for m in real]
     return RunStatus(
         path=run.path,
@@ -156,6 +170,8 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
         error=error if state == "failed" else None,
         waiting_for=waiting_for,
         refused=refused,
+        progress=progress,
+        max_steps=max_steps,
     )
 
 

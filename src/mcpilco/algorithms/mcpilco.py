@@ -9,6 +9,7 @@ starts and resumes a run. Each phase draws its randomness from a generator seede
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -83,6 +84,35 @@ def _dtype(name: str) -> torch.dtype:
     return {"float32": torch.float32, "float64": torch.float64}[name]
 
 
+PROGRESS_EVERY_S = 10.0
+"""Seconds between rewrites of ``RUN_DIR/.progress.json`` within a phase."""
+
+
+class _Progress:
+    """A trial-loop observer that passes every event on and records in the run directory where
+    the current phase stands (:meth:`mcpilco.runs.RunDir.write_progress`): at each phase start,
+    then at most every :data:`PROGRESS_EVERY_S` seconds of model fitting or policy optimisation
+    (iteration, loss or cost). Read by :mod:`mcpilco.status`."""
+
+    def __init__(self, run: RunDir, events: Events) -> None:
+        self.run, self.events, self.last = run, events, -math.inf
+        self.phase: dict[str, Any] = {}
+
+    def __call__(self, kind: str, info: dict[str, Any]) -> None:
+        self.events(kind, info)
+        now = time.time()
+        if kind == "phase_start":
+            self.phase = {"trial": info["trial"], "phase": info["phase"], "started": now}
+            self.run.write_progress({**self.phase, "updated": now})
+            self.last = now
+        elif kind in ("fit_step", "optim_step") and now - self.last >= PROGRESS_EVERY_S:
+            keys = ("step", "loss") if kind == "fit_step" else ("step", "cost", "lr", "dropout")
+            self.run.write_progress(
+                {**self.phase, **{k: info[k] for k in keys if k in info}, "updated": now}
+            )
+            self.last = now
+
+
 class MCPILCO:
     """One MC-PILCO experiment bound to a run directory.
 
@@ -96,7 +126,7 @@ class MCPILCO:
     def __init__(self, cfg: ExperimentConfig, run: RunDir, events: Events | None = None) -> None:
         self.cfg = cfg
         self.run_dir = run
-        self.events = with_faults(events or (lambda kind, info: None))
+        self.events = with_faults(_Progress(run, events or (lambda kind, info: None)))
         self.device = torch.device(cfg.device)
         self.dtype = _dtype(cfg.dtype)
         sc = cfg.system
