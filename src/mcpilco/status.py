@@ -27,6 +27,13 @@ from mcpilco.sweep import ERROR_TXT, expected_phases
 
 PROC_LOCKS = Path("/proc/locks")
 PHASE_ORDER = {"explore": 0, "model": 1, "policy": 2, "execute": 3}
+ADAM_ALGORITHMS = ("mcpilco", "mcpilco4pms", "mcpilco-tracking")
+"""Algorithms whose policy phase has ``optim.max_steps_first`` / ``optim.max_steps`` steps."""
+
+
+def _last_line(path: Path) -> str:
+    lines = path.read_text(errors="replace").strip().splitlines()
+    return lines[-1] if lines else f"(empty {path.name})"
 
 
 @dataclasses.dataclass
@@ -122,10 +129,7 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
     except FileNotFoundError:
         writer, known = None, False
     err_file = run.path / ERROR_TXT
-    error = None
-    if err_file.is_file():
-        lines = err_file.read_text(errors="replace").strip().splitlines()
-        error = lines[-1] if lines else "(empty error.txt)"
+    error = _last_line(err_file) if err_file.is_file() else None
     if not todo:
         state = "done"
     elif writer is not None:
@@ -143,14 +147,13 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
                 (run.path / INBOX).glob(f"{name}.*.rejected.txt"), key=lambda p: p.stat().st_mtime
             )
             if why:
-                lines = why[-1].read_text(errors="replace").strip().splitlines()
-                refused = lines[-1] if lines else why[-1].name
+                refused = _last_line(why[-1])
     progress = max_steps = None
     if todo:
         rec = run.read_progress()
         if rec is not None and (rec.get("trial"), rec.get("phase")) == todo[0]:
             progress = rec
-        if todo[0][1] == "policy":
+        if todo[0][1] == "policy" and cfg.algorithm in ADAM_ALGORITHMS:
             first = todo[0][0] == cfg.exploration_trials
             max_steps = cfg.optim.max_steps_first if first else cfg.optim.max_steps
     success = [bool(m.get("success")) for m in real]
