@@ -93,8 +93,8 @@ def main() -> None:
             if kind != "seed_end":
                 return
             res = info["result"]
-            if res.status == "failed":
-                print(f"{preset} seed {res.seed} failed: {res.error}", flush=True)
+            if res.status in ("failed", "busy"):  # busy: another process is running that seed
+                print(f"{preset} seed {res.seed} {res.status}: {res.error}", flush=True)
                 return
             results[preset].append(res)
             write(out, results, args.quick)
