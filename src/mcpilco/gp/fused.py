@@ -84,7 +84,7 @@ class FusedPredictor:
 
     _tensors = (
         "y_mean", "y_std", "y_var", "noise_var",
-        "il", "s2", "log_s2", "c_aug_t", "c1t", "w1",
+        "il", "s2", "c_aug_t", "c1t", "w1",
         "pick", "coef", "w2", "psi_alpha", "psi_kinv_psi",
     )  # fmt: skip
 
@@ -143,19 +143,20 @@ class FusedPredictor:
             if se is not None:
                 self.il = (1.0 / se.lengthscale).detach()  # [B, D]
                 self.s2 = se.outputscale.detach()  # [B]
-                self.log_s2 = torch.log(self.s2).view(-1, 1, 1)
+                s2 = self.s2.view(-1, 1, 1)
                 c = x2 * self.il.unsqueeze(1)
-                base = self.log_s2 - 0.5 * c.square().sum(-1, keepdim=True)
-                # [a, 1, -|a|^2/2] . [c, log s2 - |c|^2/2, 1] = log K_se
+                base = -0.5 * c.square().sum(-1, keepdim=True)
+                # [a, 1, -|a|^2/2] . [c, -|c|^2/2, 1] = log (K_se / s2) <= 0: the node takes
+                # exp of it and the outputscale s2 comes in through W1 and c1t (so the exponents
+                # are clamped by scalars, several times faster than by per-GP bounds)
                 self.c_aug_t = torch.cat([c, base, ones], -1).transpose(-1, -2).contiguous()
                 c1 = torch.cat([c, ones], -1)  # [B, N, D+1]
-                self.c1t = c1.transpose(-1, -2).contiguous()
-                self.log_floor = torch.full_like(self.log_s2, exp_floor(self.log_s2.dtype))
+                self.c1t = (c1 * s2).transpose(-1, -2).contiguous()
                 cols = [kinv, alpha]
                 if psi is not None:
                     cols.append(psi_kinv.transpose(-1, -2))
                 cols.append(alpha * c1)
-                self.w1 = torch.cat(cols, -1).contiguous()  # [B, N, N + 1 (+ S) + D + 1]
+                self.w1 = (torch.cat(cols, -1) * s2).contiguous()  # [B, N, N + 1 (+ S) + D + 1]
                 if psi is not None:
                     zeros = torch.zeros(b, self.num_mono, d + 1, dtype=x2.dtype, device=x2.device)
                     self.w2 = torch.cat(
@@ -198,8 +199,6 @@ class FusedPredictor:
                 setattr(out, name, v.to(dtype=dtype, device=device))
         if isinstance(self.feature_fn, torch.nn.Module):
             out.feature_fn = copy.deepcopy(self.feature_fn).to(dtype=dtype, device=device)
-        if out.log_s2 is not None:  # derived from the dtype, not converted
-            out.log_floor = torch.full_like(out.log_s2, exp_floor(out.log_s2.dtype))
         out._views()
         return out
 
@@ -232,7 +231,7 @@ def _se_part(xq: Tensor, phi: Tensor | None, fp: FusedPredictor):
     one = cached_ones((a.shape[0], a.shape[1], 1), xq.dtype, xq.device)
     a_aug = torch.cat([a, one, -0.5 * a.square().sum(-1, keepdim=True)], -1)
     kse = torch.bmm(a_aug, fp.c_aug_t)
-    torch.clamp(kse, min=fp.log_floor, max=fp.log_s2, out=kse).exp_()  # see exp_floor
+    kse.clamp_(exp_floor(kse.dtype), 0.0).exp_()  # K_se / s2; see exp_floor
     if phi is not None:
         r = torch.bmm(phi.expand(kse.shape[0], -1, -1), fp.w2).baddbmm_(kse, fp.w1)
     else:
