@@ -23,7 +23,7 @@ from typing import Any
 
 from mcpilco import config as config_mod
 from mcpilco.runs import INBOX, LOCK_NAME, OUTBOX, RunDir
-from mcpilco.sweep import ERROR_TXT, expected_phases
+from mcpilco.sweep import ERROR_TXT, expected_phases, result_from_metrics
 
 PROC_LOCKS = Path("/proc/locks")
 PHASE_ORDER = {"explore": 0, "model": 1, "policy": 2, "execute": 3}
@@ -116,9 +116,6 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
     run = RunDir.open(path)
     cfg = config_mod.load(run.path / "config.toml")
     rows = run.metrics()
-    real = sorted(
-        (m for m in rows if m["phase"] in ("explore", "execute")), key=lambda m: m["trial"]
-    )
     todo = sorted(
         expected_phases(cfg) - {(int(m["trial"]), str(m["phase"])) for m in rows},
         key=lambda tp: (tp[0], PHASE_ORDER.get(tp[1], len(PHASE_ORDER))),
@@ -156,18 +153,18 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
         if todo[0][1] == "policy" and cfg.algorithm in ADAM_ALGORITHMS:
             first = todo[0][0] == cfg.exploration_trials
             max_steps = cfg.optim.max_steps_first if first else cfg.optim.max_steps
-    success = [bool(m.get("success")) for m in real]
+    res = result_from_metrics(cfg.seed, rows, state)  # real cost, success, first success, time
     return RunStatus(
         path=run.path,
         name=cfg.name,
         seed=cfg.seed,
         state=state,
         planned=cfg.exploration_trials + cfg.trials,
-        cost=[float(m["cost"]) for m in real],
-        success=success,
-        solved_by=next((int(m["trial"]) for m in real if m.get("success")), None),
+        cost=res.cost,
+        success=[bool(ok) for ok in res.success],
+        solved_by=res.solved_by,
         next_phase=todo[0] if todo else None,
-        seconds=float(sum(float(m.get("seconds", 0.0)) for m in rows)),
+        seconds=res.seconds,
         updated=run.metrics_path.stat().st_mtime if run.metrics_path.is_file() else None,
         writer=writer,
         error=error if state == "failed" else None,
