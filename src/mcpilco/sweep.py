@@ -194,12 +194,12 @@ def run_seed(out: str, seed: int, base: dict[str, Any]) -> dict[str, Any]:
         metrics = make_algorithm(cfg, run).run()
         res = result_from_metrics(seed, metrics, "done")
     except RunInUseError as e:  # not a failure of the seed: its writer goes on
-        metrics = read_jsonl(path / "metrics.jsonl") if (path / "metrics.jsonl").exists() else []
+        metrics = read_jsonl(path / "metrics.jsonl")  # [] when there is none
         res = result_from_metrics(seed, metrics, "busy", str(e))
     except Exception as e:
         path.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(err_path, traceback.format_exc().encode())
-        metrics = read_jsonl(path / "metrics.jsonl") if (path / "metrics.jsonl").exists() else []
+        metrics = read_jsonl(path / "metrics.jsonl")  # [] when there is none
         res = result_from_metrics(seed, metrics, "failed", f"{type(e).__name__}: {e}")
         res.seconds = time.perf_counter() - t0
     return res.to_dict()
