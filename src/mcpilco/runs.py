@@ -239,7 +239,7 @@ class RunDir:
         """Replace ``.progress.json`` with ``info`` (best effort: renamed into place, but
         neither checksummed nor a fault point, and a failed write is only logged, since a full
         disk must stop the run at its next real write, not here)."""
-        tmp = self.path / f".{PROGRESS_NAME}{TEMP_SUFFIX}"
+        tmp = self.path / f"{PROGRESS_NAME}{TEMP_SUFFIX}"  # .progress.json.tmp
         try:
             tmp.write_text(json.dumps(_json_safe(info)))
             os.replace(tmp, self.path / PROGRESS_NAME)
