@@ -329,10 +329,11 @@ def write_report(dirs: Sequence[Path], out: Path) -> list[Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cost_png, succ_png = cost_figure(sweeps), success_figure(rows, sweeps)
+    firsts = first_successes(sweeps)
     files = {
         "cost.png": cost_png,
         "success.png": succ_png,
-        "table.md": to_markdown(rows, first_successes(sweeps)).encode(),
+        "table.md": to_markdown(rows, firsts).encode(),
         "table.csv": to_csv(rows).encode(),
     }
     parts = [
@@ -353,7 +354,7 @@ def write_report(dirs: Sequence[Path], out: Path) -> list[Path]:
         f"<p>95 % percentile bootstrap intervals, {BOOTSTRAP_SAMPLES} resamples of the runs "
         f"(numpy default_rng({BOOTSTRAP_SEED})). Trial 0 is the exploration.</p>",
         _to_html_table(rows),
-        "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in first_successes(sweeps)) + "</ul>",
+        "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in firsts) + "</ul>",
     ]
     for sw in sweeps:
         parts.append(f"<h2>Runs of {html.escape(sw.label)}</h2><div class='runs'>")
