@@ -432,12 +432,14 @@ def status_lines(dirs: list[Path], now: float | None = None) -> list[str]:
                     _clock(st.seconds),
                 )
             )
+            notes = []  # lines under the run, in the state column
             if st.state == "failed":
-                rows.append(("", f"error: {st.error}", "", "", "", "", "", ""))
+                notes.append(f"error: {st.error}")
             if st.waiting_for is not None:
-                rows.append(("", f"waiting for {st.waiting_for} (or .npz)", "", "", "", "", "", ""))
+                notes.append(f"waiting for {st.waiting_for} (or .npz)")
             if st.refused is not None:
-                rows.append(("", f"last file refused: {st.refused}", "", "", "", "", "", ""))
+                notes.append(f"last file refused: {st.refused}")
+            rows += [("", n, *[""] * (len(head) - 2)) for n in notes]
     sums = []
     for where, sts in sweeps.items():
         count = {k: sum(st.state == k for st in sts) for k in ("done", "running", "stopped")}
