@@ -115,5 +115,5 @@ def test_progress_of_a_running_phase(tmp_path, monkeypatch):
     assert "trial 1 policy (step 3/10, cost " in lines[1]
     done = run_status(run.path)
     assert done.state == "done" and done.progress is None
-    assert (run.path / ".progress.json").is_file()  # left, but not part of the record
+    assert not (run.path / ".progress.json").exists()  # removed when the run finished
     assert ".progress.json" not in RunDir.open(run.path).checksums()

@@ -15,7 +15,8 @@ Layout::
       checksums.json       SHA-256 of every file written, recorded when written
       .lock                held (flock) by the process writing the run; no content to trust
       .progress.json       where the writer is inside its current phase (step, cost), rewritten
-                           every few seconds; not part of the run's record (no checksum)
+                           every few seconds, removed when the run finishes; not part of the
+                           run's record (no checksum)
 
 Every file is written to a temporary name in the same folder, flushed to disk and renamed into
 place, so a file is either absent or complete. A phase counts as finished only when its line is
@@ -245,6 +246,13 @@ class RunDir:
             os.replace(tmp, self.path / PROGRESS_NAME)
         except OSError as e:
             log.debug("%s: progress not written: %s", self.path, e)
+
+    def clear_progress(self) -> None:
+        """Remove ``.progress.json`` (a finished run has no phase in progress)."""
+        try:
+            (self.path / PROGRESS_NAME).unlink(missing_ok=True)
+        except OSError as e:
+            log.debug("%s: progress record not removed: %s", self.path, e)
 
     def read_progress(self) -> dict[str, Any] | None:
         """The last :meth:`write_progress` record, or None (none, or unreadable)."""

@@ -241,6 +241,7 @@ class MCPILCO:
                 self._optimise(trial)
             if (trial, "execute") not in done:
                 self._execute(trial)
+        self.run_dir.clear_progress()
         return self.run_dir.metrics()
 
     def _start(self, trial: int, phase: str) -> float:
