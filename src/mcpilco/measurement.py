@@ -259,29 +259,43 @@ class OnlineEstimator:
         self.model = model
         self._b = [float(v) for v in model.b]
         self._a = [float(v) for v in model.a]
-        pos = list(model.measured)
-        self._src = [pos.index(q) for q in model.sources]
+        meas, est = list(model.measured), list(model.estimated)
+        self._src = [meas.index(q) for q in model.sources]
+        # state column j of the estimate is column order[j] of [measurements, velocities]
+        self._order = [
+            meas.index(j) if j in meas else len(meas) + est.index(j)
+            for j in range(model.spec.dim)
+        ]
+        self._index: dict[Any, tuple[Any, Any]] = {}  # torch device -> (sources, order)
         self._prev: Any = None
         self._z: list[Any] = []
+
+    def _torch_index(self, device: Any) -> tuple[Any, Any]:
+        """Index tensors of the sources (None when they are the measurements, in order) and of
+        the order, made once per device (``index_select`` with a tensor is the cheapest
+        gather; the rollout calls this at every time step)."""
+        if device not in self._index:
+            import torch
+
+            same = self._src == list(range(len(self.model.measured)))
+            src = None if same else torch.tensor(self._src, device=device)
+            self._index[device] = (src, torch.tensor(self._order, device=device))
+        return self._index[device]
 
     def _source(self, y: Any) -> Any:
         if not self._src:
             return y[..., :0]
         if _is_torch(y):
-            return y[..., self._src]
+            src = self._torch_index(y.device)[0]
+            return y if src is None else y.index_select(-1, src)
         return np.asarray(y)[..., self._src]
 
     def _assemble(self, y: Any, v: Any) -> Any:
-        cols: list[Any] = []
-        meas = list(self.model.measured)
-        est = list(self.model.estimated)
-        for j in range(self.model.spec.dim):
-            cols.append(y[..., meas.index(j)] if j in meas else v[..., est.index(j)])
         if _is_torch(y):
             import torch
 
-            return torch.stack(cols, dim=-1)
-        return np.stack(cols, axis=-1)
+            return torch.cat([y, v], dim=-1).index_select(-1, self._torch_index(y.device)[1])
+        return np.concatenate([y, v], axis=-1)[..., self._order]
 
     def reset(self, y0: Any) -> Any:
         """Start from the first measurement ``y0 [..., n_measured]``; returns the estimate
@@ -307,9 +321,9 @@ class OnlineEstimator:
         b, a, z = self._b, self._a, self._z
         out = b[0] * v + z[0] if z else b[0] * v
         n = len(z)
-        self._z = [
-            (b[i + 1] * v - a[i + 1] * out + (z[i + 1] if i + 1 < n else 0.0)) for i in range(n)
-        ]
+        self._z = [b[i + 1] * v - a[i + 1] * out for i in range(n)]
+        for i in range(n - 1):
+            self._z[i] = self._z[i] + z[i + 1]
         return self._assemble(y, out)
 
     def _check(self, y: Any) -> None:

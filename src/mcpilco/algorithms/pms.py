@@ -76,12 +76,12 @@ def pms_rollout(
     noise = noise * torch.as_tensor(measurement.noise_std, **opts)
     if not sample:
         noise = torch.zeros_like(noise)
-    meas = list(measurement.measured)
+    meas = torch.tensor(measurement.measured, device=x0.device)
     est = measurement.estimator()
     xhs: list[torch.Tensor] = []
 
     def observe(t: int, x: torch.Tensor) -> torch.Tensor:
-        z = x[..., meas] + noise[t]
+        z = x.index_select(-1, meas) + noise[t]
         xhs.append(est.reset(z) if t == 0 else est.update(z))
         return xhs[-1]
 
