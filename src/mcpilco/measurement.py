@@ -263,8 +263,7 @@ class OnlineEstimator:
         self._src = [meas.index(q) for q in model.sources]
         # state column j of the estimate is column order[j] of [measurements, velocities]
         self._order = [
-            meas.index(j) if j in meas else len(meas) + est.index(j)
-            for j in range(model.spec.dim)
+            meas.index(j) if j in meas else len(meas) + est.index(j) for j in range(model.spec.dim)
         ]
         self._index: dict[Any, tuple[Any, Any]] = {}  # torch device -> (sources, order)
         self._prev: Any = None
