@@ -129,6 +129,10 @@ def markdown(
                 f"{np.median(s):.1f} [{np.quantile(s, 0.25):.1f}, {np.quantile(s, 0.75):.1f}] |"
             )
     lines += [""] + [f"- {n}" for n in report.first_successes(sweeps)]
+    paired = report.paired_lines(report.paired_with_first(sweeps))
+    if paired:
+        lines += ["", "Against the first preset, seed by seed (95 % paired bootstrap intervals):"]
+        lines += [""] + [f"- {n}" for n in paired]
     lines += ["", "Hosts of the model, policy and execute phases, runs per host (a run resumed on "
               "another host counts under each; \"not recorded\": phases from before phases "
               "recorded their host):", ""]  # fmt: skip

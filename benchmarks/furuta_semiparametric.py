@@ -11,9 +11,9 @@ resumes where it stopped. After every finished seed the results file (default
 success flag and real cumulative cost of every trial (trial 0 is the exploration), the trial
 that first succeeded (``solved_by``, the "trials to success"; null when none did), and per
 preset the summary of :func:`mcpilco.sweep.summarise` plus the median trials to success (seeds
-that never succeed count as one more than the last trial), and ``paired``: over the seeds both
-arms finished, the semi-parametric minus SE trials to success per seed, how many seeds it
-solved earlier, later or on the same trial, and the exact two-sided sign-test p-value.
+that never succeed count as one more than the last trial), and ``paired``: the semi-parametric
+arm against SE seed by seed (:func:`mcpilco.report.paired_with_first`: trials to the first
+success later, earlier or the same, sign test, paired bootstrap intervals).
 
 ``--quick`` runs 2 seeds of 1 trial with tiny settings into a temporary folder and writes its
 results there (it checks that the script works, not which kernel is better).
@@ -27,12 +27,12 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import binomtest
 
 from common import commit, machine
+from mcpilco import report
 from mcpilco.cli import _overrides
 from mcpilco.runs import atomic_write_bytes
-from mcpilco.sweep import SeedResult, summarise, sweep
+from mcpilco.sweep import SeedResult, seed_dir, summarise, sweep
 
 HERE = Path(__file__).resolve().parent
 PRESETS = ("furuta", "furuta-semiparametric")
@@ -54,34 +54,25 @@ def trials_to_success(results: list[SeedResult]) -> float | None:
     return float(np.median([r.solved_by if r.solved_by is not None else never for r in done]))
 
 
-def paired(se: list[SeedResult], semi: list[SeedResult]) -> dict | None:
-    """Seeds finished in both arms (the same seed: the same exploration trial): in how many the
-    semi-parametric kernel succeeded first, later or on the same trial (never: last trial + 1),
-    and the two-sided exact sign-test p-value over the untied seeds."""
-    first = {}
-    for arm, res in (("se", se), ("semi", semi)):
-        done = [r for r in res if r.status in ("done", "skipped")]
-        first[arm] = {
-            r.seed: r.solved_by if r.solved_by is not None else len(r.success) for r in done
-        }
-    seeds = sorted(set(first["se"]) & set(first["semi"]))
-    if not seeds:
-        return None
-    diff = [first["semi"][k] - first["se"][k] for k in seeds]
-    earlier, later = sum(d < 0 for d in diff), sum(d > 0 for d in diff)
-    untied = earlier + later
-    p = float(binomtest(earlier, untied).pvalue) if untied else 1.0
-    return {
-        "seeds": seeds,
-        "semi_minus_se_trials": diff,
-        "semi_earlier": earlier,
-        "semi_later": later,
-        "tied": len(seeds) - untied,
-        "sign_test_p": p,
-    }
+def paired(runs: Path, seeds: range) -> dict | None:
+    """:func:`mcpilco.report.paired_with_first` of the semi-parametric sweep against SE over
+    ``seeds`` (None until both arms have finished a common seed)."""
+    names = {seed_dir(Path(), s).name for s in seeds}
+    sweeps = []
+    for preset in PRESETS:
+        try:
+            sw = report.load_sweep(runs / preset, preset)
+        except (FileNotFoundError, ValueError):
+            return None
+        sw.runs = [r for r in sw.runs if r.name in names]
+        sweeps.append(sw)
+    pairs = report.paired_with_first(sweeps)
+    return pairs[0] if pairs else None
 
 
-def write(out: Path, results: dict[str, list[SeedResult]], quick: bool) -> None:
+def write(
+    out: Path, results: dict[str, list[SeedResult]], quick: bool, runs: Path, seeds: range
+) -> None:
     doc: dict = {"commit": commit(), "machine": machine(), "threads_per_seed": 1, "quick": quick}
     for preset, res in results.items():
         res = sorted(res, key=lambda r: r.seed)
@@ -94,7 +85,7 @@ def write(out: Path, results: dict[str, list[SeedResult]], quick: bool) -> None:
             "summary": summarise(res),
             "median_trials_to_success": trials_to_success(res),
         }
-    doc["paired"] = paired(*(results[p] for p in PRESETS))
+    doc["paired"] = paired(runs, seeds)
     atomic_write_bytes(out, (json.dumps(doc, indent=1) + "\n").encode())
 
 
@@ -128,7 +119,7 @@ def main() -> None:
                 print(f"{preset} seed {res.seed} {res.status}: {res.error}", flush=True)
                 return
             results[preset].append(res)
-            write(out, results, args.quick)
+            write(out, results, args.quick, runs, seeds)
             print(
                 f"{preset} seed {res.seed}: success per trial {res.success}, solved by "
                 f"{res.solved_by}, {res.seconds:.0f} s",
@@ -142,13 +133,9 @@ def main() -> None:
             f"{preset}: success rate per trial {s['success_rate_per_trial']}, median trials to "
             f"success {trials_to_success(results[preset])}"
         )
-    pair = paired(*(results[p] for p in PRESETS))
+    pair = paired(runs, seeds)
     if pair:
-        print(
-            f"paired over seeds {pair['seeds']}: semi-parametric first in {pair['semi_earlier']}, "
-            f"later in {pair['semi_later']}, tied in {pair['tied']} (sign test p = "
-            f"{pair['sign_test_p']:.2f})"
-        )
+        print(report.paired_lines([pair])[0])
     print(f"results: {out}")
 
 

@@ -99,3 +99,35 @@ def test_report_of_folder_without_runs(tmp_path, capsys):
     assert not (tmp_path / "rep").exists()
     with pytest.raises(ValueError, match="holds no runs"):
         report.write_report([tmp_path / "empty"], tmp_path / "rep")
+
+
+# Against A seed by seed: first successes 1, 2, never; seed 3 not finished (left out).
+C = {
+    0: ([44.0, 11.0, 9.0], [False, True, True]),
+    1: ([43.0, 30.0, 10.0], [False, False, True]),
+    2: ([40.0, 33.0, 31.0], [False, False, False]),
+    3: ([41.0, 12.0], [False, True]),
+}
+
+
+def test_report_pairs_each_sweep_with_the_first_by_seed(tmp_path):
+    a, b, c = (make_sweep(tmp_path / n, d) for n, d in (("a", A), ("b", B), ("c", C)))
+    out = tmp_path / "rep"
+    assert main(["report", str(a), str(c), str(b), "--out", str(out)]) == 0
+    pairs = json.loads((out / "report.json").read_text())["paired"]
+    assert len(pairs) == 1  # b has two trials, a three: not paired
+    p = pairs[0]
+    # a's first successes on seeds 0-2: 2, never (3), 1; c's: 1, 2, never (3)
+    assert (p["sweep"], p["against"], p["runs"]) == ("c", "a", ["seed_000", "seed_001", "seed_002"])
+    assert p["difference"] == [-1.0, -1.0, 2.0]
+    assert (p["later"], p["earlier"], p["same"], p["mean_difference"]) == (1, 2, 0, 0.0)
+    assert p["sign_test_p"] == pytest.approx(1.0)  # 2 of 3 untied seeds: p = 1
+    assert p["difference_ci"] == pytest.approx(list(hand_ci([-1, -1, 2], np.mean)))
+    assert (p["solved"], p["solved_against"]) == pytest.approx((2 / 3, 2 / 3))
+    assert p["solved_difference_ci"] == pytest.approx(list(hand_ci([0, 1, -1], np.mean)))
+    md = (out / "table.md").read_text()
+    assert (
+        "c against a, paired over the 3 seeds both finished: first success later on 1, earlier "
+        "on 2, on the same trial on 0 (sign test p = 1); mean difference +0.00 trials" in md
+    )
+    assert "c against a" in (out / "report.html").read_text()

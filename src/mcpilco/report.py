@@ -5,9 +5,12 @@ A sweep directory holds one run directory per seed (``seed_000/`` ...; any sub-f
 success rate and the median real cumulative cost over runs, each with a 95 % percentile
 bootstrap confidence interval: :data:`BOOTSTRAP_SAMPLES` resamples of the runs, drawn from a fresh
 ``numpy.random.default_rng(BOOTSTRAP_SEED)`` for every table cell, so a report is reproducible.
+With several sweeps, each after the first is also compared with the first seed by seed
+(:func:`paired_with_first`: trials to the first success, sign test, paired intervals).
 
 Files written into the output folder: ``cost.png``, ``success.png``, ``table.md``, ``table.csv``,
-``report.html`` (self-contained: images embedded as base64, with one cost curve per run).
+``report.html`` (self-contained: images embedded as base64, with one cost curve per run),
+``report.json`` (the table rows, first successes and paired comparisons).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import io
 import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -154,6 +158,77 @@ def first_successes(sweeps: Sequence[Sweep]) -> list[str]:
         med = f"median {np.median(got):g} over the {len(got)} solved" if got else "none solved"
         cells = ", ".join(f"{r.name} {'-' if k is None else k}" for r, k in zip(sw.runs, first))
         lines.append(f"{sw.label}: first successful trial per run: {cells} ({med})")
+    return lines
+
+
+def paired_with_first(sweeps: Sequence[Sweep]) -> list[dict[str, Any]]:
+    """Every sweep after the first against the first, paired by run name (``seed_007`` against
+    ``seed_007``: the same seed, so the same exploration trial), over the runs that finished
+    every trial of sweeps with the same number of trials (others are skipped).
+
+    Per pair: the first successful trial of each run (never solved: one more than the last
+    trial), on how many seeds it came later, earlier or on the same trial, the mean difference
+    (this sweep minus the first) with its 95 % paired bootstrap interval (the seeds resampled),
+    the exact two-sided sign test over the untied seeds, and the fraction solved by the last
+    trial in each with the interval of their difference.
+    """
+    from scipy.stats import binomtest
+
+    def first(sw: Sweep) -> dict[str, int]:
+        n = sw.trials
+        done = (r for r in sw.runs if len(r.cost) == n)
+        return {r.name: n if r.first_success is None else r.first_success for r in done}
+
+    base, out = sweeps[0], []
+    f0 = first(base)
+    for sw in sweeps[1:]:
+        f1, never = first(sw), base.trials
+        names = sorted(set(f0) & set(f1))
+        if not names or sw.trials != never:
+            continue
+        d = np.array([f1[k] - f0[k] for k in names], dtype=float)
+        s1 = np.array([f1[k] < never for k in names], dtype=float)
+        s0 = np.array([f0[k] < never for k in names], dtype=float)
+        later, earlier = int((d > 0).sum()), int((d < 0).sum())
+        d_ci = bootstrap_ci(d, np.mean, np.random.default_rng(BOOTSTRAP_SEED))
+        s_ci = bootstrap_ci(s1 - s0, np.mean, np.random.default_rng(BOOTSTRAP_SEED))
+        out.append(
+            {
+                "sweep": sw.label,
+                "against": base.label,
+                "runs": names,
+                "difference": d.tolist(),
+                "later": later,
+                "earlier": earlier,
+                "same": len(names) - later - earlier,
+                "mean_difference": float(d.mean()),
+                "difference_ci": list(d_ci),
+                "sign_test_p": (
+                    float(binomtest(earlier, later + earlier).pvalue) if later + earlier else 1.0
+                ),
+                "never": never,
+                "solved": float(s1.mean()),
+                "solved_against": float(s0.mean()),
+                "solved_difference_ci": list(s_ci),
+            }
+        )
+    return out
+
+
+def paired_lines(pairs: Sequence[dict[str, Any]]) -> list[str]:
+    """One sentence per :func:`paired_with_first` entry."""
+    lines = []
+    for p in pairs:
+        (lo, hi), (slo, shi) = p["difference_ci"], p["solved_difference_ci"]
+        lines.append(
+            f"{p['sweep']} against {p['against']}, paired over the {len(p['runs'])} seeds both "
+            f"finished: first success later on {p['later']}, earlier on {p['earlier']}, on the "
+            f"same trial on {p['same']} (sign test p = {p['sign_test_p']:.2g}); mean difference "
+            f"{p['mean_difference']:+.2f} trials [{lo:+.2f}, {hi:+.2f}] (never solved counted "
+            f"as trial {p['never']}); solved by trial {p['never'] - 1}: {p['solved']:.2f} "
+            f"against {p['solved_against']:.2f}, difference "
+            f"{p['solved'] - p['solved_against']:+.2f} [{slo:+.2f}, {shi:+.2f}]"
+        )
     return lines
 
 
@@ -329,11 +404,12 @@ def write_report(dirs: Sequence[Path], out: Path) -> list[Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cost_png, succ_png = cost_figure(sweeps), success_figure(rows, sweeps)
-    firsts = first_successes(sweeps)
+    pairs = paired_with_first(sweeps)
+    notes = first_successes(sweeps) + paired_lines(pairs)
     files = {
         "cost.png": cost_png,
         "success.png": succ_png,
-        "table.md": to_markdown(rows, firsts).encode(),
+        "table.md": to_markdown(rows, notes).encode(),
         "table.csv": to_csv(rows).encode(),
     }
     parts = [
@@ -354,7 +430,7 @@ def write_report(dirs: Sequence[Path], out: Path) -> list[Path]:
         f"<p>95 % percentile bootstrap intervals, {BOOTSTRAP_SAMPLES} resamples of the runs "
         f"(numpy default_rng({BOOTSTRAP_SEED})). Trial 0 is the exploration.</p>",
         _to_html_table(rows),
-        "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in firsts) + "</ul>",
+        "<ul>" + "".join(f"<li>{html.escape(n)}</li>" for n in notes) + "</ul>",
     ]
     for sw in sweeps:
         parts.append(f"<h2>Runs of {html.escape(sw.label)}</h2><div class='runs'>")
@@ -367,7 +443,7 @@ def write_report(dirs: Sequence[Path], out: Path) -> list[Path]:
     parts.append("</body></html>\n")
     files["report.html"] = "\n".join(parts).encode()
     first = {sw.label: {r.name: r.first_success for r in sw.runs} for sw in sweeps}
-    doc = {"rows": rows, "first_success": first}
+    doc = {"rows": rows, "first_success": first, "paired": pairs}
     files["report.json"] = (json.dumps(doc, indent=1) + "\n").encode()
     paths = []
     for name, data in files.items():
