@@ -9,7 +9,7 @@ import torch
 
 from mcpilco import config
 from mcpilco.algorithms.mcpilco import MCPILCO, MeasurementError
-from mcpilco.cli import main
+from mcpilco.cli import main, status_lines
 from mcpilco.runs import RunDir, RunExistsError, cpu_model
 
 SMALL = {
@@ -88,6 +88,49 @@ def test_resume_equals_uninterrupted(tmp_path, where):
     assert sorted((m["trial"], m["phase"]) for m in run.metrics()) == sorted(
         (m["trial"], m["phase"]) for m in ref.metrics()
     )
+
+
+@pytest.mark.parametrize("damaged", [False, True])
+def test_policy_phase_resumes_from_its_checkpoint(tmp_path, monkeypatch, caplog, damaged):
+    import mcpilco.algorithms.mcpilco as algo_mod
+
+    cfg = small()
+    ref = run_small(tmp_path / "ref", cfg)
+    monkeypatch.setattr(algo_mod, "CHECKPOINT_EVERY_S", 0.0)  # a checkpoint after every step
+
+    def crash(kind, info):
+        if kind == "optim_step" and info["trial"] == 2 and info["step"] == 30:
+            raise Stop  # the checkpoint written after step 29 holds 30 steps
+
+    run = RunDir.create(tmp_path / "cut", config.to_toml(cfg))
+    with pytest.raises(Stop):
+        MCPILCO(cfg, run, crash).run()
+    ckpt = run.path / "trial_002" / "optim_state.pt"
+    assert len(run.read_torch("trial_002/optim_state.pt")["trace"]) == 30
+    (line,) = [x for x in status_lines([run.path]) if x.startswith(str(run.path))]
+    assert "trial 2 policy (resumes at step 31)" in line  # the process is gone: stopped
+    if damaged:
+        ckpt.write_bytes(ckpt.read_bytes()[:-100])
+    seen = []
+    events = lambda kind, info: kind == "optim_step" and seen.append(info["step"])  # noqa: E731
+    with caplog.at_level("INFO", logger="mcpilco"):
+        MCPILCO(config.load(run.path / "config.toml"), RunDir.open(run.path), events).run()
+    assert seen[0] == (0 if damaged else 30)
+    assert ("starting the policy optimisation over" in caplog.text) == damaged
+    for k, v in _policy(ref, 2).items():
+        assert torch.equal(v, _policy(run, 2)[k]), k
+    assert (run.path / "trial_002/optim.jsonl").read_bytes() == (
+        ref.path / "trial_002/optim.jsonl"
+    ).read_bytes()
+    assert (run.path / "trial_002/particles.npz").read_bytes() == (
+        ref.path / "trial_002/particles.npz"
+    ).read_bytes()
+    row = next(m for m in run.metrics() if (m["trial"], m["phase"]) == (2, "policy"))
+    assert row.get("resumed_at_step") == (None if damaged else 30)
+    assert not ckpt.exists() and "trial_002/optim_state.pt" not in run.checksums()
+    ckpt.write_bytes(b"left by a kill after the phase finished")
+    MCPILCO(config.load(run.path / "config.toml"), RunDir.open(run.path)).run()
+    assert not ckpt.exists()
 
 
 LEARN = {

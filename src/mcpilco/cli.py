@@ -105,6 +105,8 @@ class _Progress:
             self.bar.update(1)
             if info["step"] % 10 == 0:
                 self.bar.set_postfix(loss=f"{info['loss']:.3f}", refresh=False)
+        elif kind == "optim_resume" and self.bar is not None:
+            self.bar.update(info["step"])  # continued from the checkpoint
         elif kind == "optim_step" and self.bar is not None:
             self.bar.update(1)
             self.bar.set_postfix(
@@ -384,12 +386,15 @@ def _clock(seconds: float) -> str:
 
 def _next_phase(st: Any, now: float) -> str:
     """``trial K PHASE``, and for a running run how far the phase is (from its progress record:
-    step and cost or loss, minutes since it started) or, without one, minutes since the last
-    phase finished."""
+    step and cost or loss, the steps in its checkpoint, minutes since it started) or, without
+    one, minutes since the last phase finished; for a stopped run the step its checkpoint lets
+    it resume at."""
     text = f"trial {st.next_phase[0]} {st.next_phase[1]}"
-    if st.state not in ("running", "unfinished"):
-        return text
     p = st.progress
+    if st.state not in ("running", "unfinished"):
+        if p is not None and "checkpoint" in p:
+            text += f" (resumes at step {p['checkpoint'] + 1})"
+        return text
     if p is None:
         return text if st.updated is None else f"{text} ({(now - st.updated) / 60:.0f} min)"
     parts = []
@@ -399,6 +404,8 @@ def _next_phase(st: Any, now: float) -> str:
         for key in ("cost", "loss"):
             if isinstance(p.get(key), int | float):
                 parts.append(f"{key} {p[key]:.4g}")
+    if "checkpoint" in p:
+        parts.append(f"checkpoint {p['checkpoint']}")
     parts.append(f"{(now - p['started']) / 60:.0f} min")
     return f"{text} ({', '.join(parts)})"
 

@@ -19,6 +19,12 @@ A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``n
 times) and, when that does not help, by re-initialising the policy and Adam. Both are counted
 in the result. With ``grad_clip > 0`` the gradient is clipped to that global norm before each
 Adam step (exploding gradients); clipped steps are counted too.
+
+A long optimisation can be checkpointed and continued: ``checkpoint(state)`` is called with the
+whole state of the loop (policy, Adam, schedule, trace, counters, best window and the
+generator's state) at most every ``checkpoint_every_s`` seconds, and ``optimize_policy(...,
+resume=state)`` continues from it exactly where it was: the same random numbers, the same steps,
+the same result as without the interruption.
 """
 
 from __future__ import annotations
@@ -84,6 +90,18 @@ class MonitoringSchedule:
         self.stop_reason = ""
         self.window = max(1, cfg.n_s // 4)  # steps per window of the floor stop
         self._floor_costs: deque[float] = deque(maxlen=cfg.n_s + self.window)
+
+    _STATE = ("lr", "sigma_s", "dropout", "mean", "var", "prev", "count", "steps", "signal")
+
+    def state(self) -> dict[str, Any]:
+        """Everything :meth:`update` has changed, for :meth:`load_state`."""
+        return {**{k: getattr(self, k) for k in self._STATE}, "floor": list(self._floor_costs)}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        for k in self._STATE:
+            setattr(self, k, state[k])
+        self._floor_costs.clear()
+        self._floor_costs.extend(state["floor"])
 
     def update(self, cost: float) -> bool:
         """Feed one cost estimate; returns True when optimisation should stop."""
@@ -156,6 +174,9 @@ def optimize_policy(
     generator: torch.Generator,
     callback: Callable[[dict[str, Any]], None] | None = None,
     rollout_fn: Callable[..., tuple[torch.Tensor, torch.Tensor]] = rollout,
+    checkpoint: Callable[[dict[str, Any]], None] | None = None,
+    checkpoint_every_s: float = 60.0,
+    resume: dict[str, Any] | None = None,
 ) -> OptimResult:
     """Optimise ``policy`` in place on the model's particle rollouts.
 
@@ -172,6 +193,12 @@ def optimize_policy(
         rollout_fn: The particle rollout, called like :func:`mcpilco.rollout.rollout`
             (``model, policy, x0, horizon, generator, dropout=``) and returning ``states
             [T+1, M, dx]`` first; MC-PILCO4PMS passes one that simulates the measurement chain.
+        checkpoint: Called with the loop's state (tensors and plain containers, for
+            ``torch.save``) after a step when ``checkpoint_every_s`` seconds have passed since
+            the start or the last call.
+        checkpoint_every_s: Seconds between checkpoints.
+        resume: A state given to ``checkpoint`` by an earlier call with the same arguments:
+            continue from it (the policy's parameters and the generator are set from it).
     """
     t0 = time.perf_counter()
     dtype = next(policy.parameters()).dtype
@@ -182,6 +209,19 @@ def optimize_policy(
     nan_streak = 0
     best = BestWindow(sched.window) if cfg.restore_best > 0 else None
     best_state: dict[str, torch.Tensor] | None = None  # the policy at the best window's end
+    if resume is not None:
+        policy.load_state_dict(resume["policy"])
+        opt.load_state_dict(resume["adam"])
+        sched.load_state(resume["schedule"])
+        res.trace = list(resume["trace"])
+        for k in ("nan_resamples", "reinitialisations", "grad_clips"):
+            setattr(res, k, int(resume[k]))
+        if best is not None and resume["best"] is not None:
+            best.load_state(resume["best"])
+            best_state = resume["best_policy"]
+        generator.set_state(resume["generator"])
+        t0 -= float(resume["seconds"])
+    saved = time.perf_counter()
     policy.train()
     while res.steps < max_steps:
         x0 = initial.sample(cfg.particles, generator, dtype=dtype, device=device)
@@ -235,6 +275,23 @@ def optimize_policy(
             break
         for g in opt.param_groups:
             g["lr"] = sched.lr
+        if checkpoint is not None and time.perf_counter() - saved >= checkpoint_every_s:
+            checkpoint(
+                {
+                    "policy": {k: v.detach().clone() for k, v in policy.state_dict().items()},
+                    "adam": opt.state_dict(),
+                    "schedule": sched.state(),
+                    "trace": list(res.trace),
+                    "nan_resamples": res.nan_resamples,
+                    "reinitialisations": res.reinitialisations,
+                    "grad_clips": res.grad_clips,
+                    "best": None if best is None else best.state(),
+                    "best_policy": best_state,
+                    "generator": generator.get_state(),
+                    "seconds": time.perf_counter() - t0,
+                }
+            )
+            saved = time.perf_counter()
     else:
         res.stop_reason = "max_steps"
     if best is not None and best_state is not None and best.ended_above(cfg.restore_best):
@@ -264,6 +321,14 @@ class BestWindow:
         self.costs: deque[float] = deque(maxlen=window)
         self.cost = math.inf
         self.step = -1
+
+    def state(self) -> dict[str, Any]:
+        return {"costs": list(self.costs), "cost": self.cost, "step": self.step}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        self.costs.clear()
+        self.costs.extend(state["costs"])
+        self.cost, self.step = state["cost"], state["step"]
 
     def mean(self) -> float:
         """Mean of the last ``window`` costs (fewer at the start)."""

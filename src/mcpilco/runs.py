@@ -10,6 +10,8 @@ Layout::
         policy.pt          policy parameters used to collect this trial's data
         policy.npz         the same policy in the numpy deployment form
         optim.jsonl        optimisation trace (step, cost, lr, dropout, signal)
+        optim_state.pt     while the policy phase runs: its checkpoint (see mcpilco.optimize),
+                           written every minute, removed when the phase finishes
         particles.npz      a subsample of predicted particle trajectories
       metrics.jsonl        one line per finished phase
       checksums.json       SHA-256 of every file written, recorded when written
@@ -345,6 +347,14 @@ class RunDir:
         if not isinstance(sums, dict) or not all(isinstance(v, str) for v in sums.values()):
             raise ValueError(f"{self._checksum_path}: expected an object of file: SHA-256 entries")
         return sums
+
+    def remove(self, rel: str) -> None:
+        """Delete a recorded file and its checksum (either may already be gone)."""
+        sums = self.checksums()
+        if sums.pop(rel, None) is not None:
+            data = json.dumps(sums, indent=1, sort_keys=True).encode()
+            atomic_write_bytes(self._checksum_path, data)
+        (self.path / rel).unlink(missing_ok=True)
 
     def _record_checksum(self, rel: str, data: bytes) -> None:
         sums = self.checksums()

@@ -87,6 +87,10 @@ def _dtype(name: str) -> torch.dtype:
 PROGRESS_EVERY_S = 10.0
 """Seconds between rewrites of ``RUN_DIR/.progress.json`` within a phase."""
 
+CHECKPOINT_EVERY_S = 60.0
+"""Seconds between checkpoints of a policy optimisation (``trial_KKK/optim_state.pt``)."""
+CHECKPOINT = "optim_state.pt"
+
 
 class _Progress:
     """A trial-loop observer that passes every event on and records in the run directory where
@@ -105,6 +109,9 @@ class _Progress:
             self.phase = {"trial": info["trial"], "phase": info["phase"], "started": now}
             self.run.write_progress({**self.phase, "updated": now})
             self.last = now
+        elif kind in ("checkpoint", "optim_resume"):  # steps a resume would not redo
+            self.phase["checkpoint"] = info["step"]
+            self.run.write_progress({**self.phase, "updated": now})
         elif kind in ("fit_step", "optim_step") and now - self.last >= PROGRESS_EVERY_S:
             keys = ("step", "loss") if kind == "fit_step" else ("step", "cost", "lr", "dropout")
             self.run.write_progress(
@@ -120,7 +127,9 @@ class MCPILCO:
         cfg: The validated experiment config.
         run: Its run directory (created or opened by the caller).
         events: Optional observer ``events(kind, info)``; kinds are ``phase_start``,
-            ``fit_step``, ``optim_step`` and ``phase_end``. The CLI draws progress bars from them.
+            ``fit_step``, ``optim_step``, ``checkpoint`` (a policy optimisation's state written,
+            ``step``: steps it holds), ``optim_resume`` (an optimisation continued from its
+            checkpoint at ``step``) and ``phase_end``. The CLI draws progress bars from them.
     """
 
     def __init__(self, cfg: ExperimentConfig, run: RunDir, events: Events | None = None) -> None:
@@ -236,6 +245,7 @@ class MCPILCO:
             else:
                 self._fit_model(trial)
             if (trial, "policy") in done:
+                self.run_dir.remove(f"trial_{trial:03d}/{CHECKPOINT}")  # left by a crash
                 self._load_policy(trial)
             else:
                 self._optimise(trial)
@@ -381,6 +391,23 @@ class MCPILCO:
             where = self.run_dir.path / rel
             raise ValueError(f"{where}: not a {what} of this run ({msg})") from None
 
+    def _save_checkpoint(self, trial: int, rel: str, state: dict[str, Any]) -> None:
+        self.run_dir.write_torch(rel, state)
+        self.events("checkpoint", {"trial": trial, "step": len(state["trace"])})
+
+    def _checkpoint(self, rel: str) -> dict[str, Any] | None:
+        """The checkpoint of an interrupted policy optimisation, or None (none, or damaged:
+        the phase then starts over, with the same result)."""
+        if not (self.run_dir.path / rel).is_file():
+            return None
+        try:
+            state = self.run_dir.read_torch(rel)
+        except ValueError as e:
+            log.warning("%s; starting the policy optimisation over", e)
+            return None
+        log.info("resuming the policy optimisation at step %d (%s)", len(state["trace"]), rel)
+        return state
+
     def _load_model(self, trial: int) -> None:
         self._load_state(f"trial_{trial:03d}/model.pt", self.model, "model")
 
@@ -408,6 +435,10 @@ class MCPILCO:
             self._load_policy(trial - 1)
         g = torch_generator(phase_seed(self.cfg.seed, trial, "policy"), self.device)
         oc = self.cfg.optim
+        td = f"trial_{trial:03d}"
+        resume = self._checkpoint(f"{td}/{CHECKPOINT}")
+        if resume is not None:
+            self.events("optim_resume", {"trial": trial, "step": len(resume["trace"])})
         res: OptimResult = optimize_policy(
             self.model,
             self.policy,
@@ -419,6 +450,9 @@ class MCPILCO:
             g,
             callback=lambda e: self.events("optim_step", {"trial": trial, **e}),
             rollout_fn=self.particle_rollout,
+            checkpoint=lambda state: self._save_checkpoint(trial, f"{td}/{CHECKPOINT}", state),
+            checkpoint_every_s=CHECKPOINT_EVERY_S,
+            resume=resume,
         )
         if res.stop_reason.startswith("non-finite"):
             raise OptimisationError(
@@ -426,7 +460,6 @@ class MCPILCO:
                 f"particle resamples, {res.reinitialisations} re-initialisations); nothing of "
                 "this phase was written"
             )
-        td = f"trial_{trial:03d}"
         with torch.no_grad():
             x0 = self.initial.sample(oc.particles_saved, g, dtype=self.dtype, device=self.device)
             states, inputs = self.particle_rollout(
@@ -438,6 +471,7 @@ class MCPILCO:
         self.run_dir.write_jsonl(f"{td}/optim.jsonl", res.trace)
         self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
         last = res.trace[-1]["cost"] if res.trace else None
+        resumed = {} if resume is None else {"resumed_at_step": len(resume["trace"])}
         self._finish(
             {
                 "trial": trial,
@@ -450,8 +484,10 @@ class MCPILCO:
                 "reinitialisations": res.reinitialisations,
                 "grad_clips": res.grad_clips,
                 "restored_best": res.restored_best,
+                **resumed,
             }
         )
+        self.run_dir.remove(f"{td}/{CHECKPOINT}")
 
     def _execute(self, trial: int) -> None:
         self.policy.eval()
