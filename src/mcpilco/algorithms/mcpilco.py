@@ -472,11 +472,12 @@ class MCPILCO:
         self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
         last = res.trace[-1]["cost"] if res.trace else None
         resumed = {} if resume is None else {"resumed_at_step": len(resume["trace"])}
+        before = 0.0 if resume is None else float(resume["seconds"])  # up to the checkpoint
         self._finish(
             {
                 "trial": trial,
                 "phase": "policy",
-                "seconds": time.perf_counter() - t0,
+                "seconds": before + time.perf_counter() - t0,
                 "steps": res.steps,
                 "cost": res.restored_cost if res.restored_best is not None else last,
                 "stop_reason": res.stop_reason,
