@@ -21,9 +21,9 @@ import time
 from pathlib import Path
 
 from common import commit, machine
-from mcpilco import config
+from mcpilco import config, report
 from mcpilco.runs import atomic_write_bytes
-from mcpilco.sweep import SeedResult, summarise, sweep
+from mcpilco.sweep import SeedResult, seed_dir, summarise, sweep
 
 HERE = Path(__file__).resolve().parent
 PRESETS = {"cartpole-pms-plain": "MC-PILCO", "cartpole-pms": "MC-PILCO4PMS"}
@@ -71,7 +71,28 @@ def table(results: dict[str, list[SeedResult]]) -> str:
     return "\n".join(lines)
 
 
-def write(out: Path, results: dict[str, list[SeedResult]], quick: bool, seconds: float) -> None:
+def paired(runs: dict[str, Path], seeds: int) -> list[str]:
+    """MC-PILCO4PMS against plain MC-PILCO seed by seed (:func:`mcpilco.report.paired_with_first`)
+    over the seeds finished in both so far."""
+    names = {seed_dir(Path(), s).name for s in range(seeds)}
+    sweeps = []
+    for preset, path in runs.items():
+        try:
+            sw = report.load_sweep(path, PRESETS[preset])
+        except (FileNotFoundError, ValueError):
+            return []
+        sw.runs = [r for r in sw.runs if r.name in names]
+        sweeps.append(sw)
+    return report.paired_lines(report.paired_with_first(sweeps))
+
+
+def write(
+    out: Path,
+    results: dict[str, list[SeedResult]],
+    quick: bool,
+    seconds: float,
+    pairs: list[str] = (),
+) -> None:
     cfg = config.load("cartpole-pms", QUICK if quick else None)
     md = [
         "# Plain MC-PILCO against MC-PILCO4PMS, cart-pole measured through positions only",
@@ -87,7 +108,7 @@ def write(out: Path, results: dict[str, list[SeedResult]], quick: bool, seconds:
     ]
     if quick:
         md += ["**QUICK SETTINGS: a check of the script only, not a result.**", ""]
-    md += [table(results), ""]
+    md += [table(results), ""] + [f"- {line}" for line in pairs] + ([""] if pairs else [])
     atomic_write_bytes(out / "pms_comparison.md", "\n".join(md).encode())
     raw = {p: [r.to_dict() for r in res] for p, res in results.items()}
     atomic_write_bytes(out / "pms_comparison.json", json.dumps(raw, indent=1).encode())
@@ -105,10 +126,13 @@ def main() -> None:
     over = QUICK if args.quick else None
     t0 = time.perf_counter()
     results: dict[str, list[SeedResult]] = {}
+    runs = {p: out / "runs" / (p + ("-quick" if args.quick else "")) for p in PRESETS}
     for preset in PRESETS:
-        runs = out / "runs" / (preset + ("-quick" if args.quick else ""))
-        results[preset] = sweep(preset, args.seeds, runs, overrides=over, workers=args.workers)
-        write(out, results, args.quick, time.perf_counter() - t0)
+        results[preset] = sweep(
+            preset, args.seeds, runs[preset], overrides=over, workers=args.workers
+        )
+        pairs = paired(runs, args.seeds) if len(results) == len(PRESETS) else []
+        write(out, results, args.quick, time.perf_counter() - t0, pairs)
     print((out / "pms_comparison.md").read_text())
 
 
