@@ -19,8 +19,8 @@ A = {
 B = {0: ([50.0, 45.0], [False, False]), 1: ([48.0, 20.0], [False, True])}
 
 
-def make_sweep(path, seeds):
-    cfg = config.load("pendulum")
+def make_sweep(path, seeds, trials=None):
+    cfg = config.load("pendulum", None if trials is None else {"trials": trials})
     for s, (cost, succ) in seeds.items():
         run = RunDir.create(path / f"seed_{s:03d}", config.to_toml(cfg))
         for k, (c, ok) in enumerate(zip(cost, succ)):
@@ -131,3 +131,16 @@ def test_report_pairs_each_sweep_with_the_first_by_seed(tmp_path):
         "on 2, on the same trial on 0 (sign test p = 1); mean difference +0.00 trials" in md
     )
     assert "c against a" in (out / "report.html").read_text()
+
+
+def test_report_of_finished_runs_only(tmp_path, capsys):
+    c = make_sweep(tmp_path / "c", C, trials=2)  # planned: exploration + 2; seed 3 has 1 of 2
+    out = tmp_path / "rep"
+    assert main(["report", str(c), "--out", str(out), "--finished"]) == 0
+    rows = list(csv.DictReader((out / "table.csv").open()))
+    assert [int(r["runs"]) for r in rows] == [3, 3, 3]
+    assert main(["report", str(c), "--out", str(out)]) == 0
+    assert [int(r["runs"]) for r in csv.DictReader((out / "table.csv").open())] == [4, 4, 3]
+    d = make_sweep(tmp_path / "d", {0: C[3]}, trials=2)
+    assert main(["report", str(d), "--out", str(out), "--finished"]) == 2
+    assert "holds no finished runs yet" in capsys.readouterr().err

@@ -373,7 +373,7 @@ def _sweep_summary(out: Path, results: list[Any], quiet: bool) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from mcpilco.report import write_report
 
-    paths = write_report([Path(d) for d in args.dirs], Path(args.out))
+    paths = write_report([Path(d) for d in args.dirs], Path(args.out), args.finished)
     for p in paths:
         print(p)
     return 0
@@ -601,6 +601,12 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="figures, tables and an HTML page from sweep directories")
     rp.add_argument("dirs", nargs="+", metavar="DIR", help="sweep directories (seed_*/ runs)")
     rp.add_argument("--out", required=True, help="output folder")
+    rp.add_argument(
+        "--finished",
+        action="store_true",
+        help="only runs that have run every planned trial (a sweep in progress otherwise "
+        "mixes runs that stand at different trials)",
+    )
     rp.set_defaults(func=cmd_report)
 
     st = sub.add_parser(

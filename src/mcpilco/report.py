@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from mcpilco import config
 from mcpilco.runs import atomic_write_bytes, read_jsonl
 
 BOOTSTRAP_SEED = 0
@@ -43,6 +44,12 @@ class RunRecord:
     cost: list[float]
     success: list[bool]
     error: str | None = None
+    planned: int | None = None  # real trials of its config (exploration included)
+
+    @property
+    def finished(self) -> bool:
+        """Whether every planned real trial has been run."""
+        return self.planned is not None and len(self.cost) >= self.planned
 
     @property
     def first_success(self) -> int | None:
@@ -74,15 +81,21 @@ def load_run(path: Path) -> RunRecord:
         success.append(bool(m.get("success")))
     err = path / "error.txt"
     error = err.read_text().strip().splitlines()[-1] if err.is_file() else None
-    return RunRecord(path.name, path, cost, success, error)
+    try:
+        cfg = config.load(path / "config.toml")
+        planned = cfg.exploration_trials + cfg.trials
+    except (OSError, ValueError):
+        planned = None
+    return RunRecord(path.name, path, cost, success, error, planned)
 
 
-def load_sweep(path: Path, label: str | None = None) -> Sweep:
-    """Read every run directory under ``path``.
+def load_sweep(path: Path, label: str | None = None, finished_only: bool = False) -> Sweep:
+    """Read every run directory under ``path`` (with ``finished_only``, only the runs that have
+    run every planned trial).
 
     Raises:
         FileNotFoundError: ``path`` is not a folder.
-        ValueError: it holds no run directories.
+        ValueError: it holds no run directories (no finished ones, with ``finished_only``).
     """
     path = Path(path)
     if not path.is_dir():
@@ -93,6 +106,10 @@ def load_sweep(path: Path, label: str | None = None) -> Sweep:
             f"{path}: holds no runs (expected run directories such as {path}/seed_000 with a "
             "config.toml; create them with 'mcpilco sweep')"
         )
+    if finished_only:
+        runs = [r for r in runs if r.finished]
+        if not runs:
+            raise ValueError(f"{path}: holds no finished runs yet")
     return Sweep(label or path.name, path, runs)
 
 
@@ -391,15 +408,16 @@ def _img(data: bytes, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{b64}">'
 
 
-def write_report(dirs: Sequence[Path], out: Path) -> list[Path]:
-    """Write figures, tables and ``report.html`` for the sweeps in ``dirs`` into ``out``.
+def write_report(dirs: Sequence[Path], out: Path, finished_only: bool = False) -> list[Path]:
+    """Write figures, tables and ``report.html`` for the sweeps in ``dirs`` into ``out``
+    (``finished_only``: of the runs that have run every planned trial).
 
-    Returns the paths written. Raises ValueError when a folder holds no runs.
+    Returns the paths written. Raises ValueError when a folder holds no (finished) runs.
     """
     labels = [Path(d).name or str(d) for d in dirs]
     if len(set(labels)) < len(labels):
         labels = [str(d) for d in dirs]
-    sweeps = [load_sweep(Path(d), lab) for d, lab in zip(dirs, labels)]
+    sweeps = [load_sweep(Path(d), lab, finished_only) for d, lab in zip(dirs, labels)]
     rows = table_rows(sweeps)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
