@@ -6,7 +6,7 @@ import pytest
 from mcpilco import config
 from mcpilco import sweep as sweep_mod
 from mcpilco.algorithms.mcpilco import MCPILCO
-from mcpilco.cli import main, status_lines
+from mcpilco.cli import _clock, main, status_lines
 from mcpilco.runs import RunDir, read_jsonl
 from mcpilco.status import PROC_LOCKS, lock_holder, run_status, statuses
 from test_sweep import TINY
@@ -81,7 +81,10 @@ def test_cli_table_and_json(sweep_dir, capsys):
     assert "trial 1 policy" in lines[2] and "stopped" in lines[2]
     assert "failed" in lines[3] and "error: RuntimeError: boom on seed 2" in lines[4]
     assert lines[-1].startswith(f"{sweep_dir}: 3 runs, 1 done (")
-    assert lines[-1].endswith("0 running, 1 stopped, 1 failed or unfinished")
+    took = _clock(run_status(sweep_dir / "seed_000").seconds)  # the one done run
+    assert lines[-1].endswith(
+        f"0 running, 1 stopped, 1 failed or unfinished; a done run took {took} (median)"
+    )
     assert main(["status", str(sweep_dir), "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
     assert [g["state"] for g in got] == ["done", "stopped", "failed"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -452,10 +453,13 @@ def status_lines(dirs: list[Path], now: float | None = None) -> list[str]:
         count = {k: sum(st.state == k for st in sts) for k in ("done", "running", "stopped")}
         done_ok = sum(st.state == "done" and bool(st.success) and st.success[-1] for st in sts)
         other = len(sts) - sum(count.values())
+        took = [st.seconds for st in sts if st.state == "done"]
         sums.append(
             f"{where}: {len(sts)} run{'s' if len(sts) > 1 else ''}, {count['done']} done "
             f"({done_ok} with a successful last trial), {count['running']} running, "
-            f"{count['stopped']} stopped" + (f", {other} failed or unfinished" if other else "")
+            f"{count['stopped']} stopped"
+            + (f", {other} failed or unfinished" if other else "")
+            + (f"; a done run took {_clock(statistics.median(took))} (median)" if took else "")
         )
     widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(head, widths)).rstrip()]
