@@ -111,11 +111,13 @@ C = {
 
 
 def test_report_pairs_each_sweep_with_the_first_by_seed(tmp_path):
-    a, b, c = (make_sweep(tmp_path / n, d) for n, d in (("a", A), ("b", B), ("c", C)))
+    a, b, c = (
+        make_sweep(tmp_path / n, d, k) for n, d, k in (("a", A, 2), ("b", B, 1), ("c", C, 2))
+    )
     out = tmp_path / "rep"
     assert main(["report", str(a), str(c), str(b), "--out", str(out)]) == 0
     pairs = json.loads((out / "report.json").read_text())["paired"]
-    assert len(pairs) == 1  # b has two trials, a three: not paired
+    assert len(pairs) == 1  # b's runs have two real trials, a's three: not paired
     p = pairs[0]
     # a's first successes on seeds 0-2: 2, never (3), 1; c's: 1, 2, never (3)
     assert (p["sweep"], p["against"], p["runs"]) == ("c", "a", ["seed_000", "seed_001", "seed_002"])

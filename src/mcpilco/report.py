@@ -181,7 +181,8 @@ def first_successes(sweeps: Sequence[Sweep]) -> list[str]:
 def paired_with_first(sweeps: Sequence[Sweep]) -> list[dict[str, Any]]:
     """Every sweep after the first against the first, paired by run name (``seed_007`` against
     ``seed_007``: the same seed, so the same exploration trial), over the runs that finished
-    every trial of sweeps with the same number of trials (others are skipped).
+    every planned trial of its config in both (:attr:`RunRecord.finished`); a sweep whose runs
+    have another number of trials than the first's is not paired.
 
     Per pair: the first successful trial of each run (never solved: one more than the last
     trial), on how many seeds it came later, earlier or on the same trial, the mean difference
@@ -191,18 +192,19 @@ def paired_with_first(sweeps: Sequence[Sweep]) -> list[dict[str, Any]]:
     """
     from scipy.stats import binomtest
 
-    def first(sw: Sweep) -> dict[str, int]:
-        n = sw.trials
-        done = (r for r in sw.runs if len(r.cost) == n)
-        return {r.name: n if r.first_success is None else r.first_success for r in done}
+    def first(sw: Sweep) -> tuple[dict[str, int], set[int]]:
+        done = [r for r in sw.runs if r.finished]
+        got = {r.name: len(r.cost) if r.first_success is None else r.first_success for r in done}
+        return got, {len(r.cost) for r in done}
 
     base, out = sweeps[0], []
-    f0 = first(base)
+    f0, n0 = first(base)
     for sw in sweeps[1:]:
-        f1, never = first(sw), base.trials
+        f1, n1 = first(sw)
         names = sorted(set(f0) & set(f1))
-        if not names or sw.trials != never:
+        if not names or len(n0 | n1) != 1:
             continue
+        (never,) = n0 | n1  # real trials of every run: one more than the last trial
         d = np.array([f1[k] - f0[k] for k in names], dtype=float)
         s1 = np.array([f1[k] < never for k in names], dtype=float)
         s0 = np.array([f0[k] < never for k in names], dtype=float)
