@@ -1,17 +1,21 @@
-"""Shared set-up for the benchmarks: a preset's model with a chosen number of kept points."""
+"""Shared set-up for the benchmarks: a preset's model with a chosen number of kept points, the
+sweeps of a comparison restricted to its seeds."""
 
 from __future__ import annotations
 
 import subprocess
 import time
+from collections.abc import Iterable
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from mcpilco import config
+from mcpilco import config, report
 from mcpilco.algorithms.mcpilco import MCPILCO
 from mcpilco.policies.exploration import RandomPolicy
 from mcpilco.runs import RunDir, host_description
+from mcpilco.sweep import seed_dir
 from mcpilco.systems import run_episode
 
 
@@ -25,6 +29,21 @@ def commit() -> str:
         return subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], text=True).strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def seed_sweeps(dirs: dict[str, Path], seeds: Iterable[int]) -> list[report.Sweep] | None:
+    """The sweeps in ``dirs`` (label: folder) with only the runs of ``seeds``; None while a
+    folder is missing or holds no runs."""
+    names = {seed_dir(Path(), s).name for s in seeds}
+    sweeps = []
+    for label, path in dirs.items():
+        try:
+            sw = report.load_sweep(path, label)
+        except (FileNotFoundError, ValueError):
+            return None
+        sw.runs = [r for r in sw.runs if r.name in names]
+        sweeps.append(sw)
+    return sweeps
 
 
 def gemm_rate(dtype: torch.dtype, n: int = 512, repeats: int = 20) -> float:

@@ -32,12 +32,12 @@ from pathlib import Path
 
 import numpy as np
 
-from common import commit, machine
+from common import commit, machine, seed_sweeps
 from mcpilco import report
 from mcpilco.cli import _overrides
 from mcpilco.config import _merge
 from mcpilco.runs import RunDir, atomic_write_bytes
-from mcpilco.sweep import seed_dir, sweep
+from mcpilco.sweep import sweep
 
 HERE = Path(__file__).resolve().parent
 PRESETS = ["cartpole", "cartpole-pilco", "cartpole-blackdrops"]
@@ -169,10 +169,9 @@ def main() -> None:
     for preset in args.presets:
         print(f"{preset}: {len(seeds)} seeds", flush=True)
         sweep(preset, seeds, runs / preset, overrides, workers=args.workers, events=events)
-    names = {seed_dir(Path(), s).name for s in seeds}
-    sweeps = [report.load_sweep(runs / p, p) for p in args.presets]
-    for sw in sweeps:
-        sw.runs = [r for r in sw.runs if r.name in names]
+    sweeps = seed_sweeps({p: runs / p for p in args.presets}, seeds)
+    if sweeps is None:
+        raise SystemExit(f"{runs}: a preset's sweep folder holds no runs")
     rows = report.table_rows(sweeps)
     out.mkdir(parents=True, exist_ok=True)
     md = markdown(sweeps, rows, seeds, args.quick, args.name)

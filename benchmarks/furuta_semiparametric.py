@@ -28,11 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from common import commit, machine
+from common import commit, machine, seed_sweeps
 from mcpilco import report
 from mcpilco.cli import _overrides
 from mcpilco.runs import atomic_write_bytes
-from mcpilco.sweep import SeedResult, seed_dir, summarise, sweep
+from mcpilco.sweep import SeedResult, summarise, sweep
 
 HERE = Path(__file__).resolve().parent
 PRESETS = ("furuta", "furuta-semiparametric")
@@ -57,16 +57,8 @@ def trials_to_success(results: list[SeedResult]) -> float | None:
 def paired(runs: Path, seeds: range) -> dict | None:
     """:func:`mcpilco.report.paired_with_first` of the semi-parametric sweep against SE over
     ``seeds`` (None until both arms have finished a common seed)."""
-    names = {seed_dir(Path(), s).name for s in seeds}
-    sweeps = []
-    for preset in PRESETS:
-        try:
-            sw = report.load_sweep(runs / preset, preset)
-        except (FileNotFoundError, ValueError):
-            return None
-        sw.runs = [r for r in sw.runs if r.name in names]
-        sweeps.append(sw)
-    pairs = report.paired_with_first(sweeps)
+    sweeps = seed_sweeps({p: runs / p for p in PRESETS}, seeds)
+    pairs = report.paired_with_first(sweeps) if sweeps else []
     return pairs[0] if pairs else None
 
 

@@ -20,10 +20,10 @@ import json
 import time
 from pathlib import Path
 
-from common import commit, machine
+from common import commit, machine, seed_sweeps
 from mcpilco import config, report
 from mcpilco.runs import atomic_write_bytes
-from mcpilco.sweep import SeedResult, seed_dir, summarise, sweep
+from mcpilco.sweep import SeedResult, summarise, sweep
 
 HERE = Path(__file__).resolve().parent
 PRESETS = {"cartpole-pms-plain": "MC-PILCO", "cartpole-pms": "MC-PILCO4PMS"}
@@ -74,16 +74,8 @@ def table(results: dict[str, list[SeedResult]]) -> str:
 def paired(runs: dict[str, Path], seeds: int) -> list[str]:
     """MC-PILCO4PMS against plain MC-PILCO seed by seed (:func:`mcpilco.report.paired_with_first`)
     over the seeds finished in both so far."""
-    names = {seed_dir(Path(), s).name for s in range(seeds)}
-    sweeps = []
-    for preset, path in runs.items():
-        try:
-            sw = report.load_sweep(path, PRESETS[preset])
-        except (FileNotFoundError, ValueError):
-            return []
-        sw.runs = [r for r in sw.runs if r.name in names]
-        sweeps.append(sw)
-    return report.paired_lines(report.paired_with_first(sweeps))
+    sweeps = seed_sweeps({PRESETS[p]: path for p, path in runs.items()}, range(seeds))
+    return report.paired_lines(report.paired_with_first(sweeps)) if sweeps else []
 
 
 def write(
