@@ -136,7 +136,7 @@ def test_report_pairs_each_sweep_with_the_first_by_seed(tmp_path):
 
 
 def test_report_of_finished_runs_only(tmp_path, capsys):
-    c = make_sweep(tmp_path / "c", C, trials=2)  # planned: exploration + 2; seed 3 has 1 of 2
+    c = make_sweep(tmp_path / "c", C, trials=2)  # exploration + 2 planned; seed 3 ran 1 of 2
     out = tmp_path / "rep"
     assert main(["report", str(c), "--out", str(out), "--finished"]) == 0
     rows = list(csv.DictReader((out / "table.csv").open()))
