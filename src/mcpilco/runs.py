@@ -352,13 +352,15 @@ class RunDir:
         """Delete a recorded file and its checksum (either may already be gone)."""
         sums = self.checksums()
         if sums.pop(rel, None) is not None:
-            data = json.dumps(sums, indent=1, sort_keys=True).encode()
-            atomic_write_bytes(self._checksum_path, data)
+            self._write_checksums(sums)
         (self.path / rel).unlink(missing_ok=True)
 
     def _record_checksum(self, rel: str, data: bytes) -> None:
         sums = self.checksums()
         sums[rel] = hashlib.sha256(data).hexdigest()
+        self._write_checksums(sums)
+
+    def _write_checksums(self, sums: dict[str, str]) -> None:
         atomic_write_bytes(self._checksum_path, json.dumps(sums, indent=1, sort_keys=True).encode())
 
     def verify(self, rel: str) -> None:
