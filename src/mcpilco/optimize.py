@@ -195,7 +195,8 @@ def optimize_policy(
             [T+1, M, dx]`` first; MC-PILCO4PMS passes one that simulates the measurement chain.
         checkpoint: Called with the loop's state (tensors and plain containers, for
             ``torch.save``) after a step when ``checkpoint_every_s`` seconds have passed since
-            the start or the last call.
+            the start or the last call. The tensors are the loop's own (policy parameters,
+            Adam's moments), which the next step changes: serialise the state before returning.
         checkpoint_every_s: Seconds between checkpoints.
         resume: A state given to ``checkpoint`` by an earlier call with the same arguments:
             continue from it (the policy's parameters and the generator are set from it).
@@ -278,7 +279,7 @@ def optimize_policy(
         if checkpoint is not None and time.perf_counter() - saved >= checkpoint_every_s:
             checkpoint(
                 {
-                    "policy": {k: v.detach().clone() for k, v in policy.state_dict().items()},
+                    "policy": policy.state_dict(),
                     "adam": opt.state_dict(),
                     "schedule": sched.state(),
                     "trace": list(res.trace),
