@@ -81,9 +81,12 @@ def test_cli_table_and_json(sweep_dir, capsys):
     assert "trial 1 policy" in lines[2] and "stopped" in lines[2]
     assert "failed" in lines[3] and "error: RuntimeError: boom on seed 2" in lines[4]
     assert lines[-1].startswith(f"{sweep_dir}: 3 runs, 1 done (")
-    took = _clock(run_status(sweep_dir / "seed_000").seconds)  # the one done run
+    took = run_status(sweep_dir / "seed_000").seconds  # the one done run
+    # what the two others lack of the median, in time of one worker
+    rest = sum(max(took - run_status(sweep_dir / s).seconds, 0) for s in ("seed_001", "seed_002"))
     assert lines[-1].endswith(
-        f"0 running, 1 stopped, 1 failed or unfinished; a done run took {took} (median)"
+        f"0 running, 1 stopped, 1 failed or unfinished; a done run took {_clock(took)} (median), "
+        f"so the rest needs about {_clock(rest)} of one worker"
     )
     assert main(["status", str(sweep_dir), "--json"]) == 0
     got = json.loads(capsys.readouterr().out)

@@ -1,3 +1,4 @@
+import json
 import re
 import socket
 import time
@@ -7,7 +8,7 @@ import pytest
 from mcpilco import config
 from mcpilco import sweep as sweep_mod
 from mcpilco.algorithms.mcpilco import MCPILCO
-from mcpilco.cli import main
+from mcpilco.cli import main, status_lines
 from mcpilco.config import ConfigError
 from mcpilco.runs import RunDir, RunInUseError, read_jsonl
 
@@ -193,3 +194,35 @@ def test_resume_of_a_sweep_with_more_trials_equals_a_longer_sweep(tmp_path, caps
     assert config.load(out / "sweep.toml").trials == 2
     assert main(["resume", str(tmp_path / "none")]) == 2
     assert "none" in capsys.readouterr().err
+
+
+def test_resume_runs_the_seeds_never_begun(tmp_path):
+    # a sweep of 3 seeds stopped after its first seed: `resume` of the directory alone runs all 3,
+    # the one never begun included (seeds.json), with the results of an uninterrupted sweep
+    out = tmp_path / "sw"
+
+    class Stop(Exception):
+        pass
+
+    def stop(kind, info):
+        if kind == "seed_end":
+            raise Stop
+
+    with pytest.raises(Stop):
+        sweep_mod.sweep("pendulum", 3, out, TINY, workers=1, events=stop)
+    assert json.loads((out / "seeds.json").read_text()) == {"seeds": [0, 1, 2]}
+    assert not (out / "seed_002").exists()
+    begun = sorted(p.name for p in out.glob("seed_*"))
+    line = status_lines([out])[-1]
+    assert f"{len(begun)} run" in line and f"{3 - len(begun)} more seed" in line
+    assert "a done run took" in line and "so the rest needs about" in line
+    res = sweep_mod.resume_sweep(out)
+    assert [r.seed for r in res] == [0, 1, 2] and [r.status for r in res][1:] == ["done"] * 2
+    ref = sweep_mod.sweep("pendulum", 3, tmp_path / "ref", TINY, workers=1)
+    assert [r.cost for r in res] == [r.cost for r in ref]
+    # a later call asking for other seeds adds them; a damaged seeds.json is named
+    sweep_mod.sweep("pendulum", [5], out, TINY)
+    assert sweep_mod.asked_seeds(out) == [0, 1, 2, 5]
+    (out / "seeds.json").write_text("[0, 1")
+    with pytest.raises(ValueError, match="seeds.json: not a list of seeds"):
+        sweep_mod.resume_sweep(out)

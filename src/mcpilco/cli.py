@@ -411,6 +411,34 @@ def _next_phase(st: Any, now: float) -> str:
     return f"{text} ({', '.join(parts)})"
 
 
+def _sweep_line(where: Path, sts: list) -> str:
+    """A sweep's summary: counts by state, seeds asked for but not begun, the median time of a
+    done run and, from it, about how much time of one worker the rest needs."""
+    from mcpilco.sweep import asked_seeds
+
+    count = {k: sum(st.state == k for st in sts) for k in ("done", "running", "stopped")}
+    done_ok = sum(st.state == "done" and bool(st.success) and st.success[-1] for st in sts)
+    other = len(sts) - sum(count.values())
+    not_begun = len(set(asked_seeds(where)) - {st.seed for st in sts})
+    line = (
+        f"{where}: {len(sts)} run{'s' if len(sts) > 1 else ''}, {count['done']} done "
+        f"({done_ok} with a successful last trial), {count['running']} running, "
+        f"{count['stopped']} stopped"
+        + (f", {other} failed or unfinished" if other else "")
+        + (f", {not_begun} more seed{'s' if not_begun > 1 else ''} not begun" if not_begun else "")
+    )
+    took = [st.seconds for st in sts if st.state == "done"]
+    if not took:
+        return line
+    median = statistics.median(took)
+    line += f"; a done run took {_clock(median)} (median)"
+    rest = sum(max(median - st.seconds, 0.0) for st in sts if st.state != "done")
+    left = not_begun * median + rest
+    if left > 0:
+        line += f", so the rest needs about {_clock(left)} of one worker"
+    return line
+
+
 def status_lines(dirs: list[Path], now: float | None = None) -> list[str]:
     """The table of ``mcpilco status``: one line per run, then one summary line per sweep."""
     from mcpilco.status import statuses
@@ -448,19 +476,7 @@ def status_lines(dirs: list[Path], now: float | None = None) -> list[str]:
             if st.refused is not None:
                 notes.append(f"last file refused: {st.refused}")
             rows += [("", n, *[""] * (len(head) - 2)) for n in notes]
-    sums = []
-    for where, sts in sweeps.items():
-        count = {k: sum(st.state == k for st in sts) for k in ("done", "running", "stopped")}
-        done_ok = sum(st.state == "done" and bool(st.success) and st.success[-1] for st in sts)
-        other = len(sts) - sum(count.values())
-        took = [st.seconds for st in sts if st.state == "done"]
-        sums.append(
-            f"{where}: {len(sts)} run{'s' if len(sts) > 1 else ''}, {count['done']} done "
-            f"({done_ok} with a successful last trial), {count['running']} running, "
-            f"{count['stopped']} stopped"
-            + (f", {other} failed or unfinished" if other else "")
-            + (f"; a done run took {_clock(statistics.median(took))} (median)" if took else "")
-        )
+    sums = [_sweep_line(where, sts) for where, sts in sweeps.items()]
     widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(head, widths)).rstrip()]
     lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]

@@ -5,13 +5,14 @@ Layout::
     SWEEP_DIR/
       sweep.toml        the resolved base config, without the seed
       sweep.jsonl       one line per seed: status, success and cost per trial, solved_by, error
+      seeds.json        every seed a sweep call on this directory asked for
       seed_000/         an ordinary run directory (see docs/runs.md); error.txt if it failed
       seed_001/ ...
 
 A sweep is resumable: seeds whose run finished are skipped, an interrupted seed resumes from its
 run directory, a failed seed is retried; :func:`resume_sweep` does the same from the directory
-alone and can raise the number of trials of every seed. A directory that holds runs of another
-config is refused.
+alone (every seed asked for, begun or not) and can raise the number of trials of every seed. A
+directory that holds runs of another config is refused.
 Library code never prints; progress goes through ``events(kind, info)``: ``sweep_start``
 (``seeds``, ``todo``) and ``seed_end`` (``result``: a :class:`SeedResult`).
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import logging
 import multiprocessing as mp
 import os
@@ -44,6 +46,7 @@ Events = Callable[[str, dict[str, Any]], None]
 
 SWEEP_TOML = "sweep.toml"
 SWEEP_JSONL = "sweep.jsonl"
+SEEDS_JSON = "seeds.json"
 ERROR_TXT = "error.txt"
 RAY_CONNECT_TIMEOUT_S = 3.0
 
@@ -373,11 +376,28 @@ def sweep(
             ray_mod.shutdown()
 
 
+def asked_seeds(out: str | Path) -> list[int]:
+    """Every seed that a :func:`sweep` call on ``out`` asked for (``seeds.json``); empty for a
+    sweep directory written before that file existed.
+
+    Raises:
+        ValueError: ``seeds.json`` cannot be read (the message names it).
+    """
+    path = Path(out) / SEEDS_JSON
+    if not path.is_file():
+        return []
+    try:
+        return sorted(int(s) for s in json.loads(path.read_text())["seeds"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a list of seeds ({e!r})") from e
+
+
 def recorded_seeds(out: str | Path) -> list[int]:
-    """The seeds a sweep directory holds: its ``seed_SSS`` folders and the rows of sweep.jsonl."""
+    """The seeds of a sweep directory: those asked for (``seeds.json``), its ``seed_SSS``
+    folders and the rows of sweep.jsonl."""
     out = Path(out)
     rows = read_jsonl(out / SWEEP_JSONL) if (out / SWEEP_JSONL).exists() else []
-    seeds = {int(r["seed"]) for r in rows}
+    seeds = {int(r["seed"]) for r in rows} | set(asked_seeds(out))
     for p in out.glob("seed_*"):
         m = re.fullmatch(r"seed_(\d+)", p.name)
         if m and p.is_dir():
@@ -420,7 +440,8 @@ def resume_sweep(
     ray: str | None = None,
     events: Events | None = None,
 ) -> list[SeedResult]:
-    """Resume every seed a sweep directory holds, from its ``sweep.toml`` alone.
+    """Resume every seed of a sweep directory (:func:`recorded_seeds`: those its sweep calls
+    asked for, begun or not, and those it holds), from its ``sweep.toml`` alone.
 
     With ``trials``, first raise the number of learning trials of every seed's run and of
     ``sweep.toml`` to it, holding the locks of all runs (every run is checked before any file
@@ -476,6 +497,10 @@ def _sweep(
     out.mkdir(parents=True, exist_ok=True)
     if not (out / SWEEP_TOML).exists():
         atomic_write_bytes(out / SWEEP_TOML, base_toml(cfg).encode())
+    asked = asked_seeds(out)
+    if not set(seed_list) <= set(asked):  # so that a resume also runs the seeds never begun
+        seeds = sorted(set(asked) | set(seed_list))
+        atomic_write_bytes(out / SEEDS_JSON, json.dumps({"seeds": seeds}).encode())
     base = _without_seed(cfg)
 
     results: dict[int, SeedResult] = {}
