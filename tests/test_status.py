@@ -106,6 +106,7 @@ def test_progress_of_a_running_phase(tmp_path, monkeypatch):
     import mcpilco.algorithms.mcpilco as algo_mod
 
     monkeypatch.setattr(algo_mod, "PROGRESS_EVERY_S", 0.0)  # a record at every step
+    monkeypatch.setattr(algo_mod, "CHECKPOINT_EVERY_S", 0.0)  # and a checkpoint after it
     cfg = config.load("pendulum", {**TINY, "seed": 0})
     run = RunDir.create(tmp_path / "r", config.to_toml(cfg))
     seen = []
@@ -117,8 +118,9 @@ def test_progress_of_a_running_phase(tmp_path, monkeypatch):
     MCPILCO(cfg, run, events).run()
     st, lines = seen
     assert st.state in ("running", "unfinished") and st.next_phase == (1, "policy")
-    assert st.progress["step"] == 2 and st.max_steps == 10
-    assert "trial 1 policy (step 3/10, cost " in lines[1]
+    # the checkpoint's rewrite of the record keeps the step and cost
+    assert st.progress["step"] == 2 and "checkpoint" in st.progress and st.max_steps == 10
+    assert "trial 1 policy (step 3/10, cost " in lines[1] and ", checkpoint " in lines[1]
     done = run_status(run.path)
     assert done.state == "done" and done.progress is None
     assert not (run.path / ".progress.json").exists()  # removed when the run finished

@@ -224,5 +224,5 @@ def test_resume_runs_the_seeds_never_begun(tmp_path):
     sweep_mod.sweep("pendulum", [5], out, TINY)
     assert sweep_mod.asked_seeds(out) == [0, 1, 2, 5]
     (out / "seeds.json").write_text("[0, 1")
-    with pytest.raises(ValueError, match="seeds.json: not a list of seeds"):
+    with pytest.raises(ValueError, match=r"seeds\.json: not a list of seeds"):
         sweep_mod.resume_sweep(out)

@@ -101,22 +101,23 @@ class _Progress:
     def __init__(self, run: RunDir, events: Events) -> None:
         self.run, self.events, self.last = run, events, -math.inf
         self.phase: dict[str, Any] = {}
+        self.step: dict[str, Any] = {}  # the last step recorded in this phase
 
     def __call__(self, kind: str, info: dict[str, Any]) -> None:
         self.events(kind, info)
         now = time.time()
         if kind == "phase_start":
             self.phase = {"trial": info["trial"], "phase": info["phase"], "started": now}
+            self.step = {}
             self.run.write_progress({**self.phase, "updated": now})
             self.last = now
         elif kind in ("checkpoint", "optim_resume"):  # steps a resume would not redo
             self.phase["checkpoint"] = info["step"]
-            self.run.write_progress({**self.phase, "updated": now})
+            self.run.write_progress({**self.phase, **self.step, "updated": now})
         elif kind in ("fit_step", "optim_step") and now - self.last >= PROGRESS_EVERY_S:
             keys = ("step", "loss") if kind == "fit_step" else ("step", "cost", "lr", "dropout")
-            self.run.write_progress(
-                {**self.phase, **{k: info[k] for k in keys if k in info}, "updated": now}
-            )
+            self.step = {k: info[k] for k in keys if k in info}
+            self.run.write_progress({**self.phase, **self.step, "updated": now})
             self.last = now
 
 
