@@ -106,3 +106,38 @@ def test_fused_step_only_where_it_applies():
     model.posterior.fused = True
     other = RBFPolicy(NO_ANGLES, 1, 10.0, num_basis=30)  # features differ from the model's
     assert FusedStep.build(model, other, torch.float64) is None
+
+
+def test_output_bound_keeps_a_diverging_model_finite():
+    """Off its data the polynomial kernel's quadratic growth, fed back through speed
+    integration, drives particles to infinity (the failure of a real benchmark run); the bound
+    on the sampled outputs keeps states and gradients finite, fused and separate alike, and
+    leaves a rollout near the data unchanged."""
+    model, policy = _setup(SpeedIntegrationModel, CARTPOLE, "se+poly", torch.float64)
+    lo, hi = model.output_bounds
+    y_lo, y_hi = model.Y.amin(0), model.Y.amax(0)
+    torch.testing.assert_close(hi - y_hi, 10 * (y_hi - y_lo))
+    torch.testing.assert_close(y_lo - lo, 10 * (y_hi - y_lo))
+    near = _run(model, policy, True, torch.float64, 0.25, True)
+
+    def far(fused):
+        g = torch.Generator().manual_seed(7)
+        x0 = 3 * torch.randn(40, 4, generator=g, dtype=torch.float64)
+        policy.zero_grad()
+        states, inputs = rollout(model, policy, x0, 40, g, fused=fused)
+        states.square().mean().backward()
+        return [states.detach(), inputs.detach(), *(p.grad.clone() for p in policy.parameters())]
+
+    bounded = far(True)
+    assert all(torch.isfinite(t).all() for t in bounded)
+    for a, b in zip(bounded, far(False)):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+    assert 0 < model.beyond_bounds(bounded[0], bounded[1]) < 40 * 40
+
+    model.settings = ModelConfig(fit_iterations=30, fit_lr=0.05, sod=False, output_bound=0)
+    model.load_state_dict(model.state_dict())
+    assert model.output_bounds is None
+    assert not torch.isfinite(far(False)[0]).all()
+    for a, b in zip(near, _run(model, policy, True, torch.float64, 0.25, True)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert model.beyond_bounds(bounded[0], bounded[1]) == 0

@@ -57,16 +57,17 @@ class FusedStep:
     """One time step of an RBF policy on a GP model with a fused predictor, as one graph node.
 
     ``x -> (x_next, u)``: state features (sin/cos of the angles), the policy, the GP prediction
-    at ``[features, u]``, the reparameterised sample and the integration, with a hand-written
-    backward that chains the policy's and the GP's (:func:`mcpilco.policies.rbf.rbf_backward`,
-    :func:`mcpilco.gp.fused.predict_backward`). Per time step (forward and backward) that is two
-    Python functions and about 185 dispatched tensor operations instead of about 20 graph nodes
-    and 250 operations, and the features are computed once for policy and model; what the
-    policy needs of its parameters is made once per rollout (:meth:`constants`). The policy
-    may see another state than the model (``xp``: the online estimate of MC-PILCO4PMS, see
-    :func:`mcpilco.algorithms.pms.pms_rollout`); then the gradient reaches both. Build with
-    :meth:`build`, which returns ``None`` when the pair does not qualify (then the rollout calls
-    policy and model as usual).
+    at ``[features, u]``, the reparameterised sample (clipped to the model's
+    :attr:`~mcpilco.models.dynamics.DynamicsModel.output_bounds`) and the integration, with a
+    hand-written backward that chains the policy's and the GP's
+    (:func:`mcpilco.policies.rbf.rbf_backward`, :func:`mcpilco.gp.fused.predict_backward`). Per
+    time step (forward and backward) that is two Python functions and about 185 dispatched
+    tensor operations instead of about 20 graph nodes and 250 operations, and the features are
+    computed once for policy and model; what the policy needs of its parameters is made once per
+    rollout (:meth:`constants`). The policy may see another state than the model (``xp``: the
+    online estimate of MC-PILCO4PMS, see :func:`mcpilco.algorithms.pms.pms_rollout`); then the
+    gradient reaches both. Build with :meth:`build`, which returns ``None`` when the pair does
+    not qualify (then the rollout calls policy and model as usual).
     ``tests/test_rollout.py`` and ``tests/test_pms.py`` check states and gradients against that
     path.
     """
@@ -85,6 +86,7 @@ class FusedStep:
         self.num_features = spec.feature_dim
         self.a, self.b = model.integration_matrices()  # x_next = x A^T + d B^T
         self.a_t, self.b_t = self.a.t(), self.b.t()
+        self.bounds = model.output_bounds
         self.p_lin_t, self.p_ang_t = self.p_lin.t(), self.p_ang.t()
 
     @classmethod
@@ -151,29 +153,34 @@ class _FusedStepFn(torch.autograd.Function):
         fp, spa, cpa = (f, None, None) if xp is None else st.features(xp)
         u, rbf_saved = rbf_forward(fp, k, st.policy.u_max, mask)
         mean, var, gp_saved = predict_forward(torch.cat([f, u], 1), st.fp, True)
-        sd = None
+        sd = inside = None
         if eps is None:
             d = mean
         else:
             sd = var.sqrt()
             d = torch.addcmul(mean, sd, eps)
+        if st.bounds is not None:
+            dc = torch.clamp(d, *st.bounds)
+            inside, d = dc == d, dc
         x_next = torch.mm(x, st.a_t).addmm_(d, st.b_t)
         ctx.st, ctx.k, ctx.split = st, k, xp is not None  # k: per-rollout, shared by the steps
         ctx.n_rbf = len(rbf_saved)
-        ctx.save_for_backward(sa, ca, spa, cpa, sd, eps, *rbf_saved, *gp_saved)
+        ctx.save_for_backward(sa, ca, spa, cpa, sd, eps, inside, *rbf_saved, *gp_saved)
         return x_next, u
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_xn, g_u):  # type: ignore[override]
         st: FusedStep = ctx.st
-        sa, ca, spa, cpa, sd, eps, *rest = ctx.saved_tensors
+        sa, ca, spa, cpa, sd, eps, inside, *rest = ctx.saved_tensors
         rbf_saved, gp_saved = rest[: ctx.n_rbf], rest[ctx.n_rbf :]
         if g_xn is None:
             m = rbf_saved[0].shape[0]  # f [M, F]
             g_xn = torch.zeros(m, st.a.shape[0], dtype=st.a.dtype, device=st.a.device)
         g_x = torch.mm(g_xn, st.a)
         g_d = torch.mm(g_xn, st.b)
+        if inside is not None:  # a clipped output does not depend on the inputs
+            g_d = g_d * inside
         g_var = None if eps is None else g_d * eps * (0.5 / sd)
         g_q = predict_backward(st.fp, gp_saved, g_d, g_var)
         nf = st.num_features

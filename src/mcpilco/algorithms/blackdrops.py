@@ -306,5 +306,6 @@ class BlackDrops(MCPILCO):
                 "reinitialisations": bc.restarts,
                 "evaluations": res.evaluations,
                 "chosen_start": best - 1,
+                "beyond_bound": self.model.beyond_bounds(states, inputs),
             }
         )

@@ -486,6 +486,7 @@ class MCPILCO:
                 "reinitialisations": res.reinitialisations,
                 "grad_clips": res.grad_clips,
                 "restored_best": res.restored_best,
+                "beyond_bound": self.model.beyond_bounds(states, inputs),
                 **resumed,
             }
         )

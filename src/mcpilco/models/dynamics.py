@@ -127,6 +127,7 @@ class DynamicsModel:
         self.X: torch.Tensor | None = None
         self.Y: torch.Tensor | None = None
         self.fit_points = 0  # transitions the last fit's marginal likelihood used
+        self.output_bounds: tuple[torch.Tensor, torch.Tensor] | None = None
 
     # -- what the GPs predict -------------------------------------------------------------
     @property
@@ -236,6 +237,27 @@ class DynamicsModel:
                 else None
             )
         self.posterior = self._prediction_cache()
+        self.output_bounds = self._bounds()
+
+    def _bounds(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(lo, hi) [num_outputs]``: the training targets' range widened by
+        ``settings.output_bound`` times its width on each side (``None`` when that is 0)."""
+        m = self.settings.output_bound
+        if m <= 0 or self.Y is None:
+            return None
+        lo, hi = self.Y.amin(0), self.Y.amax(0)
+        w = (hi - lo) * m
+        return (lo - w).to(self.dtype), (hi + w).to(self.dtype)
+
+    def beyond_bounds(self, states: torch.Tensor, inputs: torch.Tensor) -> int:
+        """How many particle-steps of a rollout (``states [T+1, M, dx]``, ``inputs [T, M, du]``)
+        have a predictive mean outside :attr:`output_bounds` (where the samples are clipped)."""
+        if self.output_bounds is None:
+            return 0
+        lo, hi = self.output_bounds
+        with torch.no_grad():
+            mean, _ = self.predict(states[:-1].flatten(0, 1), inputs.flatten(0, 1))
+        return int(((mean < lo) | (mean > hi)).any(-1).sum())
 
     def _prediction_cache(self) -> Posterior:
         assert self.gp is not None
@@ -270,10 +292,14 @@ class DynamicsModel:
             eps: ``[M, num_outputs]`` standard-normal noise; ``None`` gives the mean.
 
         Returns:
-            ``[M, dx]`` next states, differentiable with respect to ``x`` and ``u``.
+            ``[M, dx]`` next states, differentiable with respect to ``x`` and ``u``; the
+            sampled outputs are clipped to :attr:`output_bounds` (see
+            :class:`~mcpilco.config.ModelConfig`, ``output_bound``).
         """
         mean, var = self.predict(x, u)
         d = mean if eps is None else mean + var.sqrt() * eps
+        if self.output_bounds is not None:
+            d = torch.clamp(d, *self.output_bounds)
         return self.integrate(x, d)
 
     # -- persistence ----------------------------------------------------------------------
@@ -305,6 +331,7 @@ class DynamicsModel:
             None if state["indices"] is None else [i.to(self.device) for i in state["indices"]]
         )
         self.posterior = self._prediction_cache()
+        self.output_bounds = self._bounds()
 
 
 class DeltaStateModel(DynamicsModel):
