@@ -1,6 +1,7 @@
 import json
 import re
 import socket
+import threading
 import time
 
 import pytest
@@ -226,3 +227,29 @@ def test_resume_runs_the_seeds_never_begun(tmp_path):
     (out / "seeds.json").write_text("[0, 1")
     with pytest.raises(ValueError, match=r"seeds\.json: not a list of seeds"):
         sweep_mod.resume_sweep(out)
+    line = status_lines([out])[-1]  # status names the file and goes on
+    assert "4 runs, 4 done" in line and "seeds.json: not a list of seeds" in line
+
+
+def test_sweep_calls_started_together_keep_each_others_seeds(tmp_path, monkeypatch):
+    # each call reads seeds.json, then writes the union back; slowed down between the two so
+    # that, unlocked, the second writer would drop the first one's seeds
+    out = tmp_path / "sw"
+    out.mkdir()
+    read = sweep_mod.asked_seeds
+
+    def slow(where):
+        seeds = read(where)
+        time.sleep(0.2)
+        return seeds
+
+    monkeypatch.setattr(sweep_mod, "asked_seeds", slow)
+    calls = [
+        threading.Thread(target=sweep_mod.record_asked_seeds, args=(out, range(k, k + 3)))
+        for k in (0, 10, 20)
+    ]
+    for c in calls:
+        c.start()
+    for c in calls:
+        c.join()
+    assert read(out) == [0, 1, 2, 10, 11, 12, 20, 21, 22]

@@ -412,20 +412,26 @@ def _next_phase(st: Any, now: float) -> str:
 
 
 def _sweep_line(where: Path, sts: list) -> str:
-    """A sweep's summary: counts by state, seeds asked for but not begun, the median time of a
-    done run and, from it, about how much time of one worker the rest needs."""
+    """A sweep's summary: counts by state, seeds asked for but not begun (or why
+    ``seeds.json`` could not be read), the median time of a done run and, from it, about how
+    much time of one worker the rest needs."""
     from mcpilco.sweep import asked_seeds
 
     count = {k: sum(st.state == k for st in sts) for k in ("done", "running", "stopped")}
     done_ok = sum(st.state == "done" and bool(st.success) and st.success[-1] for st in sts)
     other = len(sts) - sum(count.values())
-    not_begun = len(set(asked_seeds(where)) - {st.seed for st in sts})
+    try:
+        not_begun = len(set(asked_seeds(where)) - {st.seed for st in sts})
+        unread = ""
+    except ValueError as e:  # status only reads: it goes on without the seeds asked for
+        not_begun, unread = 0, f"; {e}"
     line = (
         f"{where}: {len(sts)} run{'s' if len(sts) > 1 else ''}, {count['done']} done "
         f"({done_ok} with a successful last trial), {count['running']} running, "
         f"{count['stopped']} stopped"
         + (f", {other} failed or unfinished" if other else "")
         + (f", {not_begun} more seed{'s' if not_begun > 1 else ''} not begun" if not_begun else "")
+        + unread
     )
     took = [st.seconds for st in sts if st.state == "done"]
     if not took:

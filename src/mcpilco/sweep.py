@@ -40,6 +40,11 @@ from mcpilco import config as config_mod
 from mcpilco.config import ConfigError, ExperimentConfig
 from mcpilco.runs import RunDir, RunInUseError, atomic_write_bytes, dumps_jsonl, read_jsonl
 
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not POSIX
+    fcntl = None  # type: ignore[assignment]
+
 log = logging.getLogger(__name__)
 
 Events = Callable[[str, dict[str, Any]], None]
@@ -392,6 +397,21 @@ def asked_seeds(out: str | Path) -> list[int]:
         raise ValueError(f"{path}: not a list of seeds ({e!r})") from e
 
 
+def record_asked_seeds(out: Path, seeds: Iterable[int]) -> None:
+    """Add ``seeds`` to ``seeds.json``, under a lock on ``SEEDS_JSON.lock`` so that sweep calls
+    started together on one directory keep each other's seeds."""
+    fd = os.open(out / f"{SEEDS_JSON}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        if fcntl is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX)  # held for a read and a small write
+        asked = asked_seeds(out)
+        if not set(seeds) <= set(asked):
+            both = sorted(set(asked) | set(seeds))
+            atomic_write_bytes(out / SEEDS_JSON, json.dumps({"seeds": both}).encode())
+    finally:
+        os.close(fd)
+
+
 def recorded_seeds(out: str | Path) -> list[int]:
     """The seeds of a sweep directory: those asked for (``seeds.json``), its ``seed_SSS``
     folders and the rows of sweep.jsonl."""
@@ -497,10 +517,7 @@ def _sweep(
     out.mkdir(parents=True, exist_ok=True)
     if not (out / SWEEP_TOML).exists():
         atomic_write_bytes(out / SWEEP_TOML, base_toml(cfg).encode())
-    asked = asked_seeds(out)
-    if not set(seed_list) <= set(asked):  # so that a resume also runs the seeds never begun
-        seeds = sorted(set(asked) | set(seed_list))
-        atomic_write_bytes(out / SEEDS_JSON, json.dumps({"seeds": seeds}).encode())
+    record_asked_seeds(out, seed_list)  # so that a resume also runs the seeds never begun
     base = _without_seed(cfg)
 
     results: dict[int, SeedResult] = {}
