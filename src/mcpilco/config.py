@@ -75,7 +75,7 @@ class ModelConfig:
     drives particles to infinity within a few steps and the cost to NaN; clipped outputs have
     zero gradient, and the saved particles' count is in the policy phase's metrics
     (``beyond_bound``). The default is far beyond what a healthy rollout reaches (at most 1.6
-    widths over 592 trials of the benchmark runs).
+    widths over 612 trials of the benchmark runs, ``benchmarks/output_bound.py``).
     """
 
     kind: str = "speed"
