@@ -141,3 +141,17 @@ def test_output_bound_keeps_a_diverging_model_finite():
     for a, b in zip(near, _run(model, policy, True, torch.float64, 0.25, True)):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     assert model.beyond_bounds(bounded[0], bounded[1]) == 0
+
+
+def test_output_bound_leaves_a_constant_output_unbounded():
+    # a state component that never changed in the data: its GP may still predict noise there
+    rng = np.random.default_rng(0)
+    states = np.stack([np.cumsum(rng.standard_normal(11)), np.ones(11)], 1)
+    spec = StateSpec(("q", "c"), positions=(0,), velocities=(1,))
+    model = DeltaStateModel(
+        spec, 1, 0.1, make_kernel_factory("se"), ModelConfig(fit_iterations=5, sod=False)
+    )
+    model.fit([(states, rng.standard_normal((10, 1)))])
+    lo, hi = model.output_bounds
+    assert torch.isfinite(lo[0]) and torch.isfinite(hi[0])
+    assert lo[1] == -torch.inf and hi[1] == torch.inf

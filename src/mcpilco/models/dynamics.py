@@ -241,12 +241,13 @@ class DynamicsModel:
 
     def _bounds(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``(lo, hi) [num_outputs]``: the training targets' range widened by
-        ``settings.output_bound`` times its width on each side (``None`` when that is 0)."""
+        ``settings.output_bound`` times its width on each side (``None`` when that is 0; an
+        output whose targets are all equal is left unbounded)."""
         m = self.settings.output_bound
         if m <= 0 or self.Y is None:
             return None
         lo, hi = self.Y.amin(0), self.Y.amax(0)
-        w = (hi - lo) * m
+        w = torch.where(hi > lo, (hi - lo) * m, torch.inf)
         return (lo - w).to(self.dtype), (hi + w).to(self.dtype)
 
     def beyond_bounds(self, states: torch.Tensor, inputs: torch.Tensor) -> int:
