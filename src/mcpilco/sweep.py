@@ -400,13 +400,14 @@ def asked_seeds(out: str | Path) -> list[int]:
 def record_asked_seeds(out: Path, seeds: Iterable[int]) -> None:
     """Add ``seeds`` to ``seeds.json``, under a lock on ``SEEDS_JSON.lock`` so that sweep calls
     started together on one directory keep each other's seeds."""
+    new = set(seeds)  # once: ``seeds`` may be a one-pass iterator
     fd = os.open(out / f"{SEEDS_JSON}.lock", os.O_RDWR | os.O_CREAT, 0o644)
     try:
         if fcntl is not None:
             fcntl.flock(fd, fcntl.LOCK_EX)  # held for a read and a small write
-        asked = asked_seeds(out)
-        if not set(seeds) <= set(asked):
-            both = sorted(set(asked) | set(seeds))
+        asked = set(asked_seeds(out))
+        if not new <= asked:
+            both = sorted(asked | new)
             atomic_write_bytes(out / SEEDS_JSON, json.dumps({"seeds": both}).encode())
     finally:
         os.close(fd)
