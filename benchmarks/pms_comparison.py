@@ -8,9 +8,10 @@ simulated cart-pole at Ts = 1/30 s whose positions are measured with noise std 3
 velocities are estimated online; they differ only in the algorithm. Each runs through
 :func:`mcpilco.sweep.sweep` (one process and one torch thread per seed, one run directory per
 seed under ``--out``/runs/PRESET), so an interrupted comparison resumes where it stopped. The
-table (success rate per trial, seeds solved by each trial, median real cost) is written to
-``--out``/pms_comparison.md and the raw per-seed results to ``--out``/pms_comparison.json after
-each preset. ``--quick`` shrinks every setting (it checks the script, its numbers mean nothing).
+table (success rate per trial, seeds solved by each trial, median real and predicted cost) is
+written to ``--out``/pms_comparison.md and the raw per-seed results to
+``--out``/pms_comparison.json after each preset. ``--quick`` shrinks every setting (it checks
+the script, its numbers mean nothing).
 """
 
 from __future__ import annotations
@@ -20,10 +21,12 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+
 from common import commit, machine, seed_sweeps
 from mcpilco import config, report
-from mcpilco.runs import atomic_write_bytes
-from mcpilco.sweep import SeedResult, summarise, sweep
+from mcpilco.runs import atomic_write_bytes, read_jsonl
+from mcpilco.sweep import SeedResult, seed_dir, summarise, sweep
 
 HERE = Path(__file__).resolve().parent
 PRESETS = {"cartpole-pms-plain": "MC-PILCO", "cartpole-pms": "MC-PILCO4PMS"}
@@ -43,14 +46,38 @@ QUICK = {
 }
 
 
-def table(results: dict[str, list[SeedResult]]) -> str:
-    """Markdown: one row per trial, success rate and median cost of each algorithm."""
+def predicted(root: Path, results: list[SeedResult]) -> list[float]:
+    """Per trial, the median over the finished seeds of the cost their policy optimisation
+    ended with: what the particles predicted for the policy that then ran (NaN for the
+    exploration). Set against the real cost it shows how far each algorithm's model of the
+    closed loop is from the system's."""
+    rows = []
+    for r in results:
+        if r.status in ("done", "skipped"):
+            costs = [np.nan] * len(r.cost)
+            for m in read_jsonl(seed_dir(root, r.seed) / "metrics.jsonl"):
+                if m["phase"] == "policy" and m["trial"] < len(costs):
+                    costs[m["trial"]] = float(m["cost"])
+            rows.append(costs)
+    n = min((len(c) for c in rows), default=0)
+    return [float(np.median([c[k] for c in rows])) for k in range(n)] if rows else []
+
+
+def table(results: dict[str, list[SeedResult]], runs: dict[str, Path]) -> str:
+    """Markdown: one row per trial; per algorithm its success rate, the seeds solved by then,
+    the median real cost and the median predicted cost (:func:`predicted`)."""
     sums = {p: summarise(r) for p, r in results.items()}
+    pred = {p: predicted(runs[p], r) for p, r in results.items()}
     n = max((len(s["success_rate_per_trial"]) for s in sums.values()), default=0)
     head = ["trial"]
     for p in results:
         name = PRESETS[p]
-        head += [f"{name} success", f"{name} solved by", f"{name} median cost"]
+        head += [
+            f"{name} success",
+            f"{name} solved by",
+            f"{name} median cost",
+            f"{name} median predicted",
+        ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for k in range(n):
         cells = ["0 (explore)" if k == 0 else str(k)]
@@ -60,13 +87,15 @@ def table(results: dict[str, list[SeedResult]]) -> str:
                 seeds = s["seeds"]
                 ok = round(s["success_rate_per_trial"][k] * seeds)
                 solved = round(s["solved_by_trial_rate"][k] * seeds)
+                guess = pred[p][k] if k < len(pred[p]) else np.nan
                 cells += [
                     f"{ok}/{seeds}",
                     f"{solved}/{seeds}",
                     f"{s['median_cost_per_trial'][k]:.1f}",
+                    "-" if np.isnan(guess) else f"{guess:.1f}",
                 ]
             else:
-                cells += ["-", "-", "-"]
+                cells += ["-", "-", "-", "-"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -81,6 +110,7 @@ def paired(runs: dict[str, Path], seeds: int) -> list[str]:
 def write(
     out: Path,
     results: dict[str, list[SeedResult]],
+    runs: dict[str, Path],
     quick: bool,
     seconds: float,
     pairs: list[str] = (),
@@ -95,12 +125,14 @@ def write(
         f"online velocity filter order {cfg.measurement.velocity_filter_order} at "
         f"{cfg.measurement.velocity_cutoff_hz} Hz; offline filter order "
         f"{cfg.measurement.offline_order} at {cfg.measurement.offline_cutoff_hz} Hz. Success: "
-        "every sample of the last second within 0.1 rad and 0.1 m of the target (true state).",
+        "every sample of the last second within 0.1 rad and 0.1 m of the target (true state). "
+        "Predicted: the cost the policy optimisation ended with (its particles' mean), for the "
+        "policy that then ran; the real cost is that policy's on the system.",
         "",
     ]
     if quick:
         md += ["**QUICK SETTINGS: a check of the script only, not a result.**", ""]
-    md += [table(results), ""] + [f"- {line}" for line in pairs] + ([""] if pairs else [])
+    md += [table(results, runs), ""] + [f"- {line}" for line in pairs] + ([""] if pairs else [])
     atomic_write_bytes(out / "pms_comparison.md", "\n".join(md).encode())
     raw = {p: [r.to_dict() for r in res] for p, res in results.items()}
     atomic_write_bytes(out / "pms_comparison.json", json.dumps(raw, indent=1).encode())
@@ -124,7 +156,7 @@ def main() -> None:
             preset, args.seeds, runs[preset], overrides=over, workers=args.workers
         )
         pairs = paired(runs, args.seeds) if len(results) == len(PRESETS) else []
-        write(out, results, args.quick, time.perf_counter() - t0, pairs)
+        write(out, results, runs, args.quick, time.perf_counter() - t0, pairs)
     print((out / "pms_comparison.md").read_text())
 
 
