@@ -60,7 +60,7 @@ def predicted(root: Path, results: list[SeedResult]) -> list[float]:
                     costs[m["trial"]] = float(m["cost"])
             rows.append(costs)
     n = min((len(c) for c in rows), default=0)
-    return [float(np.median([c[k] for c in rows])) for k in range(n)] if rows else []
+    return [float(np.median([c[k] for c in rows])) for k in range(n)]
 
 
 def table(results: dict[str, list[SeedResult]], runs: dict[str, Path]) -> str:
@@ -126,8 +126,9 @@ def write(
         f"{cfg.measurement.velocity_cutoff_hz} Hz; offline filter order "
         f"{cfg.measurement.offline_order} at {cfg.measurement.offline_cutoff_hz} Hz. Success: "
         "every sample of the last second within 0.1 rad and 0.1 m of the target (true state). "
-        "Predicted: the cost the policy optimisation ended with (its particles' mean), for the "
-        "policy that then ran; the real cost is that policy's on the system.",
+        "Predicted: the particle-mean cost of the policy that then ran, as its optimisation "
+        "last measured it (at its last step, or at the best one when it restored that policy); "
+        "the real cost is that policy's on the system.",
         "",
     ]
     if quick:
