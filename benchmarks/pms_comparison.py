@@ -87,7 +87,7 @@ def table(results: dict[str, list[SeedResult]], runs: dict[str, Path]) -> str:
                 seeds = s["seeds"]
                 ok = round(s["success_rate_per_trial"][k] * seeds)
                 solved = round(s["solved_by_trial_rate"][k] * seeds)
-                guess = pred[p][k] if k < len(pred[p]) else np.nan
+                guess = pred[p][k]  # same seeds and trials as the summary
                 cells += [
                     f"{ok}/{seeds}",
                     f"{solved}/{seeds}",
