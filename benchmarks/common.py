@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import subprocess
 import time
+from collections import Counter
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -44,6 +45,24 @@ def seed_sweeps(dirs: dict[str, Path], seeds: Iterable[int]) -> list[report.Swee
         sw.runs = [r for r in sw.runs if r.name in names]
         sweeps.append(sw)
     return sweeps
+
+
+def trial_seconds(run_path: Path) -> list[float]:
+    """Wall time per trial of one run: exploration for trial 0, else model + policy + execute."""
+    out: dict[int, float] = {}
+    for m in RunDir.open(run_path).metrics():
+        out[int(m["trial"])] = out.get(int(m["trial"]), 0.0) + float(m["seconds"])
+    return [out[k] for k in sorted(out)]
+
+
+def hosts(sweep: report.Sweep) -> str:
+    """Where the phases of a sweep's runs were computed: each host with its number of runs
+    (a run resumed elsewhere counts for both)."""
+    count: Counter[str] = Counter()
+    for r in sweep.runs:
+        rows = RunDir.open(r.path).metrics()
+        count.update({m.get("host", "not recorded") for m in rows if m["phase"] != "explore"})
+    return "; ".join(f"{h} ({n} runs)" for h, n in sorted(count.items()))
 
 
 def gemm_rate(dtype: torch.dtype, n: int = 512, repeats: int = 20) -> float:

@@ -27,16 +27,15 @@ from __future__ import annotations
 
 import argparse
 import io
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from common import commit, machine, seed_sweeps
+from common import commit, hosts, machine, seed_sweeps, trial_seconds
 from mcpilco import report
 from mcpilco.cli import _overrides
 from mcpilco.config import _merge
-from mcpilco.runs import RunDir, atomic_write_bytes
+from mcpilco.runs import atomic_write_bytes
 from mcpilco.sweep import sweep
 
 HERE = Path(__file__).resolve().parent
@@ -53,24 +52,6 @@ QUICK = {
     "pilco": {"iterations": 3},
     "blackdrops": {"max_evals": 60, "particles": 5, "restarts": 0},
 }
-
-
-def trial_seconds(run_path: Path) -> list[float]:
-    """Wall time per trial of one run: exploration for trial 0, else model + policy + execute."""
-    out: dict[int, float] = {}
-    for m in RunDir.open(run_path).metrics():
-        out[int(m["trial"])] = out.get(int(m["trial"]), 0.0) + float(m["seconds"])
-    return [out[k] for k in sorted(out)]
-
-
-def hosts(sweep: report.Sweep) -> str:
-    """Where the phases of a sweep's runs were computed: each host with its number of runs
-    (a run resumed elsewhere counts for both)."""
-    count: Counter[str] = Counter()
-    for r in sweep.runs:
-        rows = RunDir.open(r.path).metrics()
-        count.update({m.get("host", "not recorded") for m in rows if m["phase"] != "explore"})
-    return "; ".join(f"{h} ({n} runs)" for h, n in sorted(count.items()))
 
 
 def figure(sweeps: list[report.Sweep], rows: list[dict]) -> bytes:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import commit, machine, seed_sweeps
+from common import commit, hosts, machine, seed_sweeps, trial_seconds
 from mcpilco import config, report
 from mcpilco.runs import atomic_write_bytes, read_jsonl
 from mcpilco.sweep import SeedResult, seed_dir, summarise, sweep
@@ -100,11 +100,23 @@ def table(results: dict[str, list[SeedResult]], runs: dict[str, Path]) -> str:
     return "\n".join(lines)
 
 
-def paired(runs: dict[str, Path], seeds: int) -> list[str]:
-    """MC-PILCO4PMS against plain MC-PILCO seed by seed (:func:`mcpilco.report.paired_with_first`)
-    over the seeds finished in both so far."""
-    sweeps = seed_sweeps({PRESETS[p]: path for p, path in runs.items()}, range(seeds))
-    return report.paired_lines(report.paired_with_first(sweeps)) if sweeps else []
+def notes(runs: dict[str, Path], seeds: int) -> list[str]:
+    """Per algorithm the wall time of a finished run and the hosts its phases ran on; with both
+    algorithms there, MC-PILCO4PMS against plain MC-PILCO seed by seed
+    (:func:`mcpilco.report.paired_with_first`) over the seeds finished in both so far."""
+    sweeps = seed_sweeps({PRESETS[p]: path for p, path in runs.items()}, range(seeds)) or []
+    lines = []
+    for sw in sweeps:
+        done = [sum(trial_seconds(r.path)) / 3600 for r in sw.runs if r.finished]
+        if done:
+            lines.append(
+                f"{sw.label}: a finished run took {np.median(done):.1f} h (median; "
+                f"{min(done):.1f}-{max(done):.1f} h over {len(done)} runs) on one core; hosts, "
+                f"runs per host: {hosts(sw)}"
+            )
+    if len(sweeps) == len(PRESETS):
+        lines += report.paired_lines(report.paired_with_first(sweeps))
+    return lines
 
 
 def write(
@@ -113,13 +125,15 @@ def write(
     runs: dict[str, Path],
     quick: bool,
     seconds: float,
-    pairs: list[str] = (),
+    lines: list[str] = (),
 ) -> None:
     cfg = config.load("cartpole-pms", QUICK if quick else None)
     md = [
         "# Plain MC-PILCO against MC-PILCO4PMS, cart-pole measured through positions only",
         "",
-        f"Commit {commit()}, {machine()}, one torch thread per seed, {seconds / 60:.0f} min.",
+        f"Report written at commit {commit()} on {machine()} ({seconds / 60:.0f} min for this "
+        "call); one process and one torch thread per seed (the hosts of the runs are listed "
+        "below the table).",
         f"System: Ts = {cfg.system.dt:.4g} s, {cfg.episode_steps} steps per trial, measured "
         f"{cfg.measurement.measured} with noise std {cfg.measurement.position_noise_std}; "
         f"online velocity filter order {cfg.measurement.velocity_filter_order} at "
@@ -133,7 +147,7 @@ def write(
     ]
     if quick:
         md += ["**QUICK SETTINGS: a check of the script only, not a result.**", ""]
-    md += [table(results, runs), ""] + [f"- {line}" for line in pairs] + ([""] if pairs else [])
+    md += [table(results, runs), ""] + [f"- {line}" for line in lines] + ([""] if lines else [])
     atomic_write_bytes(out / "pms_comparison.md", "\n".join(md).encode())
     raw = {p: [r.to_dict() for r in res] for p, res in results.items()}
     atomic_write_bytes(out / "pms_comparison.json", json.dumps(raw, indent=1).encode())
@@ -156,8 +170,7 @@ def main() -> None:
         results[preset] = sweep(
             preset, args.seeds, runs[preset], overrides=over, workers=args.workers
         )
-        pairs = paired(runs, args.seeds) if len(results) == len(PRESETS) else []
-        write(out, results, runs, args.quick, time.perf_counter() - t0, pairs)
+        write(out, results, runs, args.quick, time.perf_counter() - t0, notes(runs, args.seeds))
     print((out / "pms_comparison.md").read_text())
 
 
