@@ -100,9 +100,9 @@ def table(results: dict[str, list[SeedResult]], runs: dict[str, Path]) -> str:
     return "\n".join(lines)
 
 
-def notes(runs: dict[str, Path], seeds: int) -> list[str]:
-    """Per algorithm the wall time of a finished run and the hosts its phases ran on; with both
-    algorithms there, MC-PILCO4PMS against plain MC-PILCO seed by seed
+def notes(runs: dict[str, Path], seeds: int, pair: bool) -> list[str]:
+    """Per algorithm the wall time of a finished run and the hosts its phases ran on; with
+    ``pair``, MC-PILCO4PMS against plain MC-PILCO seed by seed
     (:func:`mcpilco.report.paired_with_first`) over the seeds finished in both so far."""
     sweeps = seed_sweeps({PRESETS[p]: path for p, path in runs.items()}, range(seeds)) or []
     lines = []
@@ -114,7 +114,7 @@ def notes(runs: dict[str, Path], seeds: int) -> list[str]:
                 f"{min(done):.1f}-{max(done):.1f} h over {len(done)} runs) on one core; hosts, "
                 f"runs per host: {hosts(sw)}"
             )
-    if len(sweeps) == len(PRESETS):
+    if pair and sweeps:
         lines += report.paired_lines(report.paired_with_first(sweeps))
     return lines
 
@@ -170,7 +170,8 @@ def main() -> None:
         results[preset] = sweep(
             preset, args.seeds, runs[preset], overrides=over, workers=args.workers
         )
-        write(out, results, runs, args.quick, time.perf_counter() - t0, notes(runs, args.seeds))
+        lines = notes(runs, args.seeds, pair=len(results) == len(PRESETS))
+        write(out, results, runs, args.quick, time.perf_counter() - t0, lines)
     print((out / "pms_comparison.md").read_text())
 
 
