@@ -176,7 +176,14 @@ def test_float32_rollouts_use_the_float64_fit():
     mean64, var64 = m64.predict(x, u)
     mean32, var32 = m32.predict(x.float(), u.float())
     assert mean32.dtype == torch.float32 and (var32 > 0).all()
-    torch.testing.assert_close(mean32.double(), mean64, rtol=1e-4, atol=1e-4)
+    # The mean is a sum of k(x, x_i) alpha_i with cancellation: float32 rounding errs by a few
+    # tens of eps32 times sum |k alpha_i| (about 22 here, 1e-4 of an output range of 0.3).
+    # Allow 200; a float32 fit, a different subset or a stale cache would miss by far more.
+    post = m64.posterior
+    terms = post._cross(m64.gp_inputs(x, u)).abs() @ post.alpha.abs().unsqueeze(-1)
+    bound = 200 * torch.finfo(torch.float32).eps * terms.squeeze(-1).T * post.y_std
+    err = (mean32.double() - mean64).abs()
+    assert (err <= bound).all(), (err / bound).max()
     torch.testing.assert_close(var32.double(), var64, rtol=1e-2, atol=1e-6)
 
 
