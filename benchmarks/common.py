@@ -1,5 +1,5 @@
 """Shared set-up for the benchmarks: a preset's model with a chosen number of kept points, the
-sweeps of a comparison restricted to its seeds."""
+sweeps of a comparison restricted to its seeds (from sweep folders or study records)."""
 
 from __future__ import annotations
 
@@ -33,8 +33,8 @@ def commit() -> str:
 
 
 def seed_sweeps(dirs: dict[str, Path], seeds: Iterable[int]) -> list[report.Sweep] | None:
-    """The sweeps in ``dirs`` (label: folder) with only the runs of ``seeds``; None while a
-    folder is missing or holds no runs."""
+    """The sweeps in ``dirs`` (label: sweep folder or record file) with only the runs of
+    ``seeds``; None while a folder is missing or holds no runs."""
     names = {seed_dir(Path(), s).name for s in seeds}
     sweeps = []
     for label, path in dirs.items():
@@ -47,22 +47,27 @@ def seed_sweeps(dirs: dict[str, Path], seeds: Iterable[int]) -> list[report.Swee
     return sweeps
 
 
-def trial_seconds(run_path: Path) -> list[float]:
-    """Wall time per trial of one run: exploration for trial 0, else model + policy + execute."""
-    out: dict[int, float] = {}
-    for m in RunDir.open(run_path).metrics():
-        out[int(m["trial"])] = out.get(int(m["trial"]), 0.0) + float(m["seconds"])
-    return [out[k] for k in sorted(out)]
-
-
 def hosts(sweep: report.Sweep) -> str:
     """Where the phases of a sweep's runs were computed: each host with its number of runs
     (a run resumed elsewhere counts for both)."""
     count: Counter[str] = Counter()
     for r in sweep.runs:
-        rows = RunDir.open(r.path).metrics()
-        count.update({m.get("host", "not recorded") for m in rows if m["phase"] != "explore"})
+        count.update({m.get("host", "not recorded") for m in r.rows if m["phase"] != "explore"})
     return "; ".join(f"{h} ({n} runs)" for h, n in sorted(count.items()))
+
+
+def git_commit_of(path: Path) -> str | None:
+    """The commit that last changed ``path/metrics.jsonl`` in git (None: not committed)."""
+    try:
+        out = subprocess.check_output(
+            ["git", "log", "-1", "--format=%h", "--", "metrics.jsonl"],
+            cwd=path,
+            text=True,
+            stderr=subprocess.DEVNULL,
+        ).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return out or None
 
 
 def gemm_rate(dtype: torch.dtype, n: int = 512, repeats: int = 20) -> float:

@@ -19,6 +19,10 @@ phases; the exploration for trial 0), and ``OUT/NAME.png`` the cost curves
 (:func:`mcpilco.report.cost_figure`) beside the success curves
 (:func:`mcpilco.report.success_figure`).
 
+``--records DIR`` redraws both files from the study records ``DIR/PRESET.jsonl`` (see
+:mod:`mcpilco.record`) instead of running: the committed reports come from
+``benchmarks/results/records``.
+
 ``--quick`` runs 2 seeds of a tiny setting (1 trial, short optimisation, few particles) into
 ``benchmarks/results/NAME_quick`` (runs under its ``runs``); its numbers mean nothing.
 """
@@ -31,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import commit, hosts, machine, seed_sweeps, trial_seconds
+from common import commit, hosts, machine, seed_sweeps
 from mcpilco import report
 from mcpilco.cli import _overrides
 from mcpilco.config import _merge
@@ -97,7 +101,7 @@ def markdown(
         "|---|---|---|---|---|---|---|",
     ]
     for sw in sweeps:
-        secs = [trial_seconds(r.path) for r in sw.runs]
+        secs = [r.trial_seconds() for r in sw.runs]
         for row in (r for r in rows if r["sweep"] == sw.label):
             k = row["trial"]
             c = np.array([r.cost[k] for r in sw.runs if len(r.cost) > k])
@@ -132,6 +136,12 @@ def main() -> None:
     ap.add_argument("--presets", nargs="+", default=PRESETS, help="presets to compare")
     ap.add_argument("--name", default="comparison", help="stem of the output files")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    ap.add_argument(
+        "--records",
+        metavar="DIR",
+        help="redraw from the study records DIR/PRESET.jsonl (runs nothing); e.g. "
+        "benchmarks/results/records",
+    )
     args = ap.parse_args()
     if args.quick:
         args.seeds = min(args.seeds, 2)
@@ -147,12 +157,16 @@ def main() -> None:
             r = info["result"]
             print(f"  seed {r.seed}: {r.status}, cost {np.round(r.cost, 1).tolist()}", flush=True)
 
-    for preset in args.presets:
-        print(f"{preset}: {len(seeds)} seeds", flush=True)
-        sweep(preset, seeds, runs / preset, overrides, workers=args.workers, events=events)
-    sweeps = seed_sweeps({p: runs / p for p in args.presets}, seeds)
+    if args.records:
+        sources = {p: Path(args.records) / f"{p}.jsonl" for p in args.presets}
+    else:
+        for preset in args.presets:
+            print(f"{preset}: {len(seeds)} seeds", flush=True)
+            sweep(preset, seeds, runs / preset, overrides, workers=args.workers, events=events)
+        sources = {p: runs / p for p in args.presets}
+    sweeps = seed_sweeps(sources, seeds)
     if sweeps is None:
-        raise SystemExit(f"{runs}: a preset's sweep folder holds no runs")
+        raise SystemExit(f"{args.records or runs}: a preset's sweep folder or record is missing")
     rows = report.table_rows(sweeps)
     out.mkdir(parents=True, exist_ok=True)
     md = markdown(sweeps, rows, seeds, args.quick, args.name)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import commit, hosts, machine, seed_sweeps, trial_seconds
+from common import commit, hosts, machine, seed_sweeps
 from mcpilco import config, report
 from mcpilco.runs import atomic_write_bytes, read_jsonl
 from mcpilco.sweep import SeedResult, seed_dir, summarise, sweep
@@ -107,7 +107,7 @@ def notes(runs: dict[str, Path], seeds: int, pair: bool) -> list[str]:
     sweeps = seed_sweeps({PRESETS[p]: path for p, path in runs.items()}, range(seeds)) or []
     lines = []
     for sw in sweeps:
-        done = [sum(trial_seconds(r.path)) / 3600 for r in sw.runs if r.finished]
+        done = [sum(r.trial_seconds()) / 3600 for r in sw.runs if r.finished]
         if done:
             lines.append(
                 f"{sw.label}: a finished run took {np.median(done):.1f} h (median; "

@@ -380,6 +380,28 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_record(args: argparse.Namespace) -> int:
+    from mcpilco.record import load_sweep, write_record
+
+    dirs = [Path(d) for d in args.dirs]
+    labels = args.label or [d.name or str(d) for d in dirs]
+    if len(labels) != len(dirs):
+        raise ValueError(f"--label: {len(labels)} labels for {len(dirs)} folders")
+    if len(set(labels)) < len(labels):
+        raise ValueError("--label: two sweeps share a label; name them with --label")
+    for d in dirs:
+        if d.is_file():
+            raise ValueError(f"{d}: a record reads run or sweep folders, not files")
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise FileExistsError(f"{out}: exists; give --force to replace it")
+    sweeps = [load_sweep(d, lab) for d, lab in zip(dirs, labels)]
+    write_record(sweeps, out)
+    runs = sum(len(sw.runs) for sw in sweeps)
+    print(f"{out}: {len(sweeps)} sweep{'s' * (len(sweeps) != 1)}, {runs} runs")
+    return 0
+
+
 def _clock(seconds: float) -> str:
     s = round(seconds)
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
@@ -626,8 +648,28 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
     w.set_defaults(func=cmd_sweep)
 
-    rp = sub.add_parser("report", help="figures, tables and an HTML page from sweep directories")
-    rp.add_argument("dirs", nargs="+", metavar="DIR", help="sweep directories (seed_*/ runs)")
+    rc = sub.add_parser(
+        "record",
+        help="a compact study record (JSON lines) of sweep or run directories",
+        description="Per run and trial: real and predicted cost, success, optimisation steps and "
+        "stop reason, phase seconds, kept points, hosts, code version and config hash. "
+        "'mcpilco report' reads records like sweep directories. See docs/experiments.md.",
+    )
+    rc.add_argument("dirs", nargs="+", metavar="DIR", help="sweep (seed_*/ runs) or run folders")
+    rc.add_argument("-o", "--out", required=True, help="record file to write (.jsonl)")
+    rc.add_argument("--label", nargs="+", help="one label per folder (default: folder names)")
+    rc.add_argument("--force", action="store_true", help="replace an existing record file")
+    rc.set_defaults(func=cmd_record)
+
+    rp = sub.add_parser(
+        "report", help="figures, tables and an HTML page from sweep directories or records"
+    )
+    rp.add_argument(
+        "dirs",
+        nargs="+",
+        metavar="SOURCE",
+        help="sweep directories (seed_*/ runs) or study records (mcpilco record)",
+    )
     rp.add_argument("--out", required=True, help="output folder")
     rp.add_argument(
         "--finished",

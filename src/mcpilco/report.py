@@ -1,7 +1,9 @@
-"""Figures, tables and one HTML page from sweep directories (reads only; never re-runs).
+"""Figures, tables and one HTML page from sweep directories or study records (reads only;
+never re-runs).
 
 A sweep directory holds one run directory per seed (``seed_000/`` ...; any sub-folder with a
-``config.toml`` counts). Per sweep and trial (trial 0 is the exploration) the report gives the
+``config.toml`` counts); a study record (:mod:`mcpilco.record`) holds what those runs did, one
+or several sweeps to a file. Per sweep and trial (trial 0 is the exploration) the report gives the
 success rate and the median real cumulative cost over runs, each with a 95 % percentile
 bootstrap confidence interval: :data:`BOOTSTRAP_SAMPLES` resamples of the runs, drawn from a fresh
 ``numpy.random.default_rng(BOOTSTRAP_SEED)`` for every table cell, so a report is reproducible.
@@ -17,7 +19,6 @@ from __future__ import annotations
 
 import base64
 import csv
-import dataclasses
 import html
 import io
 import json
@@ -27,90 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from mcpilco import config
-from mcpilco.runs import atomic_write_bytes, read_jsonl
+from mcpilco.record import RunRecord, Sweep, load_sweep, read_record
+from mcpilco.runs import atomic_write_bytes
+
+__all__ = ["RunRecord", "Sweep", "load_sweep", "load_sweeps", "table_rows", "write_report"]
 
 BOOTSTRAP_SEED = 0
 BOOTSTRAP_SAMPLES = 2000
 LEVEL = 0.95
-
-
-@dataclasses.dataclass
-class RunRecord:
-    """One run of a sweep: real cost and success per finished trial (index = trial)."""
-
-    name: str
-    path: Path
-    cost: list[float]
-    success: list[bool]
-    error: str | None = None
-    planned: int | None = None  # real trials of its config (exploration included)
-
-    @property
-    def finished(self) -> bool:
-        """Whether every planned real trial has been run."""
-        return self.planned is not None and len(self.cost) >= self.planned
-
-    @property
-    def first_success(self) -> int | None:
-        """The first trial whose real trajectory succeeded (None: none so far)."""
-        return next((k for k, ok in enumerate(self.success) if ok), None)
-
-
-@dataclasses.dataclass
-class Sweep:
-    label: str
-    path: Path
-    runs: list[RunRecord]
-
-    @property
-    def trials(self) -> int:
-        return max((len(r.cost) for r in self.runs), default=0)
-
-
-def load_run(path: Path) -> RunRecord:
-    rows = read_jsonl(path / "metrics.jsonl")
-    real = sorted(
-        (m for m in rows if m["phase"] in ("explore", "execute")), key=lambda m: m["trial"]
-    )
-    cost, success = [], []
-    for k, m in enumerate(real):
-        if int(m["trial"]) != k:  # keep only the unbroken prefix 0 .. k
-            break
-        cost.append(float(m["cost"]))
-        success.append(bool(m.get("success")))
-    err = path / "error.txt"
-    error = err.read_text().strip().splitlines()[-1] if err.is_file() else None
-    try:
-        cfg = config.load(path / "config.toml")
-        planned = cfg.exploration_trials + cfg.trials
-    except (OSError, ValueError):
-        planned = None
-    return RunRecord(path.name, path, cost, success, error, planned)
-
-
-def load_sweep(path: Path, label: str | None = None, finished_only: bool = False) -> Sweep:
-    """Read every run directory under ``path`` (with ``finished_only``, only the runs that have
-    run every planned trial).
-
-    Raises:
-        FileNotFoundError: ``path`` is not a folder.
-        ValueError: it holds no run directories (no finished ones, with ``finished_only``).
-    """
-    path = Path(path)
-    if not path.is_dir():
-        raise FileNotFoundError(f"{path}: no such sweep directory")
-    runs = [load_run(p.parent) for p in sorted(path.glob("*/config.toml"))]
-    if not runs:
-        raise ValueError(
-            f"{path}: holds no runs (expected run directories such as {path}/seed_000 with a "
-            "config.toml; create them with 'mcpilco sweep')"
-        )
-    if finished_only:
-        runs = [r for r in runs if r.finished]
-        if not runs:
-            raise ValueError(f"{path}: holds no finished runs yet")
-    return Sweep(label or path.name, path, runs)
 
 
 def bootstrap_ci(
@@ -410,16 +335,38 @@ def _img(data: bytes, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{b64}">'
 
 
+def load_sweeps(sources: Sequence[Path], finished_only: bool = False) -> list[Sweep]:
+    """The sweeps of ``sources``: sweep folders (labelled by their names, or their paths when
+    names repeat) and record files (every sweep they hold, under its recorded label)."""
+    folders = [Path(d) for d in sources if not Path(d).is_file()]
+    names = [d.name or str(d) for d in folders]
+    unique = len(set(names)) == len(names)
+    sweeps: list[Sweep] = []
+    for src in map(Path, sources):
+        if src.is_file():
+            for sw in read_record(src):
+                if finished_only:
+                    sw.runs = [r for r in sw.runs if r.finished]
+                    if not sw.runs:
+                        raise ValueError(f"{src}: sweep '{sw.label}' holds no finished runs yet")
+                sweeps.append(sw)
+        else:
+            sweeps.append(
+                load_sweep(src, (src.name or str(src)) if unique else str(src), finished_only)
+            )
+    labels = [sw.label for sw in sweeps]
+    if len(set(labels)) < len(labels):
+        raise ValueError(f"two sweeps share a label: {', '.join(labels)}")
+    return sweeps
+
+
 def write_report(dirs: Sequence[Path], out: Path, finished_only: bool = False) -> list[Path]:
     """Write figures, tables and ``report.html`` for the sweeps in ``dirs`` into ``out``
     (``finished_only``: of the runs that have run every planned trial).
 
     Returns the paths written. Raises ValueError when a folder holds no (finished) runs.
     """
-    labels = [Path(d).name or str(d) for d in dirs]
-    if len(set(labels)) < len(labels):
-        labels = [str(d) for d in dirs]
-    sweeps = [load_sweep(Path(d), lab, finished_only) for d, lab in zip(dirs, labels)]
+    sweeps = load_sweeps(dirs, finished_only)
     rows = table_rows(sweeps)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -440,3 +440,33 @@ def host_description(threads: bool = True) -> str:
         n = torch.get_num_threads()
         out += f", {n} thread{'s' if n != 1 else ''}"
     return out
+
+
+@functools.cache
+def code_version() -> str:
+    """The code that computes: ``"mcpilco 0.1.0"``, with the git commit when the package is
+    imported from a git checkout (``"mcpilco 0.1.0, git 1a2b3c4"``, ``+dirty`` with uncommitted
+    changes to tracked files). Every phase row of a run carries it as ``code``, so a study record
+    can say which code made each result."""
+    import subprocess
+
+    from mcpilco import __version__
+
+    out = f"mcpilco {__version__}"
+    here = Path(__file__).resolve().parent
+    try:
+        git = ["git", "-C", str(here)]
+        rev = subprocess.run(
+            [*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10
+        )
+        if rev.returncode == 0 and rev.stdout.strip():
+            dirty = subprocess.run(
+                [*git, "status", "--porcelain", "--untracked-files=no", "--", str(here)],
+                capture_output=True,
+                text=True,
+                timeout=10,
+            )
+            out += f", git {rev.stdout.strip()}" + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return out

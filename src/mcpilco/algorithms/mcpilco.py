@@ -30,7 +30,7 @@ from mcpilco.policies.exploration import make_exploration
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.recovery import ModelFitError, OptimisationError, counting, note
 from mcpilco.rollout import rollout
-from mcpilco.runs import CHECKPOINT, RunDir, host_description
+from mcpilco.runs import CHECKPOINT, RunDir, code_version, host_description
 from mcpilco.systems import build_system, success_fn
 from mcpilco.systems.base import System, Trajectory
 
@@ -260,7 +260,7 @@ class MCPILCO:
         return time.perf_counter()
 
     def _finish(self, row: dict[str, Any]) -> None:
-        row = {**row, "host": host_description()}
+        row = {**row, "host": host_description(), "code": code_version()}
         self.run_dir.finish_phase(row)
         self.events("phase_end", row)
 
