@@ -26,7 +26,7 @@ TINY = {
     "episode_steps": 40,
     "model": {"fit_iterations": 120, "fit_lr": 0.05},
     "policy": {"num_basis": 10},
-    "optim": {"particles": 50, "particles_saved": 5},
+    "optim": {"particles": 50, "particles_saved": 5, "save_trace": True},
     "pilco": {"iterations": 6},
     "blackdrops": {"max_evals": 300, "particles": 10, "restarts": 0},
 }

@@ -42,7 +42,7 @@ PHASE_FILES = {
     "explore": ("data.npz",),
     "execute": ("data.npz",),
     "model": ("model.pt",),
-    "policy": ("particles.npz", "optim.jsonl", "policy.pt"),
+    "policy": ("particles.npz", "policy.pt"),  # optim.jsonl only with optim.save_trace
 }
 
 
@@ -207,7 +207,7 @@ def test_reference_run_is_valid_and_write_count_matches(setup):
     _, _, ref, _ = setup
     assert_valid(ref)
     n = count_writes(setup)
-    assert n == 35  # 12 files, 12 checksum records, 7 metrics lines, 4 figures
+    assert n == 30  # 10 files, 10 checksum records, 7 metrics lines, 3 figures (no trace)
     # The last write exists, one more does not.
     base, cfg_file, _, _ = setup
     rc = _cli(

@@ -25,6 +25,7 @@ SMALL = {
         "n_s": 20,
         "lr": 0.02,
         "particles_saved": 5,
+        "save_trace": True,
     },
 }
 

@@ -83,3 +83,26 @@ def test_a_second_writer_is_refused_and_a_killed_writer_frees_the_run(tmp_path):
         pass
     with run.lock():  # and the lock is free again after a with block
         pass
+
+
+@pytest.mark.parametrize("save_trace", [False, True])
+def test_lean_run_directory(tmp_path, save_trace):
+    """A finished run keeps what resume, eval, export, report and animate read: the trace only
+    on request, the saved particles in float32, every npz compressed."""
+    from conftest import TINY
+    from mcpilco import config
+    from mcpilco.algorithms.mcpilco import MCPILCO
+
+    cfg = config.load("pendulum", config._merge(TINY, {"optim": {"save_trace": save_trace}}))
+    run = RunDir.create(tmp_path / "r", config.to_toml(cfg))
+    MCPILCO(cfg, run).run()
+    for k in (1, 2):
+        td = run.path / f"trial_{k:03d}"
+        assert (td / "optim.jsonl").is_file() == save_trace
+        p = run.read_npz(f"trial_{k:03d}/particles.npz")
+        assert p["states"].dtype == np.float32 and p["inputs"].dtype == np.float32
+        assert p["states"].shape[1] == TINY["optim"]["particles_saved"]
+    with np.load(run.path / "trial_001/data.npz") as z:
+        assert z.zip.infolist()[0].compress_type != 0  # deflated
+    rows = [m for m in run.metrics() if m["phase"] == "policy"]
+    assert all(m["steps"] > 0 and m["code"].startswith("mcpilco ") for m in rows)

@@ -122,6 +122,9 @@ class OptimConfig:
     ``restore_best``: when the mean cost of the last ``n_s // 4`` steps exceeds that of the best
     such window by more than this fraction, the policy of the best window is returned instead
     of the last one (0: off, the paper's behaviour).
+    ``save_trace``: also write the per-step trace (``trial_KKK/optim.jsonl``: step, cost,
+    learning rate, dropout, monitoring signal); off by default, which keeps a finished run
+    small (the policy phase's metrics line has its steps, last cost and stop reason).
     """
 
     particles: int = 400
@@ -141,6 +144,7 @@ class OptimConfig:
     grad_clip: float = 0.0
     floor_stop_tol: float = 0.0
     restore_best: float = 0.1
+    save_trace: bool = False
 
 
 @dataclass

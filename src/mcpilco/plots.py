@@ -65,11 +65,12 @@ def save_run_figures(run_dir: Path) -> list[Path]:
         plt.close(fig)
 
     policy_trials = sorted(r["trial"] for r in metrics if r["phase"] == "policy")
-    if policy_trials:
-        fig, ax = plt.subplots(figsize=(6, 3.2))
-        for k in policy_trials:
-            from mcpilco.runs import read_jsonl
+    traced = [k for k in policy_trials if (run.path / f"trial_{k:03d}/optim.jsonl").is_file()]
+    if traced:  # traces are written with optim.save_trace only
+        from mcpilco.runs import read_jsonl
 
+        fig, ax = plt.subplots(figsize=(6, 3.2))
+        for k in traced:
             trace = read_jsonl(run.path / f"trial_{k:03d}/optim.jsonl")
             ax.plot([e["cost"] for e in trace], label=f"trial {k}", lw=1)
         ax.set_xlabel("optimisation step")

@@ -9,10 +9,11 @@ Layout::
         model.pt           GP hyper-parameters, data and kept points (trials >= 1)
         policy.pt          policy parameters used to collect this trial's data
         policy.npz         the same policy in the numpy deployment form
-        optim.jsonl        optimisation trace (step, cost, lr, dropout, signal)
+        optim.jsonl        optimisation trace (step, cost, lr, dropout, signal); only with
+                           optim.save_trace = true
         optim_state.pt     while the policy phase runs: its checkpoint (see mcpilco.optimize),
                            written every minute, removed when the phase finishes
-        particles.npz      a subsample of predicted particle trajectories
+        particles.npz      a subsample of predicted particle trajectories (float32)
       metrics.jsonl        one line per finished phase
       checksums.json       SHA-256 of every file written, recorded when written
       .lock                held (flock) by the process writing the run; no content to trust
@@ -276,7 +277,7 @@ class RunDir:
 
     def write_npz(self, rel: str, **arrays: np.ndarray) -> Path:
         buf = io.BytesIO()
-        np.savez(buf, **arrays)
+        np.savez_compressed(buf, **arrays)
         return self.write_bytes(rel, buf.getvalue())
 
     def write_torch(self, rel: str, obj: Any) -> Path:

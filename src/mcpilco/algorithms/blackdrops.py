@@ -284,16 +284,11 @@ class BlackDrops(MCPILCO):
         log.info("trial %d: CMA-ES candidates' validation costs %s", trial, vals.round(3))
         load_vector(self.policy, torch.as_tensor(candidates[best]) * scale)
         self.policy.eval()
-        td = f"trial_{trial:03d}"
         with torch.no_grad():
             oc = self.cfg.optim
             x0 = self.initial.sample(oc.particles_saved, g, dtype=self.dtype, device=self.device)
             states, inputs = self.particle_rollout(self.model, self.policy, x0, horizon, g)
-        self.run_dir.write_npz(
-            f"{td}/particles.npz", states=states.cpu().numpy(), inputs=inputs.cpu().numpy()
-        )
-        self.run_dir.write_jsonl(f"{td}/optim.jsonl", res.trace)
-        self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
+        self._write_policy_files(trial, res.trace, states=states, inputs=inputs)
         self._finish(
             {
                 "trial": trial,

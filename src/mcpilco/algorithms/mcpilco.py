@@ -254,6 +254,19 @@ class MCPILCO:
         self.run_dir.clear_progress()
         return self.run_dir.metrics()
 
+    def _write_policy_files(
+        self, trial: int, trace: list[dict[str, Any]], **particles: torch.Tensor
+    ) -> None:
+        """The files of a finished policy phase but its metrics line: the saved particles
+        (``particles.npz``, float32: what the plots and reports need), the trace (only with
+        ``optim.save_trace``) and ``policy.pt``."""
+        td = f"trial_{trial:03d}"
+        arrays = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in particles.items()}
+        self.run_dir.write_npz(f"{td}/particles.npz", **arrays)
+        if self.cfg.optim.save_trace:
+            self.run_dir.write_jsonl(f"{td}/optim.jsonl", trace)
+        self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
+
     def _start(self, trial: int, phase: str) -> float:
         self.events("phase_start", {"trial": trial, "phase": phase})
         log.info("trial %d: %s", trial, phase)
@@ -465,11 +478,7 @@ class MCPILCO:
             states, inputs = self.particle_rollout(
                 self.model, self.policy, x0, self.cfg.episode_steps, g
             )
-        self.run_dir.write_npz(
-            f"{td}/particles.npz", states=states.cpu().numpy(), inputs=inputs.cpu().numpy()
-        )
-        self.run_dir.write_jsonl(f"{td}/optim.jsonl", res.trace)
-        self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
+        self._write_policy_files(trial, res.trace, states=states, inputs=inputs)
         last = res.trace[-1]["cost"] if res.trace else None
         resumed = {} if resume is None else {"resumed_at_step": len(resume["trace"])}
         before = 0.0 if resume is None else float(resume["seconds"])  # up to the checkpoint

@@ -205,7 +205,6 @@ class PILCO(MCPILCO):
             )
         self.policy.load_state_dict(best_state)
         self.policy.eval()
-        td = f"trial_{trial:03d}"
         oc = self.cfg.optim
         with torch.no_grad():
             m0, s0 = initial_moments(self.initial, self.dtype, str(self.device))
@@ -214,15 +213,7 @@ class PILCO(MCPILCO):
             states, inputs = self.particle_rollout(
                 self.model, self.policy, x0, self.cfg.episode_steps, g
             )
-        self.run_dir.write_npz(
-            f"{td}/particles.npz",
-            states=states.cpu().numpy(),
-            inputs=inputs.cpu().numpy(),
-            mean=ms.cpu().numpy(),
-            cov=ss.cpu().numpy(),
-        )
-        self.run_dir.write_jsonl(f"{td}/optim.jsonl", trace)
-        self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
+        self._write_policy_files(trial, trace, states=states, inputs=inputs, mean=ms, cov=ss)
         self._finish(
             {
                 "trial": trial,
