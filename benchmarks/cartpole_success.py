@@ -9,9 +9,10 @@ interrupted benchmark resumes where it stopped. After every finished seed the re
 seeds: per seed the success flag and real cumulative cost of every trial (trial 0 is the
 exploration), the summed phase times, the time of each phase, optimisation steps and kept points.
 
-    python benchmarks/cartpole_success.py --collect DIR [DIR ...]
+    python benchmarks/cartpole_success.py --collect SOURCE [SOURCE ...]
 
-runs nothing: it gathers the finished seeds of the given sweep directories (for example sweeps
+runs nothing: it gathers the finished seeds of the given sweep directories or study records
+(``benchmarks/results/records/PRESET.jsonl``; for example sweeps
 of the same preset made by different versions of the code) into the results file, each record
 naming the directory it came from.
 """
@@ -23,16 +24,17 @@ import json
 from pathlib import Path
 
 from common import commit, machine
-from mcpilco import config
 from mcpilco.cli import _overrides
+from mcpilco.record import load_sweep
 from mcpilco.runs import RunDir, atomic_write_bytes
-from mcpilco.sweep import SeedResult, is_finished, result_from_metrics, seed_dir, summarise, sweep
+from mcpilco.sweep import SeedResult, result_from_metrics, seed_dir, summarise, sweep
 
 HERE = Path(__file__).resolve().parent
 
 
-def seed_record(runs: Path, res: SeedResult) -> dict:
-    metrics = RunDir.open(seed_dir(runs, res.seed)).metrics()
+def seed_record(runs: Path, res: SeedResult, metrics: list[dict] | None = None) -> dict:
+    if metrics is None:
+        metrics = RunDir.open(seed_dir(runs, res.seed)).metrics()
     phases: dict[str, list[float]] = {}
     for m in metrics:
         phases.setdefault(m["phase"], []).append(m["seconds"])
@@ -83,7 +85,12 @@ def main() -> None:
     ap.add_argument("--runs", default=None)
     ap.add_argument("--out", default=None)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
-    ap.add_argument("--collect", nargs="+", metavar="DIR", help="gather finished seeds only")
+    ap.add_argument(
+        "--collect",
+        nargs="+",
+        metavar="SOURCE",
+        help="gather the finished seeds of sweep folders or study records (runs nothing)",
+    )
     args = ap.parse_args()
     runs = Path(args.runs or HERE / "results" / "runs" / args.preset)
     out = Path(args.out or HERE / "results" / f"{args.preset.replace('-', '_')}_success.json")
@@ -91,11 +98,10 @@ def main() -> None:
     results: list[SeedResult] = []
     if args.collect:
         for d in map(Path, args.collect):
-            for p in sorted(d.glob("seed_*")):
-                if is_finished(p, config.load(p / "config.toml")):
-                    res = result_from_metrics(int(p.name[5:]), RunDir.open(p).metrics(), "done")
-                    results.append(res)
-                    records.append(seed_record(d, res))
+            for run in load_sweep(d, finished_only=True).runs:
+                res = result_from_metrics(int(run.name[5:]), run.rows, "done")
+                results.append(res)
+                records.append(seed_record(d, res, run.rows))
         write(out, args.preset, records, results)
         print("summary:", json.dumps(summarise(results)))
         return
