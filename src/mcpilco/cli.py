@@ -20,7 +20,7 @@ log = logging.getLogger("mcpilco")
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
     o: dict[str, Any] = {}
-    for name in ("seed", "trials", "device", "dtype", "threads"):
+    for name in ("seed", "trials", "device", "dtype", "threads", "processes"):
         v = getattr(args, name, None)
         if v is not None:
             o[name] = v
@@ -578,6 +578,12 @@ def _config_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trials", type=int, help="number of learning trials after exploration")
     p.add_argument("--particles", type=int)
     p.add_argument("--threads", type=int, help="torch threads (per seed in a sweep; default 1)")
+    p.add_argument(
+        "--processes",
+        type=int,
+        help="processes sharing each policy optimisation step's particles (per seed in a "
+        "sweep; default 1)",
+    )
     p.add_argument(
         "--set",
         action="append",

@@ -215,6 +215,7 @@ class ExperimentConfig:
     device: str = "cpu"
     dtype: str = "float64"
     threads: int = 1
+    processes: int = 1
     success: str = "cartpole"
     system: SystemConfig = field(default_factory=SystemConfig)
     initial: InitialConfig = field(default_factory=InitialConfig)
@@ -265,6 +266,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "exploration_trials": (1, 100, True),
     "episode_steps": (1, 100000, True),
     "threads": (1, 1024, True),
+    "processes": (1, 1024, True),
     "system.dt": (0, 10, False),
     "system.u_max": (0, None, False),
     "system.noise_std": (0, None, True),
@@ -471,6 +473,8 @@ def _check_ranges(cfg: ExperimentConfig) -> None:
         raise ConfigError("model.sod_fit: fitting on the subset of data needs model.sod = true")
     if cfg.algorithm == "pilco":
         _check_pilco(cfg)
+    if cfg.processes > 1:
+        _check_processes(cfg)
     from mcpilco.measurement import check_config as check_measurement
     from mcpilco.policies.exploration import check_exploration_params
 
@@ -500,6 +504,30 @@ def _check_pilco(cfg: ExperimentConfig) -> None:
         raise ConfigError(
             f"cost.name: {cfg.cost.name!r} has no expected value under a Gaussian state; "
             f"algorithm = 'pilco' supports the costs {PILCO_COSTS}"
+        )
+
+
+PARALLEL_ALGORITHMS = ("mcpilco", "mcpilco-tracking")
+"""Algorithms whose policy optimisation ``processes > 1`` splits (see mcpilco.parallel)."""
+
+
+def _check_processes(cfg: ExperimentConfig) -> None:
+    """``processes > 1`` splits the particles of the plain MC-PILCO rollout on the CPU."""
+    if cfg.algorithm not in PARALLEL_ALGORITHMS:
+        raise ConfigError(
+            f"processes: {cfg.processes} processes need an algorithm that optimises particle "
+            f"rollouts ({', '.join(PARALLEL_ALGORITHMS)}), not {cfg.algorithm!r}; set "
+            "processes = 1"
+        )
+    if cfg.device != "cpu":
+        raise ConfigError(
+            f"processes: {cfg.processes} processes need device 'cpu', not {cfg.device!r}; "
+            "set processes = 1"
+        )
+    if cfg.processes > cfg.optim.particles:
+        raise ConfigError(
+            f"processes: {cfg.processes} processes for {cfg.optim.particles} particles "
+            "(optim.particles); use at most one process per particle"
         )
 
 

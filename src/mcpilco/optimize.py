@@ -177,6 +177,7 @@ def optimize_policy(
     checkpoint: Callable[[dict[str, Any]], None] | None = None,
     checkpoint_every_s: float = 60.0,
     resume: dict[str, Any] | None = None,
+    particle_cost: Callable[[torch.Generator, float], torch.Tensor] | None = None,
 ) -> OptimResult:
     """Optimise ``policy`` in place on the model's particle rollouts.
 
@@ -200,6 +201,11 @@ def optimize_policy(
         checkpoint_every_s: Seconds between checkpoints.
         resume: A state given to ``checkpoint`` by an earlier call with the same arguments:
             continue from it (the policy's parameters and the generator are set from it).
+        particle_cost: Replaces the sampling and rollout of each step: called with
+            ``generator`` and the step's dropout, it draws what they would draw and returns
+            the cost ``J`` (0-dim, differentiable in the policy's parameters), e.g.
+            :meth:`mcpilco.parallel.ParticlePool.cost`, which splits the particles over
+            processes.
     """
     t0 = time.perf_counter()
     dtype = next(policy.parameters()).dtype
@@ -225,9 +231,12 @@ def optimize_policy(
     saved = time.perf_counter()
     policy.train()
     while res.steps < max_steps:
-        x0 = initial.sample(cfg.particles, generator, dtype=dtype, device=device)
-        states, _ = rollout_fn(model, policy, x0, horizon, generator, dropout=sched.dropout)
-        J = expected_cost(states, cost_fn)
+        if particle_cost is None:
+            x0 = initial.sample(cfg.particles, generator, dtype=dtype, device=device)
+            states, _ = rollout_fn(model, policy, x0, horizon, generator, dropout=sched.dropout)
+            J = expected_cost(states, cost_fn)
+        else:  # the same cost and gradient from several processes (mcpilco.parallel)
+            J = particle_cost(generator, sched.dropout)
         ok = bool(torch.isfinite(J))
         if ok:
             opt.zero_grad(set_to_none=True)

@@ -195,6 +195,39 @@ class _FusedStepFn(torch.autograd.Function):
         return g_x, g_xp, g_inv, g_cz, g_w, None, None, None, None
 
 
+Noise = tuple[Tensor | None, tuple[Tensor, float] | None]
+"""The random numbers of one rollout: model noise ``eps [T, M, num_outputs]`` (None without
+sampling) and the dropout masks ``(keep [T, M, num_basis] bool, scale)`` (None without
+dropout)."""
+
+
+def draw_noise(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    particles: int,
+    steps: int,
+    generator: torch.Generator,
+    dropout: float,
+    sample: bool,
+    like: Tensor,
+) -> Noise:
+    """Every random number of :func:`rollout` for ``particles`` particles, in its order: the
+    model noise (standard normal, dtype and device of ``like``), then the dropout masks."""
+    eps = (
+        torch.randn(
+            (steps, particles, model.num_outputs),
+            generator=generator,
+            dtype=like.dtype,
+            device=like.device,
+        )
+        if sample
+        else None
+    )
+    nb = getattr(policy, "num_basis", None)
+    masks = dropout_keep((steps, particles, nb), dropout, generator, like.device) if nb else None
+    return eps, masks
+
+
 def rollout(
     model: DynamicsModel,
     policy: torch.nn.Module,
@@ -205,6 +238,7 @@ def rollout(
     sample: bool = True,
     fused: bool = True,
     observe: Callable[[int, Tensor], Tensor] | None = None,
+    noise: Noise | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Propagate M particles for ``steps`` steps with reparameterised GP samples.
 
@@ -229,20 +263,16 @@ def rollout(
             the particles of every step ``t = 0 .. T`` in order and returns the policy's input
             ``[M, dx]`` (e.g. the online estimate of MC-PILCO4PMS,
             :func:`mcpilco.algorithms.pms.pms_rollout`); gradients flow through it.
+        noise: The random numbers of :func:`draw_noise` for these particles (``generator``,
+            ``dropout`` and ``sample`` are then not used): :mod:`mcpilco.parallel` draws them
+            for the whole batch and rolls out slices of it.
 
     Returns:
         ``states [T+1, M, dx]`` and ``inputs [T, M, du]``.
     """
-    m = x0.shape[0]
-    eps = (
-        torch.randn(
-            (steps, m, model.num_outputs), generator=generator, dtype=x0.dtype, device=x0.device
-        )
-        if sample
-        else None
-    )
-    nb = getattr(policy, "num_basis", None)
-    masks = dropout_keep((steps, m, nb), dropout, generator, x0.device) if nb else None
+    if noise is None:
+        noise = draw_noise(model, policy, x0.shape[0], steps, generator, dropout, sample, x0)
+    eps, masks = noise
     xs, us = [x0], []
     x = x0
     xp = None if observe is None else observe(0, x0)

@@ -441,6 +441,28 @@ class MCPILCO:
         subclasses that simulate more of the loop (e.g. MC-PILCO4PMS) override it."""
         return rollout(model, policy, x0, steps, generator, dropout=dropout, sample=sample)
 
+    def _particle_pool(self) -> Any:
+        """The processes of ``cfg.processes > 1`` (:class:`mcpilco.parallel.ParticlePool`),
+        forked now with the fitted model, or None for one process."""
+        if self.cfg.processes <= 1:
+            return None
+        if type(self).particle_rollout is not MCPILCO.particle_rollout:
+            raise ConfigError(
+                f"processes: algorithm {self.cfg.algorithm!r} rolls particles out its own way; "
+                "it runs on one process (processes = 1)"
+            )
+        from mcpilco.parallel import ParticlePool
+
+        return ParticlePool(
+            self.cfg.processes,
+            self.model,
+            self.policy,
+            self.initial,
+            self.cost_fn,
+            self.cfg.episode_steps,
+            self.cfg.optim.particles,
+        )
+
     def _optimise(self, trial: int) -> None:
         t0 = self._start(trial, "policy")
         first = trial == self.cfg.exploration_trials
@@ -452,21 +474,27 @@ class MCPILCO:
         resume = self._checkpoint(f"{td}/{CHECKPOINT}")
         if resume is not None:
             self.events("optim_resume", {"trial": trial, "step": len(resume["trace"])})
-        res: OptimResult = optimize_policy(
-            self.model,
-            self.policy,
-            self.initial,
-            self.cost_fn,
-            self.cfg.episode_steps,
-            oc,
-            oc.max_steps_first if first else oc.max_steps,
-            g,
-            callback=lambda e: self.events("optim_step", {"trial": trial, **e}),
-            rollout_fn=self.particle_rollout,
-            checkpoint=lambda state: self._save_checkpoint(trial, f"{td}/{CHECKPOINT}", state),
-            checkpoint_every_s=CHECKPOINT_EVERY_S,
-            resume=resume,
-        )
+        pool = self._particle_pool()
+        try:
+            res: OptimResult = optimize_policy(
+                self.model,
+                self.policy,
+                self.initial,
+                self.cost_fn,
+                self.cfg.episode_steps,
+                oc,
+                oc.max_steps_first if first else oc.max_steps,
+                g,
+                callback=lambda e: self.events("optim_step", {"trial": trial, **e}),
+                rollout_fn=self.particle_rollout,
+                checkpoint=lambda state: self._save_checkpoint(trial, f"{td}/{CHECKPOINT}", state),
+                checkpoint_every_s=CHECKPOINT_EVERY_S,
+                resume=resume,
+                particle_cost=None if pool is None else pool.cost,
+            )
+        finally:
+            if pool is not None:
+                pool.close()
         if res.stop_reason.startswith("non-finite"):
             raise OptimisationError(
                 f"trial {trial}: policy optimisation: {res.stop_reason} ({res.nan_resamples} "
