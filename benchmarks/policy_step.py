@@ -2,10 +2,18 @@
 cart-pole configuration: M = 400 particles, T = 60 steps, 200 basis functions, dropout 0.25.
 
     python benchmarks/policy_step.py [--quick] [--profile] [--out FILE]
+    python benchmarks/policy_step.py --processes 1 2 --slices 2 4 8 --dtypes float64
+
 
 For each N (kept points per GP) and dtype it reports the median step time, the FLOPs the
 step needs (dominant matmuls, counted below) and the time those FLOPs take at the GEMM rate
 measured in the same run (``gemm_bound_s``). Results go to benchmarks/results/policy_step.json.
+
+With ``--processes`` it times the step split over that many processes (``processes`` in the
+config, :mod:`mcpilco.parallel`) and, with ``--slices K``, one process on M/K particles (the
+work of one of K processes), all interleaved round by round; the K-core estimate is that time
+plus the splitting overhead seen at 2 processes. Results go to
+benchmarks/results/policy_step_processes.json.
 """
 
 from __future__ import annotations
@@ -13,8 +21,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import tempfile
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +32,7 @@ import torch
 
 from common import commit, gemm_rate, machine, model_setup
 from mcpilco.optimize import expected_cost
+from mcpilco.parallel import ParticlePool
 from mcpilco.rollout import rollout
 
 
@@ -42,17 +53,19 @@ def step_flops(m: int, n: int, t: int, d: int, b: int, nb: int, f: int, poly_deg
     return t * (gp + pol)
 
 
-def stepper(algo):
-    """A function running one optimisation step on ``algo``'s rollout and returning seconds."""
+def stepper(algo, particles: int | None = None):
+    """A function running one optimisation step on ``algo``'s rollout and returning seconds
+    (on ``particles`` particles, default the config's)."""
     cfg = algo.cfg
     policy = algo.policy
     policy.train()
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.optim.lr)
     g = torch.Generator().manual_seed(0)
+    m = particles or cfg.optim.particles
 
     def step() -> float:
         t0 = time.perf_counter()
-        x0 = algo.initial.sample(cfg.optim.particles, g, dtype=algo.dtype)
+        x0 = algo.initial.sample(m, g, dtype=algo.dtype)
         states, _ = rollout(algo.model, policy, x0, cfg.episode_steps, g, dropout=cfg.optim.dropout)
         J = expected_cost(states, algo.cost_fn)
         opt.zero_grad()
@@ -61,6 +74,136 @@ def stepper(algo):
         return time.perf_counter() - t0
 
     return step
+
+
+def pool_stepper(algo, pool: ParticlePool):
+    """:func:`stepper` with the step's particles split over ``pool``'s processes."""
+    policy = algo.policy
+    policy.train()
+    opt = torch.optim.Adam(policy.parameters(), lr=algo.cfg.optim.lr)
+    g = torch.Generator().manual_seed(0)
+
+    def step() -> float:
+        t0, c0 = time.perf_counter(), time.process_time()
+        J = pool.cost(g, algo.cfg.optim.dropout)
+        opt.zero_grad()
+        J.backward()
+        opt.step()
+        step.cpu.append(time.process_time() - c0)
+        step.worker_cpu.append(float(pool.cpu_s[1:].max()) if pool.processes > 1 else 0.0)
+        return time.perf_counter() - t0
+
+    step.cpu, step.worker_cpu = [], []
+    return step
+
+
+def cpu_timed(step):
+    """``step`` also recording the CPU seconds of this process per call (``.cpu``)."""
+
+    def timed() -> float:
+        c0 = time.process_time()
+        t = step()
+        timed.cpu.append(time.process_time() - c0)
+        return t
+
+    timed.cpu = []
+    return timed
+
+
+def processes_main(args: argparse.Namespace) -> None:
+    """Seconds per step on 1, 2, ... processes (``--processes``) and on one process with M/K
+    particles (``--slices``: the compute of one of K processes, for the scaling estimate),
+    interleaved round by round; float64 unless ``--dtypes`` says otherwise."""
+    procs = args.processes or [1]
+    ks = args.slices or []
+    results = []
+    load_before = os.getloadavg()
+    for dname in args.dtypes:
+        dtype = getattr(torch, dname)
+        for n in args.points:
+            with tempfile.TemporaryDirectory() as tmp, ExitStack() as stack:
+                algo = model_setup(n, dtype, f"{tmp}/run{n}")
+                m, cfg = algo.cfg.optim.particles, algo.cfg
+                labels, steps = [], []
+                for p in procs:
+                    pool = ParticlePool(
+                        p, algo.model, algo.policy, algo.initial, algo.cost_fn,
+                        cfg.episode_steps, m,
+                    )  # fmt: skip
+                    stack.enter_context(pool)
+                    labels.append(("processes", p))
+                    steps.append(pool_stepper(algo, pool))
+                for k in ks:
+                    labels.append(("slice", k))
+                    steps.append(cpu_timed(stepper(algo, -(-m // k))))
+                times = round_robin(steps, args.repeats, 2)
+            med = {lab: float(np.median(t)) for lab, t in zip(labels, times)}
+            # CPU seconds (after the warm-up rounds): what a step costs each process whatever
+            # else runs on the machine
+            cpu = {lab: float(np.median(st.cpu[2:])) for lab, st in zip(labels, steps)}
+            wcpu = {
+                lab: float(np.median(st.worker_cpu[2:]))
+                for lab, st in zip(labels, steps)
+                if hasattr(st, "worker_cpu")
+            }
+            one = med.get(("processes", 1))
+            for lab, t in zip(labels, times):
+                row = {
+                    "N": n,
+                    "M": m,
+                    "T": cfg.episode_steps,
+                    "dtype": dname,
+                    "threads": 1,
+                    lab[0]: lab[1],
+                    "particles_per_process": -(-m // lab[1]),
+                    "median_s": med[lab],
+                    "min_s": float(np.min(t)),
+                    "repeats": args.repeats,
+                }
+                row["median_cpu_s"] = cpu[lab]
+                if lab in wcpu and lab[1] > 1:
+                    row["median_worker_cpu_s"] = wcpu[lab]
+                if one is not None:
+                    row["speedup"] = one / med[lab]
+                results.append(row)
+            # On idle cores: K processes take one process's share of the work (one process on
+            # M/K particles) plus what the main process does beyond its share at 2 processes,
+            # all in CPU seconds (unaffected by the other jobs of a shared machine)
+            c1, c2 = cpu.get(("processes", 1)), cpu.get(("processes", 2))
+            half = cpu.get(("slice", 2))
+            if c1 is not None and c2 is not None and half is not None:
+                overhead = c2 - half
+                two = max(c2, wcpu[("processes", 2)])
+                results.append(
+                    {"N": n, "dtype": dname, "estimate_cores": 2, "estimated_s": two,
+                     "estimated_speedup": c1 / two, "basis": "cpu seconds of the 2-process step"}
+                )  # fmt: skip
+                for k in ks:
+                    if k <= 2:
+                        continue
+                    est = cpu[("slice", k)] + overhead
+                    results.append(
+                        {"N": n, "dtype": dname, "estimate_cores": k, "estimated_s": est,
+                         "estimated_speedup": c1 / est, "overhead_cpu_s": overhead,
+                         "basis": "cpu seconds of one process on M/K particles + overhead"}
+                    )  # fmt: skip
+            line = ", ".join(
+                f"{a}={b}: {med[(a, b)]:.4f} s ({cpu[(a, b)]:.4f} cpu)" for a, b in labels
+            )
+            print(f"N={n:4d} {dname}: {line}", flush=True)
+    out = {
+        "benchmark": "policy_step --processes",
+        "machine": machine(),
+        "commit": commit(),
+        "device": "cpu",
+        "note": args.note,
+        "load_average_1_5_15_min": {"before": load_before, "after": os.getloadavg()},
+        "results": results,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    tmp_out = Path(args.out).with_suffix(".tmp")
+    tmp_out.write_text(json.dumps(out, indent=1) + "\n")
+    tmp_out.replace(args.out)
 
 
 def round_robin(steps: list, repeats: int, warmup: int, between=None) -> list[list[float]]:
@@ -86,8 +229,26 @@ def main() -> None:
     ap.add_argument("--points", type=int, nargs="*", default=[60, 150, 300])
     ap.add_argument("--dtypes", nargs="*", default=["float64", "float32"])
     ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument(
+        "--processes",
+        type=int,
+        nargs="*",
+        help="time the step split over these numbers of processes instead (e.g. 1 2)",
+    )
+    ap.add_argument(
+        "--slices",
+        type=int,
+        nargs="*",
+        help="with --processes: also time one process on M/K particles for these K",
+    )
+    ap.add_argument("--note", default="", help="with --processes: a remark kept in the file")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.processes or args.slices:
+        if args.out.endswith("policy_step.json"):
+            args.out = args.out.replace("policy_step.json", "policy_step_processes.json")
+        processes_main(args)
+        return
     points = [60] if args.quick else args.points
     repeats = 3 if args.quick else args.repeats
     results = []

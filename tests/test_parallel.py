@@ -146,31 +146,21 @@ def test_workers_end_with_the_main_process(tmp_path):
     # a main process that forks a pool and is then killed: its workers must not outlive it
     script = textwrap.dedent(
         """
-        import sys, time, torch
-        sys.path.insert(0, sys.argv[1])
-        from conftest import pendulum_data
-        from mcpilco.config import InitialConfig, ModelConfig
-        from mcpilco.costs import make_cost
-        from mcpilco.distributions import InitialDistribution
-        from mcpilco.models import SpeedIntegrationModel, make_kernel_factory
+        import time, types, torch
         from mcpilco.parallel import ParticlePool
         from mcpilco.policies.rbf import RBFPolicy
-        system, trajs = pendulum_data(1, steps=20)
-        model = SpeedIntegrationModel(system.spec, 1, system.dt, make_kernel_factory("se"),
-                                      ModelConfig(fit_iterations=2))
-        model.fit([(t.states, t.inputs) for t in trajs])
-        pol = RBFPolicy(system.spec, 1, system.u_max, num_basis=4,
-                        generator=torch.Generator().manual_seed(0))
-        init = InitialDistribution.from_config(InitialConfig(), 2)
-        pool = ParticlePool(3, model, pol, init, make_cost("pendulum"), 5, 6)
+        from mcpilco.spec import StateSpec
+        # the pool only looks at the model's device and outputs before a step
+        model = types.SimpleNamespace(device=torch.device("cpu"), num_outputs=1)
+        spec = StateSpec(("theta", "dtheta"), angles=(0,), positions=(0,), velocities=(1,))
+        pol = RBFPolicy(spec, 1, 2.0, num_basis=4, generator=torch.Generator().manual_seed(0))
+        init = types.SimpleNamespace(dim=2)
+        pool = ParticlePool(3, model, pol, init, None, 5, 6)
         print(" ".join(str(p.pid) for p, _ in pool.workers), flush=True)
         time.sleep(60)
         """
     )
-    tests = os.path.dirname(__file__)
-    proc = subprocess.Popen(
-        [sys.executable, "-c", script, tests], stdout=subprocess.PIPE, text=True
-    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     try:
         pids = [int(p) for p in proc.stdout.readline().split()]
         assert len(pids) == 2
@@ -237,3 +227,13 @@ def test_configs_that_cannot_be_split_are_refused(over, match):
 def test_pms_is_refused_by_name():
     with pytest.raises(ConfigError, match=r"processes: .* not 'mcpilco4pms'"):
         config.load("cartpole-pms", {"processes": 2})
+
+
+def test_split_seeds_of_a_sweep(tmp_path):
+    # sweep workers are daemonic processes, which multiprocessing forbids children: the pool
+    # forks its workers itself
+    from mcpilco.sweep import sweep
+
+    over = config._merge(TINY, {"processes": 2, "trials": 1})
+    res = sweep("pendulum", 2, tmp_path / "sw", over, workers=2)
+    assert [r.status for r in res] == ["done", "done"], [r.error for r in res]

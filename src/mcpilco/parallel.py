@@ -2,8 +2,8 @@
 
 The particles of a Monte Carlo step are independent given the policy, so their rollouts can be
 computed apart and the cost ``J`` and its gradient summed. :class:`ParticlePool` forks
-``processes - 1`` workers (multiprocessing's ``fork`` context, one torch thread each) that hold
-a copy of the fitted model; for every step the main process
+``processes - 1`` workers (``os.fork``, one torch thread each) that hold a copy of the fitted
+model; for every step the main process
 
 1. draws all the step's random numbers exactly as the single-process loop does (the initial
    particles, then the model noise and the dropout masks, :func:`mcpilco.rollout.draw_noise`)
@@ -85,6 +85,38 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
+class _Worker:
+    """A forked worker process: ``os.fork`` rather than ``multiprocessing.Process``, so that a
+    pool also works inside a daemonic process (a seed of ``mcpilco sweep --workers``)."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.exitcode: int | None = None
+
+    def is_alive(self) -> bool:
+        if self.exitcode is None:
+            try:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:
+                self.exitcode = -1
+                return False
+            if pid:
+                self.exitcode = os.waitstatus_to_exitcode(status)
+        return self.exitcode is None
+
+    def join(self, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        while self.is_alive() and time.monotonic() < end:
+            time.sleep(0.01)
+
+    def signal(self, sig: int) -> None:
+        if self.is_alive():
+            try:
+                os.kill(self.pid, sig)
+            except ProcessLookupError:
+                pass
+
+
 class _Summed(torch.autograd.Function):
     """``J`` as a node of the policy's parameters whose backward gives the summed gradients
     computed by the processes (so the optimisation loop calls ``J.backward()`` as usual)."""
@@ -156,20 +188,27 @@ class ParticlePool:
         self.keep = _shared((t, m, nb), torch.uint8) if nb else None
         self.grads = _shared((processes, n), self.dtype)
         self.costs = _shared((processes,), self.dtype)
+        self.cpu_s = _shared((processes,), torch.float64)
+        """CPU seconds of each worker's last step (index 0 unused), for benchmarks."""
         self._dummy = torch.Generator()  # rollout's generator argument, unused with noise=
-        self.workers: list[tuple[Any, Any]] = []
-        ctx = mp.get_context("fork")
+        self.workers: list[tuple[_Worker, Any]] = []
         me = os.getpid()
         try:
             for k in range(1, processes):
-                here, there = ctx.Pipe()
-                proc = ctx.Process(
-                    target=self._serve, args=(k, there, me), name=f"mcpilco-particles-{k}"
-                )
-                proc.daemon = True
-                proc.start()
+                here, there = mp.Pipe()
+                pid = os.fork()
+                if pid == 0:  # the worker: serve, then leave without the parent's clean-up
+                    code = 1
+                    try:
+                        here.close()
+                        for _, conn in self.workers:
+                            conn.close()
+                        self._serve(k, there, me)
+                        code = 0
+                    finally:
+                        os._exit(code)
                 there.close()
-                self.workers.append((proc, here))
+                self.workers.append((_Worker(pid), here))
         except BaseException:
             self.close()
             raise
@@ -196,7 +235,6 @@ class ParticlePool:
         _die_with_parent(parent)
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C
         torch.set_num_threads(1)
-        self.workers = []  # the parent's pipes are not ours
         self.policy.train()
         params = list(self.policy.parameters())
         while True:
@@ -210,6 +248,7 @@ class ParticlePool:
                 break
             if msg == "stop":
                 break
+            c0 = time.process_time()
             try:
                 with torch.no_grad():
                     for p, v in zip(params, self.params.split(self.sizes)):
@@ -220,6 +259,7 @@ class ParticlePool:
                 flat = self.grads[k]
                 for g, v, p in zip(gs, flat.split(self.sizes), params):
                     v.copy_((torch.zeros_like(p) if g is None else g).reshape(-1))
+                self.cpu_s[k] = time.process_time() - c0
                 conn.send(("ok", ""))
             except Exception:
                 conn.send(("error", traceback.format_exc()))
@@ -266,8 +306,8 @@ class ParticlePool:
         ]
         return _Summed.apply(total, grads, *params)
 
-    def _dead(self, k: int, proc: Any) -> WorkerError:
-        proc.join(0.1)
+    def _dead(self, k: int, proc: _Worker) -> WorkerError:
+        proc.join(0.5)
         return WorkerError(
             f"processes: worker process {k} of {self.processes} (pid {proc.pid}) died with "
             f"exit code {proc.exitcode} during a policy optimisation step"
@@ -303,11 +343,11 @@ class ParticlePool:
         for proc, conn in self.workers:
             proc.join(1.0)
             if proc.is_alive():
-                proc.terminate()
+                proc.signal(signal.SIGTERM)
                 proc.join(1.0)
             if proc.is_alive():
-                proc.kill()
-                proc.join()
+                proc.signal(signal.SIGKILL)
+                proc.join(5.0)
             conn.close()
         self.workers = []
 
