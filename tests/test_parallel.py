@@ -237,3 +237,16 @@ def test_split_seeds_of_a_sweep(tmp_path):
     over = config._merge(TINY, {"processes": 2, "trials": 1})
     res = sweep("pendulum", 2, tmp_path / "sw", over, workers=2)
     assert [r.status for r in res] == ["done", "done"], [r.error for r in res]
+
+
+def test_processes_option_of_the_command_line():
+    from mcpilco.cli import _load_config, build_parser
+
+    for cmd in ("run", "sweep"):
+        extra = ["--seeds", "2", "--workers", "1"] if cmd == "sweep" else []
+        args = build_parser().parse_args([cmd, "pendulum", "--processes", "3", *extra])
+        assert _load_config(args).processes == 3
+    args = build_parser().parse_args(["run", "pendulum", "--processes", "0"])
+    with pytest.raises(ConfigError, match="processes: 0 is out of range"):
+        _load_config(args)
+    assert config.load("pendulum").processes == 1

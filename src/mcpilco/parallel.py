@@ -43,6 +43,7 @@ from torch import Tensor
 
 from mcpilco.distributions import InitialDistribution
 from mcpilco.models.dynamics import DynamicsModel
+from mcpilco.recovery import RunFailure
 from mcpilco.rollout import draw_noise, rollout
 
 log = logging.getLogger(__name__)
@@ -51,8 +52,9 @@ PR_SET_PDEATHSIG = 1
 """``prctl`` option: the signal a process receives when its parent thread ends (Linux)."""
 
 
-class WorkerError(RuntimeError):
-    """A worker process of a :class:`ParticlePool` died, failed or did not answer in time."""
+class WorkerError(RunFailure):
+    """A worker process of a :class:`ParticlePool` died, failed or did not answer in time (the
+    run keeps its finished phases and its last checkpoint: ``mcpilco resume`` goes on)."""
 
 
 def slices(particles: int, processes: int) -> list[tuple[int, int]]:
