@@ -22,6 +22,7 @@ from mcpilco.models import SpeedIntegrationModel, make_kernel_factory
 from mcpilco.optimize import optimize_policy
 from mcpilco.parallel import ParticlePool, WorkerError, slices
 from mcpilco.policies.rbf import RBFPolicy
+from mcpilco.rollout import FusedStep
 from mcpilco.runs import RunDir, read_jsonl
 
 HORIZON = 15
@@ -70,8 +71,10 @@ def test_slices_cover_the_particles():
     assert slices(400, 1) == [(0, 400)]
 
 
-@pytest.mark.parametrize("processes", [2, 3])
-def test_split_optimisation_equals_one_process(setup, processes):
+@pytest.mark.parametrize(("processes", "fused"), [(2, True), (3, True), (2, False)])
+def test_split_optimisation_equals_one_process(setup, processes, fused, monkeypatch):
+    if not fused:  # policy and model called apart, as for time-varying (tracking) policies
+        monkeypatch.setattr(FusedStep, "build", classmethod(lambda cls, *a: None))
     one, p1 = _optimise(setup, 1)
     many, pn = _optimise(setup, processes)
     assert many.steps == one.steps == 10
