@@ -253,3 +253,20 @@ def test_processes_option_of_the_command_line():
     with pytest.raises(ConfigError, match="processes: 0 is out of range"):
         _load_config(args)
     assert config.load("pendulum").processes == 1
+
+
+def test_a_stuck_worker_times_out(setup):
+    system, model, init = setup
+    main = os.getpid()
+
+    def slow_cost(states):
+        if os.getpid() != main:
+            time.sleep(30)
+        return make_cost("pendulum")(states)
+
+    pool = ParticlePool(2, model, _policy(system), init, slow_cost, HORIZON, 6, timeout_s=0.5)
+    t0 = time.monotonic()
+    with pytest.raises(WorkerError, match=r"worker process 1 of 2 .* did not answer within 0.5 s"):
+        pool.cost(torch.Generator().manual_seed(0), 0.0)
+    pool.close()  # terminates the sleeping worker
+    assert time.monotonic() - t0 < 10 and pool.workers == []
