@@ -227,9 +227,22 @@ def test_configs_that_cannot_be_split_are_refused(over, match):
     assert config.load(preset, {"processes": 1}).processes == 1
 
 
-def test_pms_is_refused_by_name():
-    with pytest.raises(ConfigError, match=r"processes: .* not 'mcpilco4pms'"):
-        config.load("cartpole-pms", {"processes": 2})
+def test_pms_run_with_two_processes_equals_one(tmp_path, monkeypatch):
+    # MC-PILCO4PMS: the measurement noise is drawn for the whole batch and sliced too
+    from conftest import TINY_PMS
+
+    calls = []
+    cost = ParticlePool.cost
+    monkeypatch.setattr(ParticlePool, "cost", lambda self, *a: calls.append(1) or cost(self, *a))
+    rows = {}
+    for n in (1, 2):
+        cfg = config.load("cartpole-pms", config._merge(TINY_PMS, {"processes": n}))
+        run = RunDir.create(tmp_path / f"p{n}", config.to_toml(cfg))
+        make_algorithm(cfg, run).run()
+        rows[n] = read_jsonl(tmp_path / f"p{n}" / "trial_001" / "optim.jsonl")
+    assert len(rows[1]) == len(rows[2]) == len(calls) > 0
+    for x, y in zip(rows[1], rows[2]):
+        assert y["cost"] == pytest.approx(x["cost"], rel=1e-8, abs=0)
 
 
 def test_split_seeds_of_a_sweep(tmp_path):

@@ -507,7 +507,7 @@ def _check_pilco(cfg: ExperimentConfig) -> None:
         )
 
 
-PARALLEL_ALGORITHMS = ("mcpilco", "mcpilco-tracking")
+PARALLEL_ALGORITHMS = ("mcpilco", "mcpilco-tracking", "mcpilco4pms")
 """Algorithms whose policy optimisation ``processes > 1`` splits (see mcpilco.parallel)."""
 
 

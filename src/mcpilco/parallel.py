@@ -18,9 +18,10 @@ over particles is taken in another order), checkpoints and resumes included. A w
 dies or fails is reported in the main process as a :class:`WorkerError`; workers end with the
 main process (``PR_SET_PDEATHSIG`` on Linux, and a check of the parent's pid every second).
 
-Only the plain particle rollout (:func:`mcpilco.rollout.rollout`) is split: algorithms
-``mcpilco`` and ``mcpilco-tracking`` on the CPU (``processes`` in the config, ``--processes`` on
-the command line; :mod:`mcpilco.config` refuses the others).
+The rollout split is :func:`mcpilco.rollout.rollout` (algorithms ``mcpilco`` and
+``mcpilco-tracking``) or, given a measurement model, MC-PILCO4PMS's
+:func:`mcpilco.algorithms.pms.pms_rollout` (``mcpilco4pms``), on the CPU (``processes`` in the
+config, ``--processes`` on the command line; :mod:`mcpilco.config` refuses the others).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ import torch
 from torch import Tensor
 
 from mcpilco.distributions import InitialDistribution
+from mcpilco.measurement import MeasurementModel
 from mcpilco.models.dynamics import DynamicsModel
 from mcpilco.recovery import RunFailure
 from mcpilco.rollout import draw_noise, rollout
@@ -150,6 +152,9 @@ class ParticlePool:
         horizon: Steps per rollout T.
         particles: Particles per step M.
         timeout_s: Seconds a step may wait for a worker before :class:`WorkerError`.
+        measurement: Roll out with the online measurement chain of MC-PILCO4PMS
+            (:func:`mcpilco.algorithms.pms.pms_rollout` with this measurement model) instead
+            of :func:`mcpilco.rollout.rollout`.
 
     Raises:
         ValueError: for fewer than 1 or more than ``particles`` processes, or a policy or
@@ -166,6 +171,7 @@ class ParticlePool:
         horizon: int,
         particles: int,
         timeout_s: float = 3600.0,
+        measurement: MeasurementModel | None = None,
     ) -> None:
         if not 1 <= processes <= particles:
             raise ValueError(
@@ -178,6 +184,7 @@ class ParticlePool:
         self.processes, self.model, self.policy = processes, model, policy
         self.initial, self.cost_fn = initial, cost_fn
         self.horizon, self.particles, self.timeout_s = horizon, particles, timeout_s
+        self.measurement = measurement
         self.dtype = params[0].dtype
         self.bounds = slices(particles, processes)
         self.sizes = [p.numel() for p in params]
@@ -186,6 +193,8 @@ class ParticlePool:
         self.params = _shared((n,), self.dtype)
         self.x0 = _shared((m, initial.dim), self.dtype)
         self.eps = _shared((t, m, model.num_outputs), self.dtype)
+        nm = 0 if measurement is None else len(measurement.measured)
+        self.meas = _shared((t + 1, m, nm), self.dtype) if measurement is not None else None
         nb = getattr(policy, "num_basis", None)
         self.keep = _shared((t, m, nb), torch.uint8) if nb else None
         self.grads = _shared((processes, n), self.dtype)
@@ -227,9 +236,19 @@ class ParticlePool:
         if scale is not None:
             assert self.keep is not None
             masks = (self.keep[:, a:b].contiguous().view(torch.bool), scale)
-        states, _ = rollout(
-            self.model, self.policy, x0, self.horizon, self._dummy, noise=(eps, masks)
-        )
+        if self.measurement is None:
+            states, _ = rollout(
+                self.model, self.policy, x0, self.horizon, self._dummy, noise=(eps, masks)
+            )
+        else:
+            from mcpilco.algorithms.pms import pms_rollout
+
+            assert self.meas is not None
+            noise = (self.meas[:, a:b].contiguous(), (eps, masks))
+            states, _ = pms_rollout(
+                self.model, self.policy, x0, self.horizon, self._dummy, self.measurement,
+                noise=noise,
+            )  # fmt: skip
         return self.cost_fn(states).sum() / self.particles
 
     # -- worker side -----------------------------------------------------------------------
@@ -279,9 +298,19 @@ class ParticlePool:
         m = self.particles
         params = list(self.policy.parameters())
         x0 = self.initial.sample(m, generator, dtype=self.dtype)
-        eps, masks = draw_noise(
-            self.model, self.policy, m, self.horizon, generator, dropout, True, x0
-        )
+        if self.measurement is not None:  # pms_rollout draws the measurement noise first
+            from mcpilco.algorithms.pms import pms_noise
+
+            meas, (eps, masks) = pms_noise(
+                self.model, self.policy, self.measurement, m, self.horizon, generator, dropout,
+                True, x0,
+            )  # fmt: skip
+            assert self.meas is not None
+            self.meas.copy_(meas)
+        else:
+            eps, masks = draw_noise(
+                self.model, self.policy, m, self.horizon, generator, dropout, True, x0
+            )
         assert eps is not None
         self.x0.copy_(x0)
         self.eps.copy_(eps)

@@ -446,7 +446,8 @@ class MCPILCO:
         forked now with the fitted model, or None for one process."""
         if self.cfg.processes <= 1:
             return None
-        if type(self).particle_rollout is not MCPILCO.particle_rollout:
+        options = self._pool_options()
+        if options is None:
             raise ConfigError(
                 f"processes: algorithm {self.cfg.algorithm!r} rolls particles out its own way; "
                 "it runs on one process (processes = 1)"
@@ -461,7 +462,14 @@ class MCPILCO:
             self.cost_fn,
             self.cfg.episode_steps,
             self.cfg.optim.particles,
+            **options,
         )
+
+    def _pool_options(self) -> dict[str, Any] | None:
+        """Extra arguments of :class:`mcpilco.parallel.ParticlePool` that make its rollout
+        this algorithm's :meth:`particle_rollout`, or None when it cannot split it (a
+        subclass that overrides :meth:`particle_rollout` overrides this too)."""
+        return {} if type(self).particle_rollout is MCPILCO.particle_rollout else None
 
     def _optimise(self, trial: int) -> None:
         t0 = self._start(trial, "policy")

@@ -18,6 +18,7 @@ directory and resume logic it keeps:
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,10 +27,34 @@ from mcpilco.algorithms.mcpilco import MCPILCO, Events
 from mcpilco.config import ExperimentConfig
 from mcpilco.measurement import MeasuredSystem, MeasurementModel, offline_process
 from mcpilco.models.dynamics import DynamicsModel
-from mcpilco.rollout import rollout
+from mcpilco.rollout import Noise, draw_noise, rollout
 from mcpilco.runs import RunDir
 
 log = logging.getLogger(__name__)
+
+
+def pms_noise(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    measurement: MeasurementModel,
+    particles: int,
+    steps: int,
+    generator: torch.Generator,
+    dropout: float,
+    sample: bool,
+    like: torch.Tensor,
+) -> tuple[torch.Tensor, Noise]:
+    """Every random number of :func:`pms_rollout` in its order: the measurement noise
+    ``[T+1, M, n_measured]`` (scaled; zeros without ``sample``), then those of
+    :func:`mcpilco.rollout.draw_noise`."""
+    opts = {"dtype": like.dtype, "device": like.device}
+    nm = len(measurement.measured)
+    noise = torch.randn((steps + 1, particles, nm), generator=generator, **opts)
+    noise = noise * torch.as_tensor(measurement.noise_std, **opts)
+    if not sample:
+        noise = torch.zeros_like(noise)
+    rest = draw_noise(model, policy, particles, steps, generator, dropout, sample, like)
+    return noise, rest
 
 
 def pms_rollout(
@@ -43,6 +68,7 @@ def pms_rollout(
     sample: bool = True,
     return_estimates: bool = False,
     fused: bool = True,
+    noise: tuple[torch.Tensor, Noise] | None = None,
 ) -> tuple[torch.Tensor, ...]:
     """Propagate M particles with the online measurement chain in the loop.
 
@@ -65,28 +91,38 @@ def pms_rollout(
         fused: Take policy and model of each time step as one
             :class:`~mcpilco.rollout.FusedStep` node (policy on the estimate) where they
             qualify; same numbers as ``False``, which calls them separately.
+        noise: The random numbers of :func:`pms_noise` for these particles (``generator``,
+            ``dropout`` and ``sample`` are then not used; see :mod:`mcpilco.parallel`).
 
     Returns:
         ``states [T+1, M, dx]`` (true particle states, for the cost), ``inputs [T, M, du]``
         and, with ``return_estimates``, ``estimates [T+1, M, dx]``.
     """
-    opts = {"dtype": x0.dtype, "device": x0.device}
-    nm = len(measurement.measured)
-    noise = torch.randn((steps + 1, x0.shape[0], nm), generator=generator, **opts)
-    noise = noise * torch.as_tensor(measurement.noise_std, **opts)
-    if not sample:
-        noise = torch.zeros_like(noise)
+    if noise is None:
+        noise = pms_noise(
+            model, policy, measurement, x0.shape[0], steps, generator, dropout, sample, x0
+        )
+    meas_noise, model_noise = noise
     meas = torch.tensor(measurement.measured, device=x0.device)
     est = measurement.estimator()
     xhs: list[torch.Tensor] = []
 
     def observe(t: int, x: torch.Tensor) -> torch.Tensor:
-        z = x.index_select(-1, meas) + noise[t]
+        z = x.index_select(-1, meas) + meas_noise[t]
         xhs.append(est.reset(z) if t == 0 else est.update(z))
         return xhs[-1]
 
     out = rollout(
-        model, policy, x0, steps, generator, dropout, sample, fused=fused, observe=observe
+        model,
+        policy,
+        x0,
+        steps,
+        generator,
+        dropout,
+        sample,
+        fused=fused,
+        observe=observe,
+        noise=model_noise,
     )
     return (*out, torch.stack(xhs)) if return_estimates else out
 
@@ -116,6 +152,9 @@ class MCPILCO4PMS(MCPILCO):
             except ValueError as e:
                 raise ValueError(f"trial {k}: {e}") from None
         return out
+
+    def _pool_options(self) -> dict[str, Any] | None:
+        return {"measurement": self.measurement}
 
     def particle_rollout(
         self,
