@@ -125,6 +125,10 @@ class OptimConfig:
     ``save_trace``: also write the per-step trace (``trial_KKK/optim.jsonl``: step, cost,
     learning rate, dropout, monitoring signal); off by default, which keeps a finished run
     small (the policy phase's metrics line has its steps, last cost and stop reason).
+    ``solved_stop``: stop once at least this fraction of ``particles_saved`` fixed model
+    rollouts (no dropout) of the current policy meets the success criterion, checked every
+    ``n_s // 4`` steps from ``min_steps`` on (0: off, the paper's schedule; needs a
+    ``success`` criterion; see :mod:`mcpilco.optimize`).
     """
 
     particles: int = 400
@@ -145,6 +149,7 @@ class OptimConfig:
     floor_stop_tol: float = 0.0
     restore_best: float = 0.1
     save_trace: bool = False
+    solved_stop: float = 0.0
 
 
 @dataclass
@@ -294,6 +299,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "optim.particles_saved": (0, 10**7, True),
     "optim.grad_clip": (0, None, True),
     "optim.floor_stop_tol": (0, 1, True),
+    "optim.solved_stop": (0, 1, True),
     "pilco.iterations": (1, 10**6, True),
     "pilco.restarts": (0, 1000, True),
     "pilco.history": (1, 10**4, True),
@@ -459,6 +465,7 @@ def _check_ranges(cfg: ExperimentConfig) -> None:
         )
     if cfg.optim.sigma_s_min > cfg.optim.sigma_s:
         raise ConfigError("optim.sigma_s_min: must not exceed optim.sigma_s")
+    _check_solved_stop(cfg)
     if cfg.exploration == "pd" and cfg.algorithm != "mcpilco-tracking":
         raise ConfigError(
             "exploration: 'pd' follows the system's reference trajectory and needs "
@@ -480,6 +487,28 @@ def _check_ranges(cfg: ExperimentConfig) -> None:
 
     check_measurement(cfg)
     check_exploration_params(cfg.exploration, cfg.exploration_params)
+
+
+def _check_solved_stop(cfg: ExperimentConfig) -> None:
+    """``optim.solved_stop`` needs a success criterion, particles to check and an algorithm
+    that runs the Adam schedule."""
+    if cfg.optim.solved_stop <= 0:
+        return
+    if cfg.success == "none":
+        raise ConfigError(
+            f"optim.solved_stop: {cfg.optim.solved_stop} stops when the model predicts success, "
+            f"but system {cfg.system.name!r} is configured without a success criterion "
+            "(success = 'none'); set success or optim.solved_stop = 0"
+        )
+    if cfg.optim.particles_saved < 1:
+        raise ConfigError(
+            "optim.solved_stop: the check rolls out optim.particles_saved particles, which is 0"
+        )
+    if cfg.algorithm in ("pilco", "blackdrops"):
+        raise ConfigError(
+            f"optim.solved_stop: algorithm {cfg.algorithm!r} does not use the Adam schedule "
+            "that optim.solved_stop stops"
+        )
 
 
 PILCO_COSTS = ("cartpole", "pendulum", "saturating")

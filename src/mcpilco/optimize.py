@@ -15,6 +15,17 @@ all optimisation steps for a median 0.9 % lower predicted cost, but in 4 of 50 o
 the cost kept falling late, and over 10 seeds the rule saved 20-62 % of the steps but solved 8
 of them by trial 5 against 10 with the paper's schedule (see benchmarks/README.md).
 
+``solved_stop > 0`` (off by default) stops as soon as the model already predicts success: from
+``min_steps`` on, every ``n_s // 4`` steps, ``particles_saved`` particles are rolled out through
+the model with the current policy and no dropout, always from the same initial states and the
+same sampling noise (a seed drawn once per optimisation from its generator, so that the checks
+compare policies, not draws, and a resumed run checks the same particles), and the system's
+success criterion is applied to each particle's trajectory. When at least that fraction of them
+succeed, optimisation stops (``stop_reason`` "solved"); the policy checked is the one returned
+(``restore_best`` does not replace it). Every check's predicted fraction is recorded
+(``OptimResult.solved_checks``). On the reference cart-pole most steps of the paper's schedule
+are spent after the policy already swings up in the model (see docs/performance.md).
+
 A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries``
 times) and, when that does not help, by re-initialising the policy and Adam. Both are counted
 in the result. With ``grad_clip > 0`` the gradient is clipped to that global norm before each
@@ -37,6 +48,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 
 from mcpilco.config import OptimConfig
@@ -47,6 +59,8 @@ from mcpilco.rollout import rollout
 log = logging.getLogger(__name__)
 
 CostFn = Callable[[torch.Tensor], torch.Tensor]
+SuccessFn = Callable[[np.ndarray], bool]
+"""``success(states [T+1, dx]) -> bool`` for one particle's predicted trajectory."""
 
 
 @dataclass
@@ -57,6 +71,8 @@ class OptimResult:
     ``restored_best``: the step whose policy was returned because the run ended far worse than
     its best window (``OptimConfig.restore_best``), or None; ``restored_cost`` is then that
     window's mean cost estimate.
+    ``solved_checks``: ``[step, fraction]`` per check of ``OptimConfig.solved_stop``: the
+    number of steps taken and the fraction of the fixed particles predicted to succeed.
     """
 
     trace: list[dict[str, float]] = field(default_factory=list)
@@ -67,6 +83,7 @@ class OptimResult:
     seconds: float = 0.0
     restored_best: int | None = None
     restored_cost: float | None = None
+    solved_checks: list[list[float]] = field(default_factory=list)
 
     @property
     def steps(self) -> int:
@@ -178,6 +195,7 @@ def optimize_policy(
     checkpoint_every_s: float = 60.0,
     resume: dict[str, Any] | None = None,
     particle_cost: Callable[[torch.Generator, float], torch.Tensor] | None = None,
+    success: SuccessFn | None = None,
 ) -> OptimResult:
     """Optimise ``policy`` in place on the model's particle rollouts.
 
@@ -206,6 +224,11 @@ def optimize_policy(
             the cost ``J`` (0-dim, differentiable in the policy's parameters), e.g.
             :meth:`mcpilco.parallel.ParticlePool.cost`, which splits the particles over
             processes.
+        success: The success criterion of one particle's predicted trajectory, needed (and
+            used only) when ``cfg.solved_stop > 0``.
+
+    Raises:
+        ValueError: ``cfg.solved_stop > 0`` without a ``success`` criterion.
     """
     t0 = time.perf_counter()
     dtype = next(policy.parameters()).dtype
@@ -216,6 +239,15 @@ def optimize_policy(
     nan_streak = 0
     best = BestWindow(sched.window) if cfg.restore_best > 0 else None
     best_state: dict[str, torch.Tensor] | None = None  # the policy at the best window's end
+    solved_seed = None
+    if cfg.solved_stop > 0:
+        if success is None:
+            raise ValueError(
+                "optim.solved_stop: stopping when the model predicts success needs a success "
+                "criterion (the config's 'success' is 'none')"
+            )
+        # Drawn only when the check is on, so that the paper's schedule sees the same numbers.
+        solved_seed = int(torch.randint(0, 2**62, (1,), generator=generator, device=device))
     if resume is not None:
         policy.load_state_dict(resume["policy"])
         opt.load_state_dict(resume["adam"])
@@ -228,6 +260,8 @@ def optimize_policy(
             best_state = resume["best_policy"]
         generator.set_state(resume["generator"])
         t0 -= float(resume["seconds"])
+        res.solved_checks = [list(c) for c in resume.get("solved_checks", [])]
+        solved_seed = resume.get("solved_seed", solved_seed)
     saved = time.perf_counter()
     policy.train()
     while res.steps < max_steps:
@@ -283,6 +317,22 @@ def optimize_policy(
         if sched.update(cost):
             res.stop_reason = sched.stop_reason
             break
+        if solved_seed is not None and res.steps >= cfg.min_steps and res.steps % sched.window == 0:
+            frac = predicted_success(
+                model,
+                policy,
+                initial,
+                horizon,
+                cfg.particles_saved,
+                solved_seed,
+                rollout_fn,
+                success,
+            )
+            res.solved_checks.append([res.steps, frac])
+            log.debug("step %d: %.3f of the particles predicted to succeed", res.steps, frac)
+            if frac >= cfg.solved_stop:
+                res.stop_reason = "solved"
+                break
         for g in opt.param_groups:
             g["lr"] = sched.lr
         if checkpoint is not None and time.perf_counter() - saved >= checkpoint_every_s:
@@ -299,12 +349,19 @@ def optimize_policy(
                     "best_policy": best_state,
                     "generator": generator.get_state(),
                     "seconds": time.perf_counter() - t0,
+                    "solved_seed": solved_seed,
+                    "solved_checks": [list(c) for c in res.solved_checks],
                 }
             )
             saved = time.perf_counter()
     else:
         res.stop_reason = "max_steps"
-    if best is not None and best_state is not None and best.ended_above(cfg.restore_best):
+    if (
+        best is not None
+        and best_state is not None
+        and res.stop_reason != "solved"  # the policy checked is the one to return
+        and best.ended_above(cfg.restore_best)
+    ):
         log.warning(
             "policy optimisation ended at a mean cost of %.4g over its last %d steps, more "
             "than %.0f %% above its best window (%.4g, up to step %d): returning that policy",
@@ -319,6 +376,34 @@ def optimize_policy(
     policy.eval()
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def predicted_success(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    initial: InitialDistribution,
+    horizon: int,
+    particles: int,
+    seed: int,
+    rollout_fn: Callable[..., tuple[torch.Tensor, torch.Tensor]],
+    success: SuccessFn,
+) -> float:
+    """Fraction of ``particles`` model rollouts of ``policy`` (no dropout) that ``success``
+    accepts; initial states and sampling noise come from a generator seeded with ``seed``, so
+    equal seeds roll out the same particles. Leaves the policy's mode as it found it."""
+    p = next(policy.parameters())
+    g = torch.Generator(device=p.device)
+    g.manual_seed(seed)
+    training = policy.training
+    policy.eval()
+    try:
+        with torch.no_grad():
+            x0 = initial.sample(particles, g, dtype=p.dtype, device=p.device)
+            states, _ = rollout_fn(model, policy, x0, horizon, g, dropout=0.0)
+    finally:
+        policy.train(training)
+    s = states.detach().cpu().numpy()
+    return sum(bool(success(s[:, i])) for i in range(s.shape[1])) / max(s.shape[1], 1)
 
 
 class BestWindow:

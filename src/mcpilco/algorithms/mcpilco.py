@@ -471,6 +471,14 @@ class MCPILCO:
         subclass that overrides :meth:`particle_rollout` overrides this too)."""
         return {} if type(self).particle_rollout is MCPILCO.particle_rollout else None
 
+    def _particle_success(self) -> Callable[[np.ndarray], bool] | None:
+        """The success criterion on one particle's predicted states (``optim.solved_stop``),
+        or None without a criterion."""
+        if self.success is None:
+            return None
+        crit, dt = self.success, self.system.dt
+        return lambda states: bool(crit(states, dt))
+
     def _optimise(self, trial: int) -> None:
         t0 = self._start(trial, "policy")
         first = trial == self.cfg.exploration_trials
@@ -499,6 +507,7 @@ class MCPILCO:
                 checkpoint_every_s=CHECKPOINT_EVERY_S,
                 resume=resume,
                 particle_cost=None if pool is None else pool.cost,
+                success=self._particle_success(),
             )
         finally:
             if pool is not None:
@@ -531,6 +540,7 @@ class MCPILCO:
                 "grad_clips": res.grad_clips,
                 "restored_best": res.restored_best,
                 "beyond_bound": self.model.beyond_bounds(states, inputs),
+                **({"solved_checks": res.solved_checks} if oc.solved_stop > 0 else {}),
                 **resumed,
             }
         )

@@ -1,0 +1,192 @@
+"""optim.solved_stop: stop the policy optimisation once the model predicts success."""
+
+import dataclasses
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import pendulum_data
+from mcpilco import config
+from mcpilco.algorithms.mcpilco import MCPILCO
+from mcpilco.config import ConfigError, InitialConfig, ModelConfig, OptimConfig
+from mcpilco.costs import make_cost
+from mcpilco.distributions import InitialDistribution
+from mcpilco.models import SpeedIntegrationModel, make_kernel_factory
+from mcpilco.optimize import optimize_policy, predicted_success
+from mcpilco.policies.rbf import RBFPolicy
+from mcpilco.rollout import rollout
+from mcpilco.runs import RunDir
+
+
+@pytest.fixture(scope="module")
+def setup():
+    system, trajs = pendulum_data(2)
+    model = SpeedIntegrationModel(
+        system.spec,
+        1,
+        system.dt,
+        make_kernel_factory("se"),
+        ModelConfig(fit_iterations=60, fit_lr=0.05),
+    )
+    model.fit([(t.states, t.inputs) for t in trajs])
+    init = InitialDistribution.from_config(InitialConfig(), 2)
+    return system, model, init
+
+
+def _policy(system):
+    return RBFPolicy(
+        system.spec, 1, system.u_max, num_basis=10, generator=torch.Generator().manual_seed(0)
+    )
+
+
+# checks every 2 steps (n_s // 4) from step 6 on
+CFG = OptimConfig(particles=10, lr=0.05, min_steps=6, n_s=8, particles_saved=8)
+COST = make_cost("pendulum")
+
+
+def _run(setup, cfg, steps=20, success=None, **kw):
+    system, model, init = setup
+    pol = _policy(system)
+    g = torch.Generator().manual_seed(3)
+    res = optimize_policy(model, pol, init, COST, 10, cfg, steps, g, success=success, **kw)
+    return res, pol, g
+
+
+def _angle_above(threshold):
+    """A criterion some particles meet and others do not: final angle above ``threshold``."""
+    return lambda s: bool(s[-1, 0] > threshold)
+
+
+def test_off_changes_nothing(setup):
+    calls = []
+    ok = lambda s: calls.append(1) or True  # noqa: E731
+    a, pa, ga = _run(setup, CFG)
+    b, pb, gb = _run(setup, CFG, success=ok)
+    assert not calls and a.trace == b.trace and a.stop_reason == b.stop_reason == "max_steps"
+    assert a.solved_checks == b.solved_checks == []
+    assert torch.equal(ga.get_state(), gb.get_state())
+    for k, v in pa.state_dict().items():
+        assert torch.equal(v, pb.state_dict()[k]), k
+
+
+def test_stops_at_the_first_check_when_predicted_solved(setup):
+    cfg = dataclasses.replace(CFG, solved_stop=0.9)
+    res, pol, _ = _run(setup, cfg, success=lambda s: True)
+    assert res.stop_reason == "solved" and res.steps == cfg.min_steps
+    assert res.solved_checks == [[cfg.min_steps, 1.0]]
+    assert not pol.training
+
+
+def test_keeps_going_while_not_predicted_solved(setup):
+    cfg = dataclasses.replace(CFG, solved_stop=0.5)
+    res, _, _ = _run(setup, cfg, success=lambda s: False)
+    assert res.stop_reason == "max_steps" and res.steps == 20
+    assert res.solved_checks == [[k, 0.0] for k in range(6, 21, 2)]
+
+
+def test_fraction_is_that_of_fixed_particles_without_dropout(setup):
+    system, model, init = setup
+    pol = _policy(system)
+    seen = []
+
+    def recording(model, policy, x0, steps, generator, dropout=0.0):
+        seen.append((x0.clone(), dropout, policy.training))
+        return rollout(model, policy, x0, steps, generator, dropout=dropout)
+
+    x0 = init.sample(8, torch.Generator().manual_seed(5))
+    states, _ = rollout(model, pol, x0, 10, torch.Generator().manual_seed(6))
+    thr = float(states[-1, :, 0].median().detach())  # about half the particles end above it
+    crit = _angle_above(thr)
+    a = predicted_success(model, pol, init, 10, 8, 5, recording, crit)
+    b = predicted_success(model, pol, init, 10, 8, 5, recording, crit)
+    assert a == b and 0.0 < a < 1.0
+    assert torch.equal(seen[0][0], seen[1][0]) and seen[0][1] == 0.0 and not seen[0][2]
+    pol.train()
+    c = predicted_success(model, pol, init, 10, 8, 99, recording, crit)
+    assert pol.training and not torch.equal(seen[2][0], seen[0][0]) and 0.0 <= c <= 1.0
+
+
+def _saved(state):
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    buf.seek(0)
+    return torch.load(buf, weights_only=False)
+
+
+def test_resume_across_a_check_gives_the_same_result(setup):
+    system, model, init = setup
+    # particles starting with a negative velocity never count, so the check never stops it
+    x0 = init.sample(8, torch.Generator().manual_seed(5))
+    states, _ = rollout(model, _policy(system), x0, 10, torch.Generator().manual_seed(6))
+    above = _angle_above(float(states[-1, :, 0].median().detach()))
+    crit = lambda s: bool(s[0, 1] > 0) and above(s)  # noqa: E731
+    cfg = dataclasses.replace(CFG, solved_stop=1.0)
+    ref, ref_pol, ref_g = _run(setup, cfg, steps=16, success=crit)
+    assert [c[0] for c in ref.solved_checks] == [6, 8, 10, 12, 14, 16]
+    assert any(0.0 < c[1] < 1.0 for c in ref.solved_checks)
+
+    states = []
+    _run(setup, cfg, steps=16, success=crit, checkpoint=lambda s: states.append(_saved(s)),
+         checkpoint_every_s=0.0)  # fmt: skip
+    cut = next(s for s in states if len(s["trace"]) == 7)  # after the first check (step 6)
+    assert cut["solved_checks"] == ref.solved_checks[:1]
+    res, pol, g = _run(setup, cfg, steps=16, success=crit, resume=cut)
+    assert res.trace == ref.trace and res.solved_checks == ref.solved_checks
+    assert res.stop_reason == ref.stop_reason
+    assert torch.equal(g.get_state(), ref_g.get_state())
+    for k, v in pol.state_dict().items():
+        assert torch.equal(v, ref_pol.state_dict()[k]), k
+
+
+def test_needs_a_success_criterion(setup):
+    with pytest.raises(ValueError, match=r"optim\.solved_stop"):
+        _run(setup, dataclasses.replace(CFG, solved_stop=0.9))
+
+
+@pytest.mark.parametrize(
+    ("override", "pattern"),
+    [
+        ({"success": "none", "optim": {"solved_stop": 0.9}}, r"optim\.solved_stop: .*'none'"),
+        ({"optim": {"solved_stop": 1.5}}, r"optim\.solved_stop: 1\.5 is out of range"),
+        ({"optim": {"solved_stop": -0.1}}, r"optim\.solved_stop: -0\.1 is out of range"),
+        ({"optim": {"solved_stop": 0.9, "particles_saved": 0}}, r"optim\.solved_stop: .*0"),
+        ({"algorithm": "blackdrops", "optim": {"solved_stop": 0.9}}, r"optim\.solved_stop"),
+    ],
+)
+def test_config_validation(override, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        config.load("cartpole", override)
+    config.load("cartpole", {"optim": {"solved_stop": 0.9}})  # fine with a criterion
+
+
+def test_run_records_the_checks_in_the_policy_phase(tmp_path):
+    over = {
+        "trials": 1,
+        "episode_steps": 40,
+        "model": {"fit_iterations": 60, "fit_lr": 0.05},
+        "policy": {"num_basis": 10},
+        "optim": {
+            "particles": 10,
+            "max_steps_first": 12,
+            "min_steps": 4,
+            "n_s": 8,
+            "particles_saved": 4,
+            "solved_stop": 1.0,
+        },
+    }
+    cfg = config.load("pendulum", over)
+    run = RunDir.create(tmp_path / "r", config.to_toml(cfg))
+    MCPILCO(cfg, run).run()
+    row = next(m for m in RunDir.open(run.path).metrics() if m["phase"] == "policy")
+    checks = row["solved_checks"]
+    assert [c[0] for c in checks] == list(range(4, row["steps"] + 1, 2))
+    assert all(0.0 <= c[1] <= 1.0 for c in checks)
+    assert row["stop_reason"] == ("solved" if checks[-1][1] >= 1.0 else "max_steps")
+    off = config.load("pendulum", {**over, "optim": {**over["optim"], "solved_stop": 0.0}})
+    run = RunDir.create(tmp_path / "off", config.to_toml(off))
+    MCPILCO(off, run).run()
+    row = next(m for m in RunDir.open(run.path).metrics() if m["phase"] == "policy")
+    assert "solved_checks" not in row
+    assert np.isfinite(row["cost"])
