@@ -1,0 +1,186 @@
+"""Paired screen of a policy-optimisation change: replay the first successful trial of each seed.
+
+    python benchmarks/phase_replay.py --label solved_stop=0.9 --set optim.solved_stop=0.9 \\
+        [--seeds 0 1 2] [--budget-s 1500] [SWEEP_DIR]
+
+For every seed of a finished sweep (default ``benchmarks/results/runs/cartpole``) it takes the
+first learning trial that succeeded, loads the model fitted for it (``trial_K/model.pt``) and
+the policy its optimisation started from (``trial_{K-1}/policy.pt``, or the run's initial
+policy for the first learning trial), and re-runs that trial's policy optimisation with the
+run's config changed by ``--set`` (the same generator seeds as the run). The resulting policy
+is then executed on the simulated system with the recorded episode seed, so the replayed and
+the recorded policy face the same initial state and the same noise. Per case it reports the
+steps replayed and recorded, the real cost and success of both, the stop reason and (for
+``optim.solved_stop``) the predicted success fraction at every check.
+
+What it reads of the sweep: ``config.toml``, ``metrics.jsonl``, ``model.pt`` and ``policy.pt``
+(the optimisation traces ``optim.jsonl`` are not needed). It writes scratch run directories
+under a temporary folder only and records the results in ``benchmarks/results/phase_replay.json``
+(list ``results``, one entry per ``--label``, replaced when the label is run again; rewritten
+after every case so that a stopped screen keeps what it did). Steps, not seconds, are the
+figure to compare on a shared machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from common import commit, machine
+from mcpilco import config
+from mcpilco.algorithms import make_algorithm
+from mcpilco.runs import RunDir, atomic_write_bytes
+
+HERE = Path(__file__).resolve().parent
+OUT = HERE / "results/phase_replay.json"
+
+
+def parse_sets(items: list[str]) -> dict[str, Any]:
+    """``FIELD=VALUE`` items (TOML values, e.g. ``optim.solved_stop=0.9``) as nested overrides."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE, e.g. optim.solved_stop=0.9")
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw
+        d = out
+        *head, last = key.split(".")
+        for p in head:
+            d = d.setdefault(p, {})
+        d[last] = value
+    return out
+
+
+def first_success(rows: list[dict[str, Any]]) -> int | None:
+    """The first trial whose execution succeeded, or None."""
+    done = sorted(r["trial"] for r in rows if r["phase"] == "execute" and r.get("success"))
+    return done[0] if done else None
+
+
+def row(rows: list[dict[str, Any]], trial: int, phase: str) -> dict[str, Any]:
+    return next(r for r in rows if r["trial"] == trial and r["phase"] == phase)
+
+
+def replay(run_path: Path, overrides: dict[str, Any], scratch: Path) -> dict[str, Any] | None:
+    """Re-run the policy phase of the first successful trial of one run with ``overrides``."""
+    src = RunDir.open(run_path)
+    rows = src.metrics()
+    k = first_success(rows)
+    if k is None:
+        return None
+    cfg = config.load(run_path / "config.toml", overrides)
+    run = RunDir.create(scratch / run_path.name, config.to_toml(cfg))
+    algo = make_algorithm(cfg, run)
+    torch.set_num_threads(cfg.threads)
+    run.write_torch(f"trial_{k:03d}/model.pt", src.read_torch(f"trial_{k:03d}/model.pt"))
+    if k > cfg.exploration_trials:
+        rel = f"trial_{k - 1:03d}/policy.pt"
+        run.write_torch(rel, src.read_torch(rel))
+    algo._load_model(k)
+    t0 = time.perf_counter()
+    algo._optimise(k)
+    seconds = time.perf_counter() - t0
+    algo._execute(k)
+    new = run.metrics()
+    pol, ex = row(new, k, "policy"), row(new, k, "execute")
+    old_pol, old_ex = row(rows, k, "policy"), row(rows, k, "execute")
+    return {
+        "seed": cfg.seed,
+        "trial": k,
+        "kept_points": row(rows, k, "model").get("kept_points"),
+        "steps_recorded": old_pol["steps"],
+        "steps_replayed": pol["steps"],
+        "stop_reason_recorded": old_pol.get("stop_reason"),
+        "stop_reason_replayed": pol["stop_reason"],
+        "success_recorded": old_ex["success"],
+        "success_replayed": ex["success"],
+        "cost_recorded": old_ex["cost"],
+        "cost_replayed": ex["cost"],
+        "predicted_cost_replayed": pol["cost"],
+        "seconds_replayed": seconds,
+        "s_per_step_replayed": seconds / max(pol["steps"], 1),
+        "solved_checks": pol.get("solved_checks"),
+    }
+
+
+def summary(cases: list[dict[str, Any]]) -> dict[str, Any]:
+    if not cases:
+        return {"cases": 0}
+    ratios = [c["steps_replayed"] / c["steps_recorded"] for c in cases]
+    return {
+        "cases": len(cases),
+        "success_kept": sum(c["success_recorded"] and c["success_replayed"] for c in cases),
+        "success_lost": sum(c["success_recorded"] and not c["success_replayed"] for c in cases),
+        "steps_recorded": sum(c["steps_recorded"] for c in cases),
+        "steps_replayed": sum(c["steps_replayed"] for c in cases),
+        "median_step_ratio": statistics.median(ratios),
+        "median_s_per_step": statistics.median(c["s_per_step_replayed"] for c in cases),
+    }
+
+
+def save(entry: dict[str, Any]) -> None:
+    data = json.loads(OUT.read_text()) if OUT.exists() else {"results": []}
+    data["results"] = [r for r in data["results"] if r["label"] != entry["label"]] + [entry]
+    atomic_write_bytes(OUT, (json.dumps(data, indent=1) + "\n").encode())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("sweep", nargs="?", default=str(HERE / "results/runs/cartpole"))
+    ap.add_argument("--label", required=True)
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    ap.add_argument("--seeds", type=int, nargs="*", help="default: every seed of the sweep")
+    ap.add_argument(
+        "--budget-s", type=float, default=None, help="start no new case after this many seconds"
+    )
+    args = ap.parse_args()
+    sweep = Path(args.sweep)
+    runs = sorted(p.parent for p in sweep.glob("seed_*/config.toml"))
+    if args.seeds is not None:
+        runs = [r for r in runs if int(r.name.split("_")[1]) in args.seeds]
+    overrides = parse_sets(args.set)
+    entry: dict[str, Any] = {
+        "label": args.label,
+        "set": args.set,
+        "sweep": str(sweep.relative_to(HERE) if sweep.is_relative_to(HERE) else sweep),
+        "machine": machine(),
+        "commit": commit(),
+        "threads": "from the run's config",
+        "cases": [],
+    }
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="phase_replay_") as scratch:
+        for r in runs:
+            if args.budget_s is not None and time.perf_counter() - start > args.budget_s:
+                print(f"budget of {args.budget_s:.0f} s spent: stopping before {r.name}")
+                break
+            case = replay(r, overrides, Path(scratch))
+            if case is None:
+                print(f"{r.name}: no successful trial, skipped")
+                continue
+            entry["cases"].append(case)
+            entry["summary"] = summary(entry["cases"])
+            save(entry)
+            print(
+                f"{r.name} trial {case['trial']}: {case['steps_replayed']} steps "
+                f"({case['stop_reason_replayed']}) against {case['steps_recorded']}; success "
+                f"{case['success_recorded']} -> {case['success_replayed']}, real cost "
+                f"{case['cost_recorded']:.3f} -> {case['cost_replayed']:.3f}, "
+                f"{case['s_per_step_replayed']:.3f} s/step"
+            )
+    print(json.dumps(entry.get("summary", {}), indent=1))
+
+
+if __name__ == "__main__":
+    main()

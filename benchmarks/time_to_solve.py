@@ -1,0 +1,202 @@
+"""Time to a solved task: wall time to the first successful trial and of the full run, per seed.
+
+    # run 20 seeds of a preset (one process per seed, two at a time), then summarise them
+    python benchmarks/time_to_solve.py --label solved_stop=0.9 --preset cartpole \\
+        --seeds 20 --workers 2 --out /tmp/tts-solved --set optim.solved_stop=0.9
+    # summarise a finished sweep
+    python benchmarks/time_to_solve.py --label paper --collect benchmarks/results/runs/cartpole
+
+Run mode calls ``mcpilco sweep`` (which resumes a sweep directory that exists) and then collects
+it. Collect mode reads only: every run's ``metrics.jsonl`` (``optim.jsonl`` traces are not
+needed). Times are the sums of the recorded phase seconds, i.e. computing time: the pauses of a
+run that was stopped and resumed do not count, and the part of an interrupted policy phase done
+before its checkpoint does. Per seed: seconds of the full run and up to the end of the first
+successful trial's execution, the trial it was solved by, steps and seconds per step of each
+trial. Over the seeds: median and quartiles (a seed never solved counts as solved after infinite
+time, so the median is given while at least half of the seeds were solved), the fraction solved
+by each learning trial with a 95 % Wilson interval, median steps of a run and per trial, peak
+resident memory of the seed processes when this script ran them (the largest one, from
+``getrusage``), the hosts the phases ran on and the commit.
+
+Writes (or updates, keyed by ``--label``) ``benchmarks/results/time_to_solve.json``: a list
+``results`` of entries holding ``label, seeds, median_run_s, run_s_quartiles,
+median_first_success_s, first_success_s_quartiles, solved_by_trial, solved_by_trial_ci95,
+median_steps, steps_per_trial, s_per_step_per_trial, peak_rss_mb, machine, commit, per_seed``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common import commit, machine
+from mcpilco import config
+from mcpilco.runs import RunDir, atomic_write_bytes
+
+HERE = Path(__file__).resolve().parent
+OUT = HERE / "results/time_to_solve.json"
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
+    """95 % Wilson score interval of a binomial proportion ``k / n``."""
+    if n == 0:
+        return [0.0, 1.0]
+    p = k / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return [max(0.0, mid - half), min(1.0, mid + half)]
+
+
+def seed_figures(run_path: Path) -> dict[str, Any]:
+    """What one run's ``metrics.jsonl`` says about its time to success."""
+    cfg = config.load(run_path / "config.toml")
+    rows = RunDir.open(run_path).metrics()
+    learning = range(cfg.exploration_trials, cfg.exploration_trials + cfg.trials)
+    elapsed, first_s, solved_by = 0.0, None, None
+    trials: dict[int, dict[str, Any]] = {}
+    for r in rows:  # in the order the phases finished
+        elapsed += float(r["seconds"])
+        t = trials.setdefault(int(r["trial"]), {"seconds": 0.0})
+        t["seconds"] += float(r["seconds"])
+        if r["phase"] == "policy":
+            t["steps"] = int(r["steps"])
+            t["s_per_step"] = float(r["seconds"]) / max(int(r["steps"]), 1)
+            t["stop_reason"] = r.get("stop_reason")
+        if r["phase"] == "execute":
+            t["success"] = bool(r.get("success"))
+            if r.get("success") and first_s is None and int(r["trial"]) in learning:
+                first_s, solved_by = elapsed, int(r["trial"]) - cfg.exploration_trials + 1
+    finished = all((k in trials and "success" in trials[k]) for k in learning)
+    return {
+        "seed": cfg.seed,
+        "finished": finished,
+        "run_s": elapsed if finished else None,
+        "first_success_s": first_s,
+        "solved_by": solved_by,  # learning trial 1 .. trials, None: not solved
+        "steps": sum(trials[k].get("steps", 0) for k in learning if k in trials),
+        "trials": [trials.get(k) for k in learning],
+        "hosts": sorted({r["host"] for r in rows if "host" in r and r["phase"] != "explore"}),
+    }
+
+
+def quartiles(values: list[float]) -> list[float | None]:
+    """25, 50 and 75 % points (lower interpolation, so infinity stays infinity, as None)."""
+    if not values:
+        return [None, None, None]
+    q = np.quantile(np.asarray(values, dtype=float), [0.25, 0.5, 0.75], method="lower")
+    return [None if not math.isfinite(v) else float(v) for v in q]
+
+
+def collect(sweep: Path, label: str, peak_rss_mb: float | None = None) -> dict[str, Any]:
+    runs = sorted(p.parent for p in sweep.glob("*/config.toml"))
+    if not runs:
+        raise SystemExit(f"{sweep}: holds no run directories")
+    seeds = [seed_figures(r) for r in runs]
+    done = [s for s in seeds if s["finished"]]
+    if not done:
+        raise SystemExit(f"{sweep}: no run has finished all its trials")
+    n_trials = len(done[0]["trials"])
+    run_q = quartiles([s["run_s"] for s in done])
+    first_q = quartiles([s["first_success_s"] or math.inf for s in done])
+    solved = [
+        sum(s["solved_by"] is not None and s["solved_by"] <= k for s in done)
+        for k in range(1, n_trials + 1)
+    ]
+    per_trial = [[s["trials"][k] for s in done] for k in range(n_trials)]
+    hosts: Counter[str] = Counter(h for s in done for h in s["hosts"] or ["not recorded"])
+    return {
+        "label": label,
+        "sweep": str(sweep.relative_to(HERE) if sweep.is_relative_to(HERE) else sweep),
+        "preset": config.load(runs[0] / "config.toml").name,
+        "seeds": len(done),
+        "seeds_unfinished": len(seeds) - len(done),
+        "median_run_s": run_q[1],
+        "run_s_quartiles": [run_q[0], run_q[2]],
+        "median_first_success_s": first_q[1],
+        "first_success_s_quartiles": [first_q[0], first_q[2]],
+        "solved_by_trial": [k / len(done) for k in solved],
+        "solved_by_trial_ci95": [wilson(k, len(done)) for k in solved],
+        "median_steps": float(np.median([s["steps"] for s in done])),
+        "steps_per_trial": [float(np.median([t["steps"] for t in ts])) for ts in per_trial],
+        "s_per_step_per_trial": [
+            float(np.median([t["s_per_step"] for t in ts])) for ts in per_trial
+        ],
+        "peak_rss_mb": peak_rss_mb,
+        "machine": "; ".join(f"{h} ({n} runs)" for h, n in sorted(hosts.items())),
+        "collected_on": machine(),
+        "commit": commit(),
+        "per_seed": [
+            {k: s[k] for k in ("seed", "run_s", "first_success_s", "solved_by", "steps")}
+            | {"steps_per_trial": [t["steps"] for t in s["trials"]]}
+            for s in done
+        ],
+    }
+
+
+def save(entry: dict[str, Any]) -> None:
+    data = json.loads(OUT.read_text()) if OUT.exists() else {"results": []}
+    data["results"] = [r for r in data["results"] if r["label"] != entry["label"]] + [entry]
+    atomic_write_bytes(OUT, (json.dumps(data, indent=1) + "\n").encode())
+
+
+def run_sweep(args: argparse.Namespace) -> float:
+    """Run the sweep with ``mcpilco sweep``; returns the peak RSS (MB) of its largest child."""
+    cmd = [
+        sys.executable,
+        "-c",
+        "from mcpilco.cli import main; main()",
+        "sweep",
+        args.preset,
+        "--seeds",
+        str(args.seeds),
+        "--first-seed",
+        str(args.first_seed),
+        "--workers",
+        str(args.workers),
+        "--out",
+        args.out,
+        "-q",
+    ]
+    for s in args.set:
+        cmd += ["--set", s]
+    subprocess.run(cmd, check=True, env=os.environ.copy())
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # kB on Linux
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--label", required=True)
+    ap.add_argument("--collect", metavar="SWEEP_DIR", help="summarise finished runs only")
+    ap.add_argument("--preset", default="cartpole")
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", help="sweep directory of run mode")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    args = ap.parse_args()
+    if args.collect:
+        entry = collect(Path(args.collect), args.label)
+    else:
+        if not args.out:
+            raise SystemExit("--out: run mode needs a sweep directory")
+        rss = run_sweep(args)
+        entry = collect(Path(args.out), args.label, peak_rss_mb=rss)
+        entry["set"] = args.set
+    save(entry)
+    show = ("seeds", "median_run_s", "median_first_success_s", "solved_by_trial", "median_steps")
+    print(json.dumps({k: entry[k] for k in ("label", *show)}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
