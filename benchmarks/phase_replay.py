@@ -16,8 +16,9 @@ steps replayed and recorded, the real cost and success of both, the stop reason 
 What it reads of the sweep: ``config.toml``, ``metrics.jsonl``, ``model.pt`` and ``policy.pt``
 (the optimisation traces ``optim.jsonl`` are not needed). It writes scratch run directories
 under a temporary folder only and records the results in ``benchmarks/results/phase_replay.json``
-(list ``results``, one entry per ``--label``, replaced when the label is run again; rewritten
-after every case so that a stopped screen keeps what it did). Steps, not seconds, are the
+(list ``results``, one entry per ``--label``; rewritten after every case so that a stopped
+screen keeps what it did, and running the same label and ``--set`` again on other seeds adds
+their cases). Steps, not seconds, are the
 figure to compare on a shared machine.
 """
 
@@ -129,10 +130,18 @@ def summary(cases: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def save(entry: dict[str, Any]) -> None:
-    data = json.loads(OUT.read_text()) if OUT.exists() else {"results": []}
+def save(entry: dict[str, Any], out: Path = OUT) -> None:
+    """Record ``entry`` in ``out``; the cases of an earlier entry with the same label and
+    ``--set`` are kept for the seeds this one has not replayed (a screen continued later)."""
+    data = json.loads(out.read_text()) if out.exists() else {"results": []}
+    old = next((r for r in data["results"] if r["label"] == entry["label"]), None)
+    if old is not None and old.get("set") == entry["set"]:
+        seeds = {c["seed"] for c in entry["cases"]}
+        cases = [c for c in old["cases"] if c["seed"] not in seeds] + entry["cases"]
+        entry = {**entry, "cases": sorted(cases, key=lambda c: c["seed"])}
+        entry["summary"] = summary(entry["cases"])
     data["results"] = [r for r in data["results"] if r["label"] != entry["label"]] + [entry]
-    atomic_write_bytes(OUT, (json.dumps(data, indent=1) + "\n").encode())
+    atomic_write_bytes(out, (json.dumps(data, indent=1) + "\n").encode())
 
 
 def main() -> None:
@@ -144,6 +153,7 @@ def main() -> None:
     ap.add_argument(
         "--budget-s", type=float, default=None, help="start no new case after this many seconds"
     )
+    ap.add_argument("--json", default=str(OUT), help="results file (default: %(default)s)")
     args = ap.parse_args()
     sweep = Path(args.sweep)
     runs = sorted(p.parent for p in sweep.glob("seed_*/config.toml"))
@@ -171,13 +181,14 @@ def main() -> None:
                 continue
             entry["cases"].append(case)
             entry["summary"] = summary(entry["cases"])
-            save(entry)
+            save(entry, Path(args.json))
             print(
                 f"{r.name} trial {case['trial']}: {case['steps_replayed']} steps "
                 f"({case['stop_reason_replayed']}) against {case['steps_recorded']}; success "
                 f"{case['success_recorded']} -> {case['success_replayed']}, real cost "
                 f"{case['cost_recorded']:.3f} -> {case['cost_replayed']:.3f}, "
-                f"{case['s_per_step_replayed']:.3f} s/step"
+                f"{case['s_per_step_replayed']:.3f} s/step",
+                flush=True,
             )
     print(json.dumps(entry.get("summary", {}), indent=1))
 

@@ -144,10 +144,10 @@ def collect(sweep: Path, label: str, peak_rss_mb: float | None = None) -> dict[s
     }
 
 
-def save(entry: dict[str, Any]) -> None:
-    data = json.loads(OUT.read_text()) if OUT.exists() else {"results": []}
+def save(entry: dict[str, Any], out: Path = OUT) -> None:
+    data = json.loads(out.read_text()) if out.exists() else {"results": []}
     data["results"] = [r for r in data["results"] if r["label"] != entry["label"]] + [entry]
-    atomic_write_bytes(OUT, (json.dumps(data, indent=1) + "\n").encode())
+    atomic_write_bytes(out, (json.dumps(data, indent=1) + "\n").encode())
 
 
 def run_sweep(args: argparse.Namespace) -> float:
@@ -184,6 +184,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", help="sweep directory of run mode")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    ap.add_argument("--json", default=str(OUT), help="results file (default: %(default)s)")
     args = ap.parse_args()
     if args.collect:
         entry = collect(Path(args.collect), args.label)
@@ -193,7 +194,7 @@ def main() -> None:
         rss = run_sweep(args)
         entry = collect(Path(args.out), args.label, peak_rss_mb=rss)
         entry["set"] = args.set
-    save(entry)
+    save(entry, Path(args.json))
     show = ("seeds", "median_run_s", "median_first_success_s", "solved_by_trial", "median_steps")
     print(json.dumps({k: entry[k] for k in ("label", *show)}, indent=1))
 
