@@ -20,6 +20,16 @@ under a temporary folder only and records the results in ``benchmarks/results/ph
 screen keeps what it did, and running the same label and ``--set`` again on other seeds adds
 their cases). Steps, not seconds, are the
 figure to compare on a shared machine.
+
+    python benchmarks/phase_replay.py --screen-saved [--threshold 0.9] [SWEEP_DIR]
+
+reads instead, for every learning trial of every run, the particles saved at the end of its
+policy optimisation (``trial_K/particles.npz``: ``optim.particles_saved`` model rollouts of the
+final policy without dropout, the kind of rollout ``optim.solved_stop`` checks) and counts in
+how many trials that failed on the system at least ``--threshold`` of them were predicted to
+succeed (where the stop could have cut an optimisation that was still needed), and in how many
+successful ones (where it can stop early). Seconds, no running; written to the same file under
+the key ``saved_particles_screen``.
 """
 
 from __future__ import annotations
@@ -130,6 +140,41 @@ def summary(cases: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def screen_saved(sweep: Path, threshold: float) -> dict[str, Any]:
+    """Predicted success fraction of each learning trial's saved particles against its real
+    outcome (see the module docstring)."""
+    from mcpilco.systems import success_fn
+
+    trials = []
+    for run_path in sorted(p.parent for p in sweep.glob("seed_*/config.toml")):
+        cfg = config.load(run_path / "config.toml")
+        crit = success_fn(cfg.success)
+        if crit is None:
+            continue
+        src = RunDir.open(run_path)
+        real = {r["trial"]: r.get("success") for r in src.metrics() if r["phase"] == "execute"}
+        for k in sorted(real):
+            rel = f"trial_{k:03d}/particles.npz"
+            if k < cfg.exploration_trials or not (run_path / rel).is_file():
+                continue
+            states = src.read_npz(rel)["states"]
+            n = states.shape[1]
+            frac = sum(bool(crit(states[:, i], cfg.system.dt)) for i in range(n)) / n
+            trials.append({"seed": cfg.seed, "trial": k, "success": real[k], "fraction": frac})
+    failed = [t for t in trials if not t["success"]]
+    solved = [t for t in trials if t["success"]]
+    return {
+        "sweep": str(sweep.relative_to(HERE) if sweep.is_relative_to(HERE) else sweep),
+        "threshold": threshold,
+        "failed_trials": len(failed),
+        "failed_at_or_above": sum(t["fraction"] >= threshold for t in failed),
+        "failed_max_fraction": max((t["fraction"] for t in failed), default=None),
+        "successful_trials": len(solved),
+        "successful_at_or_above": sum(t["fraction"] >= threshold for t in solved),
+        "trials": trials,
+    }
+
+
 def save(entry: dict[str, Any], out: Path = OUT) -> None:
     """Record ``entry`` in ``out``; the cases of an earlier entry with the same label and
     ``--set`` are kept for the seeds this one has not replayed (a screen continued later)."""
@@ -147,7 +192,9 @@ def save(entry: dict[str, Any], out: Path = OUT) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sweep", nargs="?", default=str(HERE / "results/runs/cartpole"))
-    ap.add_argument("--label", required=True)
+    ap.add_argument("--label")
+    ap.add_argument("--screen-saved", action="store_true", help="the saved-particle screen")
+    ap.add_argument("--threshold", type=float, default=0.9)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--seeds", type=int, nargs="*", help="default: every seed of the sweep")
     ap.add_argument(
@@ -156,6 +203,16 @@ def main() -> None:
     ap.add_argument("--json", default=str(OUT), help="results file (default: %(default)s)")
     args = ap.parse_args()
     sweep = Path(args.sweep)
+    if args.screen_saved:
+        res = screen_saved(sweep, args.threshold)
+        out = Path(args.json)
+        data = json.loads(out.read_text()) if out.exists() else {"results": []}
+        data["saved_particles_screen"] = res
+        atomic_write_bytes(out, (json.dumps(data, indent=1) + "\n").encode())
+        print(json.dumps({k: v for k, v in res.items() if k != "trials"}, indent=1))
+        return
+    if not args.label:
+        raise SystemExit("--label: name the screen (e.g. solved_stop=0.9)")
     runs = sorted(p.parent for p in sweep.glob("seed_*/config.toml"))
     if args.seeds is not None:
         runs = [r for r in runs if int(r.name.split("_")[1]) in args.seeds]
