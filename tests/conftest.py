@@ -72,3 +72,38 @@ TINY_PMS = {
         "particles_saved": 3,
     },
 }
+
+
+@pytest.fixture(scope="session")
+def _finished_tiny(tmp_path_factory):
+    """One finished TINY pendulum run (exploration and two learning trials), made once."""
+    from mcpilco import config
+    from mcpilco.algorithms import MCPILCO
+    from mcpilco.runs import RunDir
+
+    torch.set_num_threads(1)
+    cfg = config.load("pendulum", TINY)
+    path = tmp_path_factory.mktemp("finished") / "run"
+    MCPILCO(cfg, RunDir.create(path, config.to_toml(cfg))).run()
+    return path
+
+
+@pytest.fixture
+def tiny_run(_finished_tiny, tmp_path):
+    """A private copy of a finished TINY pendulum run (``trial_000`` .. ``trial_002``)."""
+    import shutil
+
+    path = tmp_path / "run"
+    shutil.copytree(_finished_tiny, path)
+    (path / ".lock").unlink(missing_ok=True)
+    return path
+
+
+@pytest.fixture
+def tiny_config_file(tmp_path):
+    """The TINY pendulum config as a TOML file, for ``mcpilco run --config``."""
+    from mcpilco import config
+
+    path = tmp_path / "tiny.toml"
+    path.write_text(config.to_toml(config.load("pendulum", TINY)))
+    return path

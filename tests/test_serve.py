@@ -215,8 +215,8 @@ def test_read_good_csv_and_npz(tmp_path):
         (lambda r: r.__setitem__(3, "0.0,0.0,0.0,0.0"), r"row 4: time stamp 0 does not increase"),
         (lambda r: r.__setitem__(12, "0.4,nan,0.0,1.0"), r"row 13: non-finite value in .*'p'"),
         (lambda r: r.__setitem__(12, "0.4,0.0,0.0,inf"), r"row 13: non-finite value in .*'u'"),
-        (lambda r: r.__setitem__(2, "0.06,abc,0.0,1.0"), r"row 3: column 'p': 'abc' is not a n"),
-        (lambda r: r.__setitem__(5, "0.1666,,0.0,1.0"), r"row 6: column 'p': '' is not a n"),
+        (lambda r: r.__setitem__(2, "0.06,abc,0.0,1.0"), r"row 3: column 'p': not a number"),
+        (lambda r: r.__setitem__(5, "0.1666,,0.0,1.0"), r"row 6: column 'p': not a number"),
         (lambda r: r.__delitem__(slice(10, None)), r"row 10: trial ends after 9 steps; expe"),
     ],
 )

@@ -32,7 +32,7 @@ def sweep_dir(tmp_path_factory):
         MCPILCO(cfg, RunDir.create(out / "seed_001", config.to_toml(cfg)), crash).run()
     shutil.copytree(out / "seed_001", out / "seed_002")
     text = (out / "seed_002" / "config.toml").read_text().replace("seed = 1", "seed = 2")
-    (out / "seed_002" / "config.toml").write_text(text)
+    RunDir(out / "seed_002").rewrite_bytes("config.toml", text.encode())  # checksum recorded
     (out / "seed_002" / "error.txt").write_text("Traceback ...\nRuntimeError: boom on seed 2\n")
     return out
 

@@ -9,6 +9,7 @@ Reads ``RUN_DIR/config.toml`` (system and its parameters) and ``trial_KKK/data.n
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -269,11 +270,27 @@ def animate_run(run_dir: Path, trial: int, out: Path | None = None) -> Path:
         fig, anim = make_animation(
             cfg.system.name, states, inputs, dt, params.length, u_max, title=title
         )
-    tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
+    # Rendered inside a temporary folder next to the target (``.NAME.XXXX.tmp``; the GIF
+    # writer needs the .gif name), then renamed into place: all or nothing.
+    import shutil
+    import tempfile
+
+    from mcpilco.runs import TEMP_SUFFIX, WriteError
+
+    tmpdir = None
     try:
+        tmpdir = tempfile.mkdtemp(prefix=f".{out.name}.", suffix=TEMP_SUFFIX, dir=out.parent)
+        tmp = Path(tmpdir) / out.name
         anim.save(tmp, writer=PillowWriter(fps=max(1, round(1 / cfg.system.dt))))
-        tmp.replace(out)
+        os.replace(tmp, out)
+    except OSError as e:
+        raise WriteError(
+            e.errno,
+            f"{out}: cannot be written ({e.strerror or e}); nothing was written, the same "
+            "command can be run again",
+        ) from e
     finally:
         plt.close(fig)
-        tmp.unlink(missing_ok=True)
+        if tmpdir is not None:
+            shutil.rmtree(tmpdir, ignore_errors=True)
     return out

@@ -26,6 +26,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
             o[name] = v
     if getattr(args, "particles", None) is not None:
         o.setdefault("optim", {})["particles"] = args.particles
+    whole: set[str] = set()  # fields set as a whole table by --set
     for item in getattr(args, "set", None) or []:
         key, sep, raw = item.partition("=")
         if not sep:
@@ -40,22 +41,48 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
         parts = key.split(".")
         for i, p in enumerate(parts[:-1]):
             d = d.setdefault(p, {})
+            prefix = ".".join(parts[: i + 1])
             if not isinstance(d, dict):
                 raise ConfigError(
-                    f"--set {item!r}: {'.'.join(parts[: i + 1])} is already set to a value, "
-                    "not a table"
+                    f"--set {item!r}: {prefix} is already set to a value, not a table"
                 )
+            if prefix in whole:
+                raise ConfigError(
+                    f"--set {item!r}: {prefix} is already set as a whole table (by an earlier "
+                    "option); set it either whole or field by field"
+                )
+        if parts[-1] in d:  # two values for one field: which one was meant is not known
+            what = (
+                "is already set field by field"
+                if isinstance(d[parts[-1]], dict) and key not in whole
+                else "is already set"
+            )
+            raise ConfigError(
+                f"--set {item!r}: {key} {what} (by an earlier option); give each field once"
+            )
         d[parts[-1]] = value
+        if isinstance(value, dict):
+            whole.add(key)
     return o
 
 
-def _load_config(args: argparse.Namespace) -> ExperimentConfig:
-    source = args.config if args.config else args.preset
-    if source is None:
+def _source(args: argparse.Namespace) -> str | Path:
+    """The preset name or the ``--config`` path (never both: which one was meant is unknown)."""
+    if args.config and args.preset:
+        raise ConfigError(
+            f"preset {args.preset!r} and --config {args.config}: give one of them, not both"
+        )
+    if args.config:
+        return Path(args.config)
+    if args.preset is None:
         raise ConfigError(
             f"name a preset ({', '.join(config_mod.preset_names())}) or give --config FILE"
         )
-    return config_mod.load(source, _overrides(args))
+    return config_mod.preset_path(args.preset)
+
+
+def _load_config(args: argparse.Namespace) -> ExperimentConfig:
+    return config_mod.load(_source(args), _overrides(args))
 
 
 def _check_device(cfg: ExperimentConfig) -> None:
@@ -204,17 +231,24 @@ def cmd_run(args: argparse.Namespace) -> int:
     _check_device(cfg)
     out = Path(args.out) if args.out else _default_out(cfg)
     created = not out.exists()
-    run = RunDir.create(out, config_mod.to_toml(cfg))
+    # The lock is taken before anything in the folder is touched and kept until the run ends.
+    run = RunDir.create(out, config_mod.to_toml(cfg), keep_lock=True)
     try:
-        algo = make_algorithm(cfg, run, _Progress(cfg, args.quiet))
-    except Exception:
-        # The config was refused by a component: leave no run directory behind.
-        for name in ("config.toml", "checksums.json"):
-            (out / name).unlink(missing_ok=True)
-        if created and not any(out.iterdir()):
-            out.rmdir()
-        raise
-    metrics = algo.run()
+        try:
+            algo = make_algorithm(cfg, run, _Progress(cfg, args.quiet))
+            algo.check_memory()
+        except Exception:
+            # The config was refused by a component: leave no run directory behind.
+            for name in ("config.toml", "checksums.json"):
+                (out / name).unlink(missing_ok=True)
+            run.release()
+            (out / ".lock").unlink(missing_ok=True)
+            if created and not any(out.iterdir()):
+                out.rmdir()
+            raise
+        metrics = algo.run()
+    finally:
+        run.release()
     _finish_run(out, metrics, args.quiet)
     return 0
 
@@ -248,7 +282,22 @@ def cmd_resume(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from mcpilco.evaluate import evaluate_run
 
-    res = evaluate_run(Path(args.run_dir), episodes=args.episodes, seed=args.seed, trial=args.trial)
+    bar = None
+    if not args.json and not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=args.episodes, desc="episodes", unit="ep", leave=False, dynamic_ncols=True)
+    try:
+        res = evaluate_run(
+            Path(args.run_dir),
+            episodes=args.episodes,
+            seed=args.seed,
+            trial=args.trial,
+            progress=None if bar is None else (lambda k: bar.update(1)),
+        )
+    finally:
+        if bar is not None:
+            bar.close()
     if args.json:
         print(json.dumps(res))
     else:
@@ -317,11 +366,7 @@ class _SweepProgress:
 def cmd_sweep(args: argparse.Namespace) -> int:
     from mcpilco import sweep as sweep_mod
 
-    source = args.config if args.config else args.preset
-    if source is None:
-        raise ConfigError(
-            f"name a preset ({', '.join(config_mod.preset_names())}) or give --config FILE"
-        )
+    source = _source(args)
     cfg = config_mod.load(source, _overrides(args))
     _check_device(cfg)
     out = Path(args.out) if args.out else Path("runs") / f"sweep-{cfg.name}"
@@ -535,9 +580,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
                 f"{out}: already holds a run; to continue it give only --out {out} "
                 "(no preset or --config)"
             )
-        run = RunDir.open(out)
+        run = RunDir.open(out)  # the whole run verified
         cfg = config_mod.load(run.path / "config.toml")
     else:
+        if args.replace is not None:
+            raise ConfigError(f"--replace {args.replace}: {out} holds no run yet")
         cfg = _load_config(args)
         _check_device(cfg)
         run = RunDir.create(out, config_mod.to_toml(cfg))
@@ -553,6 +600,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
             print("  " + _phase_line(info))
 
     algo = make_served(cfg, run, events, poll_s=args.poll, timeout_s=args.timeout)
+    if args.replace is not None:
+        aside = algo.replace_trial(args.replace)
+        if not args.quiet:
+            kept = f"; the file stored is kept as {aside}" if aside is not None else ""
+            print(f"trial {args.replace}: stored data undone{kept}")
     try:
         metrics = algo.run()
     except TimeoutError as e:
@@ -571,13 +623,68 @@ def cmd_animate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _int_option(lo: int | None, hi: int | None = None, field: str | None = None):
+    """An argparse type: an integer in ``lo .. hi`` (the range of config ``field`` when given),
+    refused with argparse's message, which names the option."""
+    if field is not None:
+        lo_f, hi_f, _ = config_mod.RANGES[field]
+        lo, hi = int(lo_f) if lo_f is not None else None, int(hi_f) if hi_f is not None else None
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            rng = f"{lo} .. {hi}" if hi is not None else f">= {lo}"
+            raise argparse.ArgumentTypeError(f"{v} is out of range; must be {rng}")
+        return v
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def _float_option(lo: float, hi: float | None = None):
+    """An argparse type: a finite number in ``lo .. hi``."""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if v != v or v in (float("inf"), float("-inf")):
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+        if v < lo or (hi is not None and v > hi):
+            rng = f"{lo:g} .. {hi:g}" if hi is not None else f">= {lo:g}"
+            raise argparse.ArgumentTypeError(f"{v:g} is out of range; must be {rng}")
+        return v
+
+    parse.__name__ = "number"
+    return parse
+
+
+MAX_EPISODES = 10000
+"""The most episodes ``mcpilco eval`` runs in one call."""
+MAX_TRIAL = 1100  # exploration_trials (<= 100) + trials (<= 1000)
+MAX_WORKERS = 1024
+MAX_SEEDS = 10000
+
+
 def _config_arguments(p: argparse.ArgumentParser) -> None:
     """The options that choose and override a config, shared by ``run`` and ``sweep``."""
     p.add_argument("preset", nargs="?", help=f"one of: {', '.join(config_mod.preset_names())}")
     p.add_argument("--config", help="a TOML config file instead of a preset")
-    p.add_argument("--trials", type=int, help="number of learning trials after exploration")
-    p.add_argument("--particles", type=int)
-    p.add_argument("--threads", type=int, help="torch threads (per seed in a sweep; default 1)")
+    p.add_argument(
+        "--trials",
+        type=_int_option(None, field="trials"),
+        help="number of learning trials after exploration",
+    )
+    p.add_argument("--particles", type=_int_option(None, field="optim.particles"))
+    p.add_argument(
+        "--threads",
+        type=_int_option(None, field="threads"),
+        help="torch threads (per seed in a sweep; default 1)",
+    )
     p.add_argument(
         "--processes",
         type=int,
@@ -602,7 +709,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run a preset or a config file from scratch")
     _config_arguments(r)
-    r.add_argument("--seed", type=int)
+    r.add_argument("--seed", type=_int_option(None, field="seed"))
     r.add_argument("--out", help="run directory (must not exist or be empty)")
     r.add_argument("--device", help="cpu or cuda")
     r.add_argument("--dtype", choices=["float32", "float64"])
@@ -615,21 +722,32 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("run_dir", metavar="RUN_OR_SWEEP_DIR")
     s.add_argument(
         "--trials",
-        type=int,
+        type=_int_option(None, field="trials"),
         help="raise the number of learning trials to this (a finished run or sweep goes on)",
     )
     s.add_argument(
-        "--workers", type=int, default=1, help="parallel processes for a sweep (default 1)"
+        "--workers",
+        type=_int_option(1, MAX_WORKERS),
+        default=1,
+        help="parallel processes for a sweep (default 1)",
     )
     s.add_argument("-q", "--quiet", action="store_true")
     s.set_defaults(func=cmd_resume)
 
     e = sub.add_parser("eval", help="run the learned policy N times on the system")
     e.add_argument("run_dir")
-    e.add_argument("--episodes", type=int, default=10)
-    e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--trial", type=int, help="policy of this trial (default: the last)")
+    e.add_argument(
+        "--episodes",
+        type=_int_option(1, MAX_EPISODES),
+        default=10,
+        help=f"number of episodes (1 .. {MAX_EPISODES}, default 10)",
+    )
+    e.add_argument("--seed", type=_int_option(None, field="seed"), default=0)
+    e.add_argument(
+        "--trial", type=_int_option(0, MAX_TRIAL), help="policy of this trial (default: the last)"
+    )
     e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_eval)
 
     x = sub.add_parser(
@@ -637,14 +755,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     x.add_argument("run_dir")
     x.add_argument("--out", help="output folder (default: RUN_DIR/export)")
-    x.add_argument("--trial", type=int, help="policy of this trial (default: the last)")
+    x.add_argument(
+        "--trial", type=_int_option(0, MAX_TRIAL), help="policy of this trial (default: the last)"
+    )
     x.set_defaults(func=cmd_export)
 
     w = sub.add_parser("sweep", help="run one config over many seeds in parallel")
     _config_arguments(w)
-    w.add_argument("--seeds", type=int, default=10, help="number of seeds (default 10)")
-    w.add_argument("--first-seed", type=int, default=0, help="seeds FIRST .. FIRST+N-1")
-    w.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    w.add_argument(
+        "--seeds", type=_int_option(1, MAX_SEEDS), default=10, help="number of seeds (default 10)"
+    )
+    w.add_argument(
+        "--first-seed",
+        type=_int_option(None, field="seed"),
+        default=0,
+        help="seeds FIRST .. FIRST+N-1",
+    )
+    w.add_argument(
+        "--workers",
+        type=_int_option(1, MAX_WORKERS),
+        default=1,
+        help="parallel processes (default 1)",
+    )
     w.add_argument("--out", help="sweep directory (default runs/sweep-NAME); resumed if it exists")
     w.add_argument(
         "--ray",
@@ -697,7 +829,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     an = sub.add_parser("animate", help="GIF of the real trajectory of one trial")
     an.add_argument("run_dir")
-    an.add_argument("--trial", type=int, required=True)
+    an.add_argument("--trial", type=_int_option(0, MAX_TRIAL), required=True)
     an.add_argument("--out", help="GIF file (default: RUN_DIR/figures/trial_KKK.gif)")
     an.set_defaults(func=cmd_animate)
 
@@ -709,12 +841,28 @@ def build_parser() -> argparse.ArgumentParser:
         "continues. Run it again with only --out to resume. See docs/hardware.md.",
     )
     _config_arguments(sv)
-    sv.add_argument("--seed", type=int)
+    sv.add_argument("--seed", type=_int_option(None, field="seed"))
     sv.add_argument(
         "--out", required=True, help="run directory (created, or resumed if it holds one)"
     )
-    sv.add_argument("--poll", type=float, default=0.5, help="seconds between inbox checks")
-    sv.add_argument("--timeout", type=float, help="give up after this many seconds per trial")
+    sv.add_argument(
+        "--poll",
+        type=_float_option(0.01, 3600),
+        default=0.5,
+        help="seconds between inbox checks (0.01 .. 3600, default 0.5)",
+    )
+    sv.add_argument(
+        "--timeout",
+        type=_float_option(0),
+        help="give up after this many seconds per trial (finite, >= 0)",
+    )
+    sv.add_argument(
+        "--replace",
+        type=_int_option(0, MAX_TRIAL),
+        metavar="K",
+        help="undo the stored data of trial K (the last stored one, e.g. a file stored by "
+        "mistake) and wait for a new file for it",
+    )
     sv.add_argument("-q", "--quiet", action="store_true")
     sv.set_defaults(func=cmd_serve)
     return p

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import re
 import tomllib
 import types
@@ -622,10 +623,23 @@ def _preset_path(name: str) -> Path:
     return p
 
 
+def preset_path(name: str) -> Path:
+    """The file of the preset ``name``; a ConfigError listing the presets when there is none."""
+    return _preset_path(name)
+
+
 def load(name_or_path: str | Path, overrides: dict[str, Any] | None = None) -> ExperimentConfig:
-    """Load a preset by name, or a TOML file by path, then apply nested ``overrides``."""
-    p = Path(name_or_path)
-    path = p if p.suffix == ".toml" or p.is_file() else _preset_path(str(name_or_path))
+    """Load a preset by name, or a TOML file by path, then apply nested ``overrides``.
+
+    A :class:`~pathlib.Path`, or a string that ends in ``.toml`` or holds a path separator, is
+    a path; any other string is a preset name: it never resolves to a file of that name in the
+    working directory."""
+    if isinstance(name_or_path, Path):
+        path = name_or_path
+    else:
+        text = str(name_or_path)
+        is_path = text.endswith(".toml") or os.sep in text or (os.altsep or os.sep) in text
+        path = Path(text) if is_path else _preset_path(text)
     data = _read_toml(path)
     if overrides:
         data = _merge(data, overrides)

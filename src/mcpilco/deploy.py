@@ -172,10 +172,18 @@ class DeployedPolicy:
                 ignored otherwise (accepted so that the policy plugs into ``run_episode``).
 
         Returns:
-            ``[du]`` or ``[M, du]`` inputs in ``[-u_max, u_max]``.
+            ``[du]`` or ``[M, du]`` inputs in ``[-u_max, u_max]``, always finite.
+
+        Raises:
+            ValueError: ``x`` is not a real number array (complex, text, objects), holds a NaN
+                or an infinity (the first one is named), or has the wrong width. The policy
+                never returns a NaN command: deciding what the rig does on a broken measurement
+                is the caller's (e.g. ``u = 0``).
         """
-        x = np.asarray(x, dtype=np.float64)
-        if x.shape[-1] != self.state_dim:
+        x = _checked_state(x)
+        if x.ndim == 0 or x.shape[-1] != self.state_dim:
+            if x.ndim == 0:
+                raise ValueError(f"state is a scalar, policy expects width {self.state_dim}")
             raise ValueError(f"state has width {x.shape[-1]}, policy expects {self.state_dim}")
         if self.tracking:
             x = self.augment(x, t)
@@ -184,7 +192,9 @@ class DeployedPolicy:
         cz = self.centres * inv
         # -0.5 ||z - c||^2 = z.c - 0.5 ||z||^2 - 0.5 ||c||^2, as in RBFPolicy.basis
         expo = z @ cz.T - 0.5 * (z * z).sum(-1, keepdims=True) - 0.5 * (cz * cz).sum(-1)
-        phi = np.exp(expo)
+        # A huge finite state overflows ||z||^2 to inf and the expansion to inf - inf = nan;
+        # the exact value there is a vanishing basis function.
+        phi = np.exp(np.where(np.isnan(expo), -np.inf, expo))
         return self.u_max * np.tanh((phi @ self.weights) / self.u_max)
 
     def to_dict(self) -> dict[str, Any]:
@@ -198,9 +208,13 @@ class DeployedPolicy:
 
     def to_json(self, path: str | os.PathLike) -> None:
         """Write every parameter as JSON (arrays as nested lists of floats, row-major)."""
+        _atomic_write_text(path, self.json_text())
+
+    def json_text(self) -> str:
+        """The text :meth:`to_json` writes."""
         d = {k: _jsonable(v) for k, v in self.to_dict().items()}
         d["format_version"] = FORMAT_VERSION
-        _atomic_write_text(path, json.dumps(d, indent=1))
+        return json.dumps(d, indent=1)
 
     def to_c_header(
         self, path: str | os.PathLike, prefix: str = "policy", real: str = "double"
@@ -212,6 +226,21 @@ class DeployedPolicy:
         from mcpilco.deploy_c import write_c_header
 
         write_c_header(path, self, prefix=prefix, real=real)
+
+
+def _checked_state(x: Any) -> np.ndarray:
+    """``x`` as a float64 array of finite real numbers, or a ValueError saying what is wrong."""
+    a = np.asarray(x)
+    if np.iscomplexobj(a):
+        raise ValueError("state: complex numbers are not a state; expected real numbers")
+    if a.dtype.kind not in "biuf":
+        raise ValueError(f"state: expected real numbers, got an array of dtype {a.dtype}")
+    a = a.astype(np.float64)
+    bad = ~np.isfinite(a)
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(f"state{list(where)}: {a[where]} is not a finite number")
+    return a
 
 
 def _check_spec(spec: Any, field: str = "spec") -> dict[str, list[Any]]:
@@ -298,17 +327,21 @@ def save_policy(path: str | os.PathLike, exported: Mapping[str, Any]) -> None:
         path: Target file (conventionally ``policy.npz``).
         exported: ``RBFPolicy.export()`` or ``TrackingPolicy.export()``.
     """
+    from mcpilco.runs import atomic_write_bytes  # numpy and the standard library only
+
+    atomic_write_bytes(Path(path), _npz_bytes(exported))
+    logger.debug("saved policy to %s", path)
+
+
+def _npz_bytes(exported: Mapping[str, Any]) -> bytes:
     DeployedPolicy(exported)  # validate before writing
     names = [k for k in (*_ARRAYS, *_TRACKING_ARRAYS) if k in exported]
     arrays = {k: np.asarray(exported[k], dtype=np.float64) for k in names}
     meta = {k: _jsonable(v) for k, v in exported.items() if k not in names}
     meta["format_version"] = FORMAT_VERSION
-    from mcpilco.runs import atomic_write_bytes  # numpy and the standard library only
-
     buf = io.BytesIO()
     np.savez(buf, metadata=np.array(json.dumps(meta)), **arrays)
-    atomic_write_bytes(Path(path), buf.getvalue())
-    logger.debug("saved policy to %s", path)
+    return buf.getvalue()
 
 
 def write_exports(
@@ -316,7 +349,9 @@ def write_exports(
 ) -> list[Path]:
     """Write every export form of a policy into ``folder`` (which must exist): ``STEM.npz``
     (:func:`save_policy`), ``STEM.json`` (:meth:`DeployedPolicy.to_json`) and the C header
-    ``STEM.h`` (:meth:`DeployedPolicy.to_c_header`, C prefix ``policy``), each atomically.
+    ``STEM.h`` (:meth:`DeployedPolicy.to_c_header`, C prefix ``policy``), all or nothing
+    (:func:`mcpilco.runs.atomic_write_files`: a failure, e.g. a full disk, leaves none of them
+    and names the path).
 
     ``mcpilco export`` and the outbox of ``mcpilco serve`` both write through this function.
 
@@ -326,10 +361,15 @@ def write_exports(
     folder = Path(folder)
     npz, js, header = (folder / f"{stem}{ext}" for ext in (".npz", ".json", ".h"))
     deployed = DeployedPolicy(exported)  # validates before anything is written
-    save_policy(npz, exported)
-    deployed.to_json(js)
-    deployed.to_c_header(header)
-    return [npz, js, header]
+    from mcpilco.deploy_c import c_header
+    from mcpilco.runs import atomic_write_files  # numpy and the standard library only
+
+    files = {
+        npz: _npz_bytes(exported),
+        js: deployed.json_text().encode("utf-8"),
+        header: c_header(deployed).encode("utf-8"),
+    }
+    return atomic_write_files(files)
 
 
 def load_policy(path: str | os.PathLike) -> DeployedPolicy:

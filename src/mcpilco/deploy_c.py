@@ -18,7 +18,7 @@ The generated C (for prefix ``policy``)::
     static const double policy_lengthscales[5] = {...};
     static const double policy_weights[200][1] = {...};
     static inline void policy_features(const double x[4], double f[5]);
-    static inline void policy_eval(const double x[4], double u[1]);
+    static inline int policy_eval(const double x[4], double u[1]);  /* 0: POLICY_OK */
 
 A tracking policy (``rbf-tracking``) also gets ``policy_reference[T+1][dx]`` and
 ``POLICY_HORIZON`` (T); its functions take the time step, ``policy_features(x, t, f)`` and
@@ -158,6 +158,8 @@ def c_header(policy: Any, prefix: str = "policy", real: str = "double") -> str:
 #define {up}_INPUT_DIM {du}
 #define {up}_FEATURE_DIM {nf}
 #define {up}_NUM_BASIS {nb}
+#define {up}_OK 0
+#define {up}_BAD_STATE 1 /* a component of x is NaN or infinite; u was set to 0 */
 
 {_array(f"{prefix}_u_max", np.asarray(policy.u_max), real)}
 {_array(f"{prefix}_lengthscales", np.asarray(policy.lengthscales), real)}
@@ -170,12 +172,22 @@ static inline void {prefix}_features(const {real} x[{dx}],{t_arg} {real} f[{nf}]
 {chr(10).join(feature_lines)}
 }}
 
-/* Policy input u[{du}] for the state x[{dx}]. */
-static inline void {prefix}_eval(const {real} x[{dx}],{t_arg} {real} u[{du}])
+/* Policy input u[{du}] for the state x[{dx}]. Returns {up}_OK (0), or {up}_BAD_STATE when a
+ * component of x is NaN or infinite: then u is set to 0 (the documented safe action) and the
+ * caller decides what the rig does. u is never NaN. */
+static inline int {prefix}_eval(const {real} x[{dx}],{t_arg} {real} u[{du}])
 {{
     {real} f[{nf}];
     {real} acc[{du}];
     int i, j, k;
+    for (j = 0; j < {dx}; ++j) {{
+        if (!isfinite(x[j])) {{
+            for (k = 0; k < {du}; ++k) {{
+                u[k] = {zero};
+            }}
+            return {up}_BAD_STATE;
+        }}
+    }}
     {prefix}_features(x,{t_call} f);
     for (k = 0; k < {du}; ++k) {{
         acc[k] = {zero};
@@ -194,7 +206,11 @@ static inline void {prefix}_eval(const {real} x[{dx}],{t_arg} {real} u[{du}])
     }}
     for (k = 0; k < {du}; ++k) {{
         u[k] = {prefix}_u_max[k] * tanh{fn}(acc[k] / {prefix}_u_max[k]);
+        if (!isfinite(u[k])) {{ /* not reached for finite x; kept as the last guard */
+            u[k] = {zero};
+        }}
     }}
+    return {up}_OK;
 }}
 
 #endif /* {up}_H */

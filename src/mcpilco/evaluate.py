@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +37,11 @@ def load_run(run_dir: Path, trial: int | None = None) -> tuple[MCPILCO, int]:
 
 
 def evaluate_run(
-    run_dir: Path, episodes: int = 10, seed: int = 0, trial: int | None = None
+    run_dir: Path,
+    episodes: int = 10,
+    seed: int = 0,
+    trial: int | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Run the learned policy ``episodes`` times from p(x0) on the system (no dropout).
 
@@ -44,17 +49,21 @@ def evaluate_run(
         ``episodes``, ``success_rate`` (None when the config defines no success criterion,
         ``success = "none"``), ``mean_cost``, ``costs`` and ``trial``.
     """
-    if episodes < 1:
-        raise ValueError(f"episodes: must be at least 1, got {episodes}")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or not 1 <= episodes <= 10000:
+        raise ValueError(f"episodes: {episodes!r} is out of range; must be 1 .. 10000")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed: {seed!r} is out of range; must be an integer >= 0")
     algo, k = load_run(run_dir, trial)
     rng = np.random.default_rng(seed)
     costs, wins = [], []
-    for _ in range(episodes):
+    for done in range(1, episodes + 1):
         x0 = algo.initial.sample_np(rng)
         traj = run_episode(algo.system, algo.policy.controller(), algo.cfg.episode_steps, rng, x0)
         cost, ok = algo.score(traj.true_states)
         costs.append(cost)
         wins.append(bool(ok))
+        if progress is not None:
+            progress(done)  # episodes done
     return {
         "trial": k,
         "episodes": episodes,
@@ -71,8 +80,14 @@ def export_run(run_dir: Path, out: Path | None = None, trial: int | None = None)
 
     algo, _k = load_run(run_dir, trial)
     out = Path(out) if out is not None else algo.run_dir.path / "export"
-    if out.exists() and any(out.iterdir()):
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise FileExistsError(f"{out}: already exists and is not empty; choose another --out")
     exported = algo.policy.export()
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
-    return write_exports(out, exported)
+    try:
+        return write_exports(out, exported)  # all three files or none
+    except BaseException:
+        if created and not any(out.iterdir()):
+            out.rmdir()  # leave nothing behind: the same command works on retry
+        raise

@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from mcpilco import config
-from mcpilco.runs import atomic_write_bytes, read_jsonl
+from mcpilco.runs import RunDir, atomic_write_bytes, read_jsonl
 
 RECORD_VERSION = 1
 REAL_PHASES = ("explore", "execute")
@@ -120,6 +120,8 @@ def load_run(path: Path) -> RunRecord:
     cost, success = _real(rows)
     err = path / "error.txt"
     error = err.read_text().strip().splitlines()[-1] if err.is_file() else None
+    if (path / "config.toml").is_file():
+        RunDir(path).verify_config()  # an edited config.toml is named, not used
     planned = seed = chash = None
     try:
         text = (path / "config.toml").read_text()

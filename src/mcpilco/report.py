@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from mcpilco.record import RunRecord, Sweep, load_sweep, read_record
-from mcpilco.runs import atomic_write_bytes
+from mcpilco.runs import atomic_write_files
 
 __all__ = ["RunRecord", "Sweep", "load_sweep", "load_sweeps", "table_rows", "write_report"]
 
@@ -369,7 +369,17 @@ def write_report(dirs: Sequence[Path], out: Path, finished_only: bool = False) -
     sweeps = load_sweeps(dirs, finished_only)
     rows = table_rows(sweeps)
     out = Path(out)
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        return _write_report_files(sweeps, rows, out)
+    except BaseException:
+        if created and not any(out.iterdir()):
+            out.rmdir()  # leave nothing behind: the same command works on retry
+        raise
+
+
+def _write_report_files(sweeps: list[Sweep], rows: list[dict[str, Any]], out: Path) -> list[Path]:
     cost_png, succ_png = cost_figure(sweeps), success_figure(rows, sweeps)
     pairs = paired_with_first(sweeps)
     notes = first_successes(sweeps) + paired_lines(pairs)
@@ -412,8 +422,4 @@ def write_report(dirs: Sequence[Path], out: Path, finished_only: bool = False) -
     first = {sw.label: {r.name: r.first_success for r in sw.runs} for sw in sweeps}
     doc = {"rows": rows, "first_success": first, "paired": pairs}
     files["report.json"] = (json.dumps(doc, indent=1) + "\n").encode()
-    paths = []
-    for name, data in files.items():
-        atomic_write_bytes(out / name, data)
-        paths.append(out / name)
-    return paths
+    return atomic_write_files({out / name: data for name, data in files.items()})

@@ -147,6 +147,42 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         pass
 
 
+def atomic_write_files(files: dict[Path, bytes]) -> list[Path]:
+    """Write several files all or nothing (exports, reports): every file goes to a temporary
+    name first (``.NAME.XXXX.tmp``, flushed to disk), and only when all are complete are they
+    renamed into place. A failure (disk full, ...) removes every temporary, leaves the targets
+    as they were and names the path that could not be written (:class:`WriteError`); the same
+    call works on retry."""
+    tmps: list[tuple[str, Path]] = []
+    try:
+        for path, data in files.items():
+            path = Path(path)
+            n = faults.tick("write")
+            try:
+                faults.check("write", n, "open", path)
+                fd, tmp = tempfile.mkstemp(
+                    prefix=f".{path.name}.", suffix=TEMP_SUFFIX, dir=path.parent
+                )
+                tmps.append((tmp, path))
+                with os.fdopen(fd, "wb") as f:
+                    f.write(data)
+                    f.flush()
+                    os.fsync(f.fileno())
+                faults.check("write", n, "before", path)
+            except OSError as e:
+                raise WriteError(
+                    e.errno,
+                    f"{path}: cannot be written ({e.strerror or e}); nothing was written, "
+                    "the same command can be run again",
+                ) from e
+        for tmp, path in tmps:
+            os.replace(tmp, path)
+    finally:
+        for tmp, _ in tmps:
+            _unlink(tmp)
+    return [Path(p) for p in files]
+
+
 def _json_safe(v: Any) -> Any:
     if isinstance(v, float) and not math.isfinite(v):
         return None
@@ -178,6 +214,43 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
+def _foreign(path: Path) -> bool:
+    """Whether the folder holds anything but the lock file and temporaries."""
+    return any(
+        p.name != LOCK_NAME and not (is_temporary(p) and p.is_file()) for p in path.iterdir()
+    )
+
+
+def _phase_of(rel: str) -> tuple[int, tuple[str, ...]] | None:
+    """The trial and the phases (either finishes it) that write the run file ``rel``; None for
+    a file outside the trial folders or a checkpoint (never relied on: a damaged one is
+    ignored)."""
+    parts = rel.split("/")
+    if len(parts) != 2 or not parts[0].startswith("trial_") or not parts[0][6:].isdigit():
+        return None
+    trial, name = int(parts[0][6:]), parts[1]
+    if name == CHECKPOINT:
+        return None
+    if name == "data.npz":
+        return trial, ("explore", "execute")
+    if name == "model.pt":
+        return trial, ("model",)
+    return trial, ("policy",)
+
+
+PHASE_FILES = {
+    "explore": ("data.npz",),
+    "execute": ("data.npz",),
+    "model": ("model.pt",),
+    "policy": ("policy.pt", "optim.jsonl", "particles.npz"),
+}
+"""The files each finished phase must have left in its ``trial_KKK/`` folder."""
+
+PENDING = "#pending"
+"""Suffix of a checksum entry recorded before a file is rewritten (``config.toml#pending``): a
+kill between the rename and the record leaves a file that still verifies."""
+
+
 class RunDir:
     """A run directory on disk.
 
@@ -190,55 +263,119 @@ class RunDir:
 
     # -- creation -------------------------------------------------------------------------
     @classmethod
-    def create(cls, path: Path, config_toml: str) -> RunDir:
+    def create(cls, path: Path, config_toml: str, keep_lock: bool = False) -> RunDir:
+        """Create a run in ``path`` (absent, empty, or holding only temporaries of a creation
+        that was killed) with its ``config.toml``.
+
+        Nothing in ``path`` is touched before the run's lock is held: a folder that holds
+        anything else is refused untouched, and of two processes creating the same run at
+        once, one wins and the other is refused (:class:`RunExistsError` saying that another
+        process created it). With ``keep_lock`` the returned object keeps holding the lock (its
+        :meth:`lock` is then re-entrant) until :meth:`release`.
+
+        Raises:
+            RunExistsError: ``path`` holds a run or other files, or another process created
+                the run at the same time.
+        """
         path = Path(path)
-        if path.is_dir():
-            # Leftovers of a creation killed before config.toml was in place are not a run.
-            for p in path.iterdir():
-                if is_temporary(p) and p.is_file():
-                    p.unlink()
-        if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        if path.exists() and not path.is_dir():
+            raise RunExistsError(f"{path}: exists and is not a directory; choose another --out")
+        if path.is_dir() and _foreign(path):
             raise RunExistsError(
                 f"{path}: already exists and is not empty; a run is never overwritten. "
                 f"Use 'mcpilco resume {path}' to continue it, or choose another --out"
             )
         path.mkdir(parents=True, exist_ok=True)
         run = cls(path)
-        run.write_bytes("config.toml", config_toml.encode())
+        try:
+            run._acquire()
+        except RunInUseError:
+            raise RunExistsError(
+                f"{path}: another process created this run at the same time and is writing it; "
+                f"'mcpilco status {path}' shows where it stands"
+            ) from None
+        try:
+            if _foreign(path):  # another process created it between our look and our lock
+                raise RunExistsError(
+                    f"{path}: another process created this run at the same time; "
+                    f"'mcpilco status {path}' shows where it stands"
+                )
+            # Leftovers of a creation killed before config.toml was in place are not a run.
+            for p in path.iterdir():
+                if is_temporary(p) and p.is_file():
+                    p.unlink()
+            run.write_bytes("config.toml", config_toml.encode())
+        except BaseException:
+            run.release()
+            raise
+        if not keep_lock:
+            run.release()
         return run
 
     @classmethod
-    def open(cls, path: Path) -> RunDir:
+    def open(cls, path: Path, verify: bool = True) -> RunDir:
+        """An existing run; with ``verify`` (the default) the whole run is checked first
+        (:meth:`verify_run`).
+
+        Raises:
+            FileNotFoundError: no run there, or a file that a finished phase wrote is missing.
+            ValueError: a file the run relies on does not match its checksum.
+        """
         path = Path(path)
         if not (path / "config.toml").is_file():
             raise FileNotFoundError(f"{path}: not a run directory (no config.toml)")
-        return cls(path)
+        run = cls(path)
+        if verify:
+            run.verify_run()
+        return run
+
+    _lock_fd: int | None = None
+    _lock_depth: int = 0
+
+    def _acquire(self) -> None:
+        if fcntl is None:  # pragma: no cover
+            return
+        if self._lock_fd is not None:
+            self._lock_depth += 1
+            return
+        fd = os.open(self.path / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise RunInUseError(
+                f"{self.path}: another process (pid {pid}) is writing this run; wait for it "
+                f"to finish or stop it, then 'mcpilco resume {self.path}'"
+            ) from None
+        except BaseException:
+            os.close(fd)
+            raise
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        self._lock_fd, self._lock_depth = fd, 1
+
+    def release(self) -> None:
+        """Give up one hold of the writer lock (the lock itself when it was the last)."""
+        if self._lock_fd is None:
+            return
+        self._lock_depth -= 1
+        if self._lock_depth <= 0:
+            os.close(self._lock_fd)  # releases the lock
+            self._lock_fd, self._lock_depth = None, 0
 
     @contextlib.contextmanager
     def lock(self) -> Iterator[RunDir]:
-        """Hold the run's writer lock for the ``with`` block.
+        """Hold the run's writer lock for the ``with`` block (re-entrant in one object).
 
         Raises:
             RunInUseError: another process holds it (the message gives its process id).
         """
-        if fcntl is None:  # pragma: no cover
-            yield self
-            return
-        fd = os.open(self.path / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+        self._acquire()
         try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
-                raise RunInUseError(
-                    f"{self.path}: another process (pid {pid}) is writing this run; wait for it "
-                    f"to finish or stop it, then 'mcpilco resume {self.path}'"
-                ) from None
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, str(os.getpid()).encode(), 0)
             yield self
         finally:
-            os.close(fd)  # releases the lock
+            self.release()
 
     # -- progress -------------------------------------------------------------------------
     def write_progress(self, info: dict[str, Any]) -> None:
@@ -368,8 +505,10 @@ class RunDir:
 
     def verify(self, rel: str) -> None:
         """Raise ValueError when a file's content does not match the checksum recorded when it
-        was written, or when none was recorded (FileNotFoundError when it is missing)."""
-        want = self.checksums().get(rel)
+        was written (or the one recorded, as pending, just before it was rewritten), or when
+        none was recorded (FileNotFoundError when it is missing)."""
+        sums = self.checksums()
+        want = sums.get(rel)
         if not (self.path / rel).is_file():
             raise FileNotFoundError(f"{self.path / rel}: missing from the run directory")
         if want is None:
@@ -378,11 +517,74 @@ class RunDir:
                 "was not written by this run or the checksums were removed"
             )
         got = hashlib.sha256((self.path / rel).read_bytes()).hexdigest()
-        if got != want:
+        if got not in (want, sums.get(rel + PENDING)):
             raise ValueError(
                 f"{self.path / rel}: content does not match the checksum recorded "
                 "when it was written; the file was altered or damaged"
             )
+
+    def verify_run(self) -> None:
+        """Check the whole run before it is used: ``config.toml`` matches its checksum (it
+        must have one once a phase finished), every file that a finished phase wrote is there
+        and matches its checksum, and so does every other recorded file it relies on. Files
+        of the phase in progress (rewritten when it is redone) and checkpoints (ignored when
+        damaged) are not relied on.
+
+        Raises:
+            FileNotFoundError: a file that a finished phase wrote is missing (named).
+            ValueError: a file was altered or has no checksum (named).
+        """
+        sums = self.checksums()
+        finished = self.finished()
+        if finished or "config.toml" in sums:
+            self.verify("config.toml")
+        for trial, phase in sorted(finished):
+            for name in PHASE_FILES.get(phase, ())[:1]:
+                self.verify(f"trial_{trial:03d}/{name}")
+        for rel in sorted(sums):
+            if rel.endswith(PENDING) or rel == "config.toml":
+                continue
+            owner = _phase_of(rel)
+            if owner is None:
+                if rel.rsplit("/", 1)[-1] != CHECKPOINT and (self.path / rel).exists():
+                    self.verify(rel)
+                continue
+            trial, phases = owner
+            if any((trial, ph) in finished for ph in phases):
+                self.verify(rel)
+
+    def verify_config(self) -> None:
+        """The check of :meth:`verify_run` for ``config.toml`` alone (``status``, ``report``)."""
+        if "config.toml" in self.checksums() or self.metrics_path.exists():
+            self.verify("config.toml")
+
+    def rewrite_bytes(self, rel: str, data: bytes) -> Path:
+        """Replace a recorded file whose phases have finished (``config.toml`` raised by
+        ``resume --trials``): the new checksum is recorded as pending first, so the run verifies
+        whether a kill comes before the rename, after it, or after the record."""
+        digest = hashlib.sha256(data).hexdigest()
+        sums = self.checksums()
+        sums[rel + PENDING] = digest
+        self._write_checksums(sums)
+        target = self.path / rel
+        atomic_write_bytes(target, data)
+        sums = self.checksums()
+        sums[rel] = digest
+        sums.pop(rel + PENDING, None)
+        self._write_checksums(sums)
+        return target
+
+    def forget_phase(self, trial: int, phase: str) -> None:
+        """Undo a finished phase (``serve --replace``): its line leaves ``metrics.jsonl``
+        first, then its files and their checksums go, so a kill in between leaves a run in
+        which the phase is simply not finished."""
+        rows = self.metrics()
+        keep = [r for r in rows if (int(r["trial"]), str(r["phase"])) != (trial, phase)]
+        if len(keep) == len(rows):
+            raise ValueError(f"{self.path}: trial {trial} has no finished {phase} phase")
+        atomic_write_bytes(self.metrics_path, dumps_jsonl(keep).encode())
+        for name in PHASE_FILES.get(phase, ()):
+            self.remove(f"trial_{trial:03d}/{name}")
 
     # -- metrics and phases ---------------------------------------------------------------
     @property

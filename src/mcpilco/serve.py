@@ -33,10 +33,14 @@ again and its data waited for.
 
 from __future__ import annotations
 
+import io
 import json
 import logging
+import math
 import os
+import stat
 import time
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -49,10 +53,15 @@ from mcpilco.config import ExperimentConfig
 from mcpilco.measurement import MeasuredSystem, offline_process
 from mcpilco.policies.exploration import make_exploration
 from mcpilco.runs import INBOX, OUTBOX, RunDir, atomic_write_bytes
+from mcpilco.systems.base import INPUT_TOLERANCE, STATE_LIMIT
 
 log = logging.getLogger(__name__)
 
 DONE = "done.json"
+
+MAX_FILE_BYTES = 256 * 2**20
+"""The largest data file read from the inbox (bytes, and also the largest total an ``.npz``
+may unpack to)."""
 
 
 class DataError(ValueError):
@@ -77,6 +86,7 @@ def read_trial_file(
     dt: float,
     min_fraction: float = 0.8,
     dt_tolerance: float = 0.1,
+    u_max: float | np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read and validate one trial written by the rig.
 
@@ -88,6 +98,8 @@ def read_trial_file(
         dt: Expected sampling time (s).
         min_fraction: Fewer than ``min_fraction * steps`` steps is refused.
         dt_tolerance: The median sampling interval may differ from ``dt`` by this fraction.
+        u_max: The system's input bound: inputs beyond it by more than ``INPUT_TOLERANCE``
+            are refused (None: not checked). Measurements beyond ``STATE_LIMIT`` always are.
 
     Returns:
         ``times [n]``, ``measurements [n, n_measured]``, ``inputs [n-1, du]`` with
@@ -98,12 +110,13 @@ def read_trial_file(
     """
     path = Path(path)
     nm = len(measured)
-    if path.suffix == ".csv":
-        times, meas, inputs = _read_csv(path, measured, input_dim)
-    elif path.suffix == ".npz":
-        times, meas, inputs = _read_npz(path, nm, input_dim)
-    else:
+    if path.suffix not in (".csv", ".npz"):
         raise DataError(path, None, "unknown file type; expected .csv or .npz")
+    data = read_inbox_file(path)
+    if path.suffix == ".csv":
+        times, meas, inputs = _read_csv(path, data, measured, input_dim)
+    else:
+        times, meas, inputs = _read_npz(path, data, nm, input_dim)
     n = times.shape[0]
     for r in range(n):
         bad = [c for c in range(nm) if not np.isfinite(meas[r, c])]
@@ -115,6 +128,25 @@ def read_trial_file(
             raise DataError(
                 path, r + 1, f"non-finite value in column {input_names(input_dim)[j]!r}"
             )
+    if u_max is not None:
+        limit = np.broadcast_to(np.asarray(u_max, dtype=np.float64), (input_dim,))
+        over = np.abs(inputs[: n - 1]) > limit * (1 + INPUT_TOLERANCE)
+        if over.any():
+            r, j = (int(i) for i in np.argwhere(over)[0])
+            raise DataError(
+                path,
+                r + 1,
+                f"column {input_names(input_dim)[j]!r}: input beyond the system's u_max "
+                f"{limit[j]:g} (by more than {INPUT_TOLERANCE:.1%})",
+            )
+    huge = np.abs(meas) > STATE_LIMIT
+    if huge.any():
+        r, c = (int(i) for i in np.argwhere(huge)[0])
+        raise DataError(
+            path,
+            r + 1,
+            f"column {measured[c]!r}: magnitude beyond {STATE_LIMIT:g}, not a physical measurement",
+        )
     d = np.diff(times)
     if (d <= 0).any():
         r = int(np.argmax(d <= 0)) + 2
@@ -137,17 +169,61 @@ def read_trial_file(
     return times, meas, inputs[: n - 1]
 
 
-def _read_csv(path: Path, measured: list[str], du: int):
+def read_inbox_file(path: Path) -> bytes:
+    """The bytes of a data file in the inbox, read only when it is a regular file with one link
+    and at most ``MAX_FILE_BYTES`` long: a symbolic link (followed nowhere: ``O_NOFOLLOW``), a
+    hard link to a file elsewhere, a folder or a fifo is refused (:class:`DataError`)."""
+    try:
+        st = os.lstat(path)
+    except OSError as e:
+        raise DataError(path, None, f"cannot be read ({e.strerror})") from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a symbolic link" if stat.S_ISLNK(st.st_mode) else "not a regular file"
+        raise DataError(path, None, f"{kind}; only regular files inside the inbox are read")
+    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as e:
+        raise DataError(path, None, f"cannot be read ({e.strerror})") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise DataError(path, None, "not a regular file; only regular files are read")
+        if st.st_nlink != 1:
+            raise DataError(
+                path,
+                None,
+                f"has {st.st_nlink} hard links; only files written into the inbox are "
+                "read (copy it, do not link it)",
+            )
+        if st.st_size > MAX_FILE_BYTES:
+            raise DataError(
+                path, None, f"{st.st_size} bytes, more than the limit of {MAX_FILE_BYTES}"
+            )
+        chunks, size = [], 0
+        while chunk := os.read(fd, 1 << 20):
+            size += len(chunk)
+            if size > MAX_FILE_BYTES:
+                raise DataError(path, None, f"more than the limit of {MAX_FILE_BYTES} bytes")
+            chunks.append(chunk)
+        return b"".join(chunks)
+    except OSError as e:
+        raise DataError(path, None, f"cannot be read ({e.strerror})") from None
+    finally:
+        os.close(fd)
+
+
+def _read_csv(path: Path, data: bytes, measured: list[str], du: int):
     cols = ["time", *measured, *input_names(du)]
     try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as e:
-        raise DataError(path, None, f"cannot be read: {e}") from None
+        lines = data.decode("utf-8").splitlines()
+    except UnicodeDecodeError:
+        raise DataError(path, None, "not UTF-8 text") from None
     if not lines:
         raise DataError(path, None, "empty file")
     head = [c.strip() for c in lines[0].split(",")]
-    if head != cols:
-        raise DataError(path, None, f"header {head} does not match the expected columns {cols}")
+    if head != cols:  # the header is not echoed: only the columns it should have
+        raise DataError(path, None, f"the header line is not the expected columns {cols}")
     rows = []
     for i, line in enumerate(lines[1:]):
         if not line.strip():
@@ -165,7 +241,7 @@ def _read_csv(path: Path, measured: list[str], du: int):
                 vals.append(float(cell))
             except ValueError:
                 raise DataError(
-                    path, r, f"column {cols[c]!r}: {cell!r} is not a number (line {i + 2})"
+                    path, r, f"column {cols[c]!r}: not a number (line {i + 2})"
                 ) from None
         rows.append(vals)
     if not rows:
@@ -175,19 +251,30 @@ def _read_csv(path: Path, measured: list[str], du: int):
     return a[:, 0], a[:, 1:k], a[:-1, k:]
 
 
-def _read_npz(path: Path, nm: int, du: int):
+def _read_npz(path: Path, data: bytes, nm: int, du: int):
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            unpacked = sum(info.file_size for info in zf.infolist())
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError):
+        raise DataError(path, None, "not a readable .npz file") from None
+    if unpacked > MAX_FILE_BYTES:
+        raise DataError(
+            path, None, f"unpacks to {unpacked} bytes, more than the limit of {MAX_FILE_BYTES}"
+        )
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
             missing = [k for k in ("times", "measurements", "inputs") if k not in z.files]
             if missing:
                 raise DataError(path, None, f"missing arrays {missing}")
             times = np.asarray(z["times"], dtype=np.float64).reshape(-1)
             meas = np.asarray(z["measurements"], dtype=np.float64)
             inputs = np.asarray(z["inputs"], dtype=np.float64)
-    except (OSError, ValueError) as e:
-        if isinstance(e, DataError):
-            raise
-        raise DataError(path, None, f"cannot be read as .npz: {e}") from None
+    except DataError:
+        raise
+    except Exception:  # zipfile, zlib and numpy raise many kinds on damaged bytes
+        raise DataError(
+            path, None, "not a readable .npz file (or arrays that are not numbers)"
+        ) from None
     n = times.shape[0]
     if meas.ndim != 2 or meas.shape != (n, nm):
         raise DataError(path, None, f"measurements has shape {meas.shape}, expected ({n}, {nm})")
@@ -238,6 +325,47 @@ class _ServeMixin:
         _write_json(self.outbox / DONE, {"finished": True, "last_trial": last})
         return rows
 
+    def replace_trial(self, trial: int) -> Path | None:
+        """Undo the storing of ``trial``'s data (``mcpilco serve --replace K``), so that the
+        next :meth:`run` waits for a new file for it. Only the last stored trial can be
+        replaced; the model and policy phases computed from it (of trial ``K + 1``) are undone
+        too. The stored inbox file is moved aside to ``inbox/trial_KKK.EXT.replaced`` (returned).
+
+        Raises:
+            ValueError: ``trial`` is not the last stored trial (the message names it).
+        """
+        with self.run_dir.lock():
+            rows = self.run_dir.metrics()
+            real = [
+                (int(r["trial"]), str(r["phase"]))
+                for r in rows
+                if r["phase"] in ("explore", "execute")
+            ]
+            if not real:
+                raise ValueError(f"--replace {trial}: {self.run_dir.path} has no stored trial yet")
+            last = max(real)
+            if trial != last[0]:
+                raise ValueError(
+                    f"--replace {trial}: only the last stored trial ({last[0]}) can be replaced; "
+                    "every later phase was computed from the trials before it"
+                )
+            later = [(int(r["trial"]), str(r["phase"])) for r in rows if int(r["trial"]) > trial]
+            for t, ph in reversed(later):  # model and policy of trial + 1, newest first
+                self.run_dir.forget_phase(t, ph)
+            self.run_dir.forget_phase(*last)
+            aside = None
+            for ext in (".csv", ".npz"):
+                src = self.inbox / f"trial_{trial:03d}{ext}"
+                if os.path.lexists(src):
+                    aside = src.with_name(src.name + ".replaced")
+                    k = 1
+                    while os.path.lexists(aside):
+                        aside = src.with_name(f"{src.name}.replaced.{k}")
+                        k += 1
+                    os.replace(src, aside)
+            log.info("trial %d: stored data undone; waiting for a new file", trial)
+            return aside
+
     def _request(self, trial: int, kind: str, **extra: Any) -> None:
         est = self.system.measurement.to_dict() if isinstance(self.system, MeasuredSystem) else None
         req = {
@@ -285,7 +413,7 @@ class _ServeMixin:
         while True:
             for ext in (".csv", ".npz"):
                 path = self.inbox / f"trial_{trial:03d}{ext}"
-                if path.is_file():
+                if os.path.lexists(path):
                     try:
                         self.ingest(trial, phase, path, t0)
                         return
@@ -325,6 +453,7 @@ class _ServeMixin:
             self.cfg.episode_steps,
             self.system.dt,
             self.min_fraction,
+            u_max=self.system.u_max,
         )
         if isinstance(self.system, MeasuredSystem):
             model = self.system.measurement
@@ -375,6 +504,12 @@ def make_served(
     The cost and success of a served trial are computed on the recorded estimate (measured
     positions, online velocity estimates): the true state of a rig is unknown.
     """
+    if not (isinstance(poll_s, int | float) and 0.01 <= poll_s <= 3600):
+        raise ValueError(f"poll_s: {poll_s!r} is out of range; must be 0.01 .. 3600 seconds")
+    if timeout_s is not None and not (
+        isinstance(timeout_s, int | float) and math.isfinite(timeout_s) and timeout_s >= 0
+    ):
+        raise ValueError(f"timeout_s: {timeout_s!r} must be a finite number >= 0 (seconds)")
     base = ALGORITHMS[cfg.algorithm]
     cls: Callable[..., Any] = type(f"Served{base.__name__}", (_ServeMixin, base), {})
     algo = cls(cfg, run, events)

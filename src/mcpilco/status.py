@@ -116,7 +116,8 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
         FileNotFoundError: ``path`` holds no ``config.toml``.
         ValueError: its config or its ``metrics.jsonl`` cannot be read (the message names it).
     """
-    run = RunDir.open(path)
+    run = RunDir.open(path, verify=False)  # status only reads: a run being written is fine
+    run.verify_config()
     cfg = config_mod.load(run.path / "config.toml")
     rows = run.metrics()
     todo = sorted(

@@ -441,6 +441,12 @@ def raise_trials(run: RunDir, cfg: ExperimentConfig, trials: int) -> ExperimentC
 
 
 def _check_trials(where: Path, cfg: ExperimentConfig, trials: int) -> None:
+    """Refuse, before anything is written, a count the run could not hold (below its count, or
+    out of the range of the ``trials`` field)."""
+    try:
+        config_mod.from_dict({**cfg.to_dict(), "trials": trials})
+    except ConfigError as e:
+        raise ConfigError(f"--trials {trials}: {e}") from None
     if trials < cfg.trials:
         raise ValueError(
             f"--trials {trials}: {where} already has {cfg.trials} learning trials; trials can "
@@ -450,7 +456,7 @@ def _check_trials(where: Path, cfg: ExperimentConfig, trials: int) -> None:
 
 def _write_trials(run: RunDir, cfg: ExperimentConfig, trials: int) -> ExperimentConfig:
     cfg = dataclasses.replace(cfg, trials=trials)
-    run.write_bytes("config.toml", config_mod.to_toml(cfg).encode())
+    run.rewrite_bytes("config.toml", config_mod.to_toml(cfg).encode())
     return cfg
 
 

@@ -28,7 +28,7 @@ from mcpilco.models.dynamics import MODELS, DynamicsModel, make_kernel_factory
 from mcpilco.optimize import OptimResult, optimize_policy
 from mcpilco.policies.exploration import make_exploration
 from mcpilco.policies.rbf import RBFPolicy
-from mcpilco.recovery import ModelFitError, OptimisationError, counting, note
+from mcpilco.recovery import ModelFitError, OptimisationError, RunFailure, counting, note
 from mcpilco.rollout import rollout
 from mcpilco.runs import CHECKPOINT, RunDir, code_version, host_description
 from mcpilco.systems import build_system, success_fn
@@ -38,6 +38,18 @@ log = logging.getLogger(__name__)
 
 PHASE_IDS = {"explore": 0, "model": 1, "policy": 2, "execute": 3, "init": 4}
 Events = Callable[[str, dict[str, Any]], None]
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (``MemAvailable``), or None (unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
 
 class MeasurementError(ValueError):
@@ -229,7 +241,50 @@ class MCPILCO:
         with self.run_dir.lock():
             return self._run()
 
+    def memory_estimate(self) -> int:
+        """A lower bound (bytes) of the memory one policy optimisation step needs: the
+        autograd graph keeps, for every particle and time step, the state, the input and the
+        GP prediction of each output against at least one episode of kept data points."""
+        steps, particles = self.cfg.episode_steps, self.cfg.optim.particles
+        width = self.spec.dim + self.system.input_dim
+        points = steps  # the data of one episode: the least the first model keeps
+        per_step = particles * (4 * width + 2 * points * self.spec.dim)
+        return 8 * steps * per_step
+
+    def check_memory(self) -> None:
+        """Refuse, before any work, sizes whose :meth:`memory_estimate` exceeds the memory
+        available (CPU: ``MemAvailable`` of ``/proc/meminfo``; elsewhere not checked).
+
+        Raises:
+            ConfigError: naming ``optim.particles`` and ``episode_steps`` and both sizes.
+        """
+        need = self.memory_estimate()
+        have = available_memory() if self.cfg.device == "cpu" else None
+        if have is not None and need > have:
+            raise ConfigError(
+                f"optim.particles = {self.cfg.optim.particles} and episode_steps = "
+                f"{self.cfg.episode_steps}: the particle rollouts need at least "
+                f"{need / 2**30:.1f} GiB, {have / 2**30:.1f} GiB of memory are available; "
+                "lower optim.particles or episode_steps"
+            )
+
+    def _out_of_memory(self, trial: int, phase: str) -> RunFailure:
+        return RunFailure(
+            f"trial {trial}: out of memory in the {phase} phase (optim.particles = "
+            f"{self.cfg.optim.particles}, episode_steps = {self.cfg.episode_steps}, at least "
+            f"{self.memory_estimate() / 2**30:.2f} GiB estimated); lower them with "
+            "--set and resume in a new run"
+        )
+
     def _run(self) -> list[dict[str, Any]]:
+        self.check_memory()
+        try:
+            return self._run_phases()
+        except (MemoryError, torch.OutOfMemoryError) as e:
+            trial, phase = getattr(self, "_current", (-1, "?"))
+            raise self._out_of_memory(trial, phase) from e
+
+    def _run_phases(self) -> list[dict[str, Any]]:
         torch.set_num_threads(self.cfg.threads)
         for p in self.run_dir.remove_temporaries():
             log.info("removed %s, left by an interrupted write", p)
@@ -268,6 +323,7 @@ class MCPILCO:
         self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
 
     def _start(self, trial: int, phase: str) -> float:
+        self._current = (trial, phase)
         self.events("phase_start", {"trial": trial, "phase": phase})
         log.info("trial %d: %s", trial, phase)
         return time.perf_counter()

@@ -25,6 +25,14 @@ from mcpilco.spec import StateSpec
 
 logger = logging.getLogger(__name__)
 
+INPUT_TOLERANCE = 1e-3
+"""A measured input may exceed the system's ``u_max`` by this fraction (rounding in the rig's
+log); beyond it a data file from a rig is refused (:mod:`mcpilco.serve`)."""
+
+STATE_LIMIT = 1e4
+"""The largest magnitude a measured state component may have (metres, radians, their rates):
+beyond it (or when not finite) a data file from a rig is refused as physically absurd."""
+
 Controller = Callable[[np.ndarray, int], np.ndarray]
 """A policy as seen by :func:`run_episode`: ``(measured_state [dx], t) -> input [du]``."""
 
