@@ -160,7 +160,7 @@ def test_files_of_the_phase_in_progress_are_not_relied_on(tiny_run):
     _flip(tiny_run / "trial_002" / "policy.pt")
     RunDir.open(tiny_run)  # the policy phase of trial 2 is not finished: not relied on
     _flip(tiny_run / "trial_002" / "model.pt")
-    with pytest.raises(ValueError, match="trial_002/model.pt"):
+    with pytest.raises(ValueError, match=r"trial_002/model\.pt"):
         RunDir.open(tiny_run)
 
 
@@ -169,5 +169,5 @@ def test_config_without_checksum_after_a_finished_phase_is_refused(tiny_run):
     sums = run.checksums()
     del sums["config.toml"]
     run._write_checksums(sums)
-    with pytest.raises(ValueError, match="config.toml: no checksum recorded"):
+    with pytest.raises(ValueError, match=r"config\.toml: no checksum recorded"):
         RunDir.open(tiny_run)

@@ -221,6 +221,25 @@ def _foreign(path: Path) -> bool:
     )
 
 
+def _writer(path: Path) -> str | None:
+    """The process id written in the lock of ``path`` when another process holds that lock,
+    else None; looks without creating or changing anything."""
+    if fcntl is None:  # pragma: no cover
+        return None
+    try:
+        fd = os.open(path / LOCK_NAME, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        return None
+    finally:
+        os.close(fd)  # releases a lock taken here
+
+
 def _phase_of(rel: str) -> tuple[int, tuple[str, ...]] | None:
     """The trial and the phases (either finishes it) that write the run file ``rel``; None for
     a file outside the trial folders or a checkpoint (never relied on: a damaged one is
@@ -281,6 +300,12 @@ class RunDir:
         if path.exists() and not path.is_dir():
             raise RunExistsError(f"{path}: exists and is not a directory; choose another --out")
         if path.is_dir() and _foreign(path):
+            pid = _writer(path)
+            if pid is not None:
+                raise RunExistsError(
+                    f"{path}: another process (pid {pid}) created this run and is writing it; "
+                    f"'mcpilco status {path}' shows where it stands"
+                )
             raise RunExistsError(
                 f"{path}: already exists and is not empty; a run is never overwritten. "
                 f"Use 'mcpilco resume {path}' to continue it, or choose another --out"
