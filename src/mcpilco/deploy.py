@@ -191,7 +191,8 @@ class DeployedPolicy:
         z = self.features(x) * inv
         cz = self.centres * inv
         # -0.5 ||z - c||^2 = z.c - 0.5 ||z||^2 - 0.5 ||c||^2, as in RBFPolicy.basis
-        expo = z @ cz.T - 0.5 * (z * z).sum(-1, keepdims=True) - 0.5 * (cz * cz).sum(-1)
+        with np.errstate(over="ignore", invalid="ignore"):  # huge states: handled below
+            expo = z @ cz.T - 0.5 * (z * z).sum(-1, keepdims=True) - 0.5 * (cz * cz).sum(-1)
         # A huge finite state overflows ||z||^2 to inf and the expansion to inf - inf = nan;
         # the exact value there is a vanishing basis function.
         phi = np.exp(np.where(np.isnan(expo), -np.inf, expo))

@@ -165,7 +165,10 @@ def atomic_write_files(files: dict[Path, bytes]) -> list[Path]:
                 )
                 tmps.append((tmp, path))
                 with os.fdopen(fd, "wb") as f:
-                    f.write(data)
+                    f.write(data[: len(data) // 2])
+                    f.flush()
+                    faults.check("write", n, "partial", path)
+                    f.write(data[len(data) // 2 :])
                     f.flush()
                     os.fsync(f.fileno())
                 faults.check("write", n, "before", path)

@@ -293,18 +293,22 @@ class MCPILCO:
         done = self.run_dir.finished()
         for trial in range(self.cfg.exploration_trials):
             if (trial, "explore") not in done:
+                self._current = (trial, "explore")
                 self._explore(trial)
         for trial in self.learning_trials:
+            self._current = (trial, "model")
             if (trial, "model") in done:
                 self._load_model(trial)
             else:
                 self._fit_model(trial)
+            self._current = (trial, "policy")
             if (trial, "policy") in done:
                 self.run_dir.remove(f"trial_{trial:03d}/{CHECKPOINT}")  # left by a crash
                 self._load_policy(trial)
             else:
                 self._optimise(trial)
             if (trial, "execute") not in done:
+                self._current = (trial, "execute")
                 self._execute(trial)
         self.run_dir.clear_progress()
         return self.run_dir.metrics()
@@ -323,7 +327,6 @@ class MCPILCO:
         self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
 
     def _start(self, trial: int, phase: str) -> float:
-        self._current = (trial, phase)
         self.events("phase_start", {"trial": trial, "phase": phase})
         log.info("trial %d: %s", trial, phase)
         return time.perf_counter()
