@@ -571,7 +571,6 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from mcpilco.runs import RunDir
-    from mcpilco.serve import make_served
 
     out = Path(args.out)
     if (out / "config.toml").is_file():
@@ -587,7 +586,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
             raise ConfigError(f"--replace {args.replace}: {out} holds no run yet")
         cfg = _load_config(args)
         _check_device(cfg)
-        run = RunDir.create(out, config_mod.to_toml(cfg))
+        run = RunDir.create(out, config_mod.to_toml(cfg), keep_lock=True)
+    try:
+        return _serve(args, out, run, cfg)
+    finally:
+        run.release()  # a no-op unless this call created the run and kept its lock
+
+
+def _serve(args: argparse.Namespace, out: Path, run: Any, cfg: ExperimentConfig) -> int:
+    from mcpilco.serve import make_served
 
     def events(kind: str, info: dict[str, Any]) -> None:
         if args.quiet:
