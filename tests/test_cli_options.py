@@ -133,3 +133,15 @@ def test_out_of_memory_during_work_is_one_line_and_keeps_finished_phases(
     assert "trial 1: out of memory in the policy phase" in err
     assert "optim.particles = 4, episode_steps = 10" in err and err.count("\n") == 1
     assert (1, "model") in RunDir.open(path).finished()
+
+
+def test_options_that_do_not_apply_are_refused(tiny_run, tmp_path, capsys):
+    before = sorted(p.name for p in tiny_run.rglob("*"))
+    assert main(["resume", str(tiny_run), "--workers", "2", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "--workers 2: " in err and "is a run, not a sweep directory" in err
+    assert sorted(p.name for p in tiny_run.rglob("*")) == before
+    out = tmp_path / "sw"
+    assert main(["sweep", "pendulum", "--seeds", "2", "--set", "seed=3", "--out", str(out)]) == 2
+    assert "--set seed: a sweep sets the seed of each run" in capsys.readouterr().err
+    assert not out.exists()

@@ -200,3 +200,23 @@ def test_cli_replace_and_poll_timeout_ranges(served, capsys):
         assert "argument --timeout" in capsys.readouterr().err
     with pytest.raises(ValueError, match="poll_s"):
         make_served(served.cfg, served.run_dir, poll_s=0)
+
+
+def test_a_linked_inbox_is_refused_and_a_planted_note_link_is_not_followed(served, tmp_path):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    _csv(elsewhere / "trial_000.csv", _rows())
+    served.inbox.rmdir()
+    os.symlink(elsewhere, served.inbox)
+    with pytest.raises(ValueError, match="inbox: not a folder of this run"):
+        served.run()
+    assert (0, "explore") not in served.run_dir.finished()
+    served.inbox.unlink()
+    served.inbox.mkdir()
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep")
+    os.symlink(victim, served.inbox / "trial_000.csv.rejected.txt")
+    _csv(served.inbox / "trial_000.csv", _rows(u=1e6))
+    _serve_once(served)
+    assert victim.read_text() == "keep"
+    assert "input beyond" in (served.inbox / "trial_000.csv.rejected.txt").read_text()

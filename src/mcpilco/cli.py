@@ -264,11 +264,16 @@ def cmd_resume(args: argparse.Namespace) -> int:
         progress = _SweepProgress(args.quiet)
         try:
             results = sweep_mod.resume_sweep(
-                path, trials=args.trials, workers=args.workers, events=progress
+                path, trials=args.trials, workers=args.workers or 1, events=progress
             )
         finally:
             progress.close()
         return _sweep_summary(path, results, args.quiet)
+    if args.workers is not None:
+        raise ConfigError(
+            f"--workers {args.workers}: {path} is a run, not a sweep directory; one run is "
+            "resumed by one process"
+        )
     run = RunDir.open(path)
     cfg = config_mod.load(run.path / "config.toml")
     _check_device(cfg)
@@ -367,6 +372,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from mcpilco import sweep as sweep_mod
 
     source = _source(args)
+    if any(item.partition("=")[0].strip() == "seed" for item in args.set or []):
+        raise ConfigError(
+            "--set seed: a sweep sets the seed of each run; choose them with --first-seed and "
+            "--seeds"
+        )
     cfg = config_mod.load(source, _overrides(args))
     _check_device(cfg)
     out = Path(args.out) if args.out else Path("runs") / f"sweep-{cfg.name}"
@@ -735,8 +745,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--workers",
         type=_int_option(1, MAX_WORKERS),
-        default=1,
-        help="parallel processes for a sweep (default 1)",
+        help="parallel processes for a sweep (default 1; a sweep directory only)",
     )
     s.add_argument("-q", "--quiet", action="store_true")
     s.set_defaults(func=cmd_resume)

@@ -318,8 +318,14 @@ class _ServeMixin:
 
     # -- the loop -------------------------------------------------------------------------
     def run(self) -> list[dict[str, Any]]:
-        self.inbox.mkdir(exist_ok=True)
-        self.outbox.mkdir(exist_ok=True)
+        for folder in (self.inbox, self.outbox):
+            # A link would lead the reads (or writes) out of the run directory.
+            if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
+                raise ValueError(
+                    f"{folder}: not a folder of this run (a link or a file); only a real folder "
+                    "inside the run directory is read and written"
+                )
+            folder.mkdir(exist_ok=True)
         rows = super().run()
         last = self.cfg.exploration_trials + self.cfg.trials - 1
         _write_json(self.outbox / DONE, {"finished": True, "last_trial": last})
@@ -429,8 +435,9 @@ class _ServeMixin:
 
     def _reject(self, trial: int, path: Path, err: DataError) -> None:
         bad = path.with_name(path.name + ".rejected")
-        os.replace(path, bad)
-        bad.with_name(bad.name + ".txt").write_text(str(err) + "\n")
+        os.replace(path, bad)  # moves the entry itself (a link stays a link, never followed)
+        # renamed into place: a link planted under the note's name is replaced, not followed
+        atomic_write_bytes(bad.with_name(bad.name + ".txt"), (str(err) + "\n").encode())
         log.error("refused %s", err)
         self.events("rejected", {"trial": trial, "file": str(path), "reason": str(err)})
 
