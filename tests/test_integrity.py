@@ -171,3 +171,17 @@ def test_config_without_checksum_after_a_finished_phase_is_refused(tiny_run):
     run._write_checksums(sums)
     with pytest.raises(ValueError, match=r"config\.toml: no checksum recorded"):
         RunDir.open(tiny_run)
+
+
+def test_a_damaged_seed_fails_alone_in_a_sweep(tiny_run, tmp_path, capsys):
+    from conftest import TINY
+    from mcpilco import sweep as sweep_mod
+
+    out = tmp_path / "sw"
+    out.mkdir()
+    tiny_run.rename(out / "seed_000")
+    cfg = config.load("pendulum", TINY)
+    (out / "sweep.toml").write_text(sweep_mod.base_toml(cfg))
+    _flip(out / "seed_000" / "trial_001" / "model.pt")
+    (res,) = sweep_mod.sweep("pendulum", [0], out, TINY)
+    assert res.status == "failed" and "trial_001/model.pt" in res.error

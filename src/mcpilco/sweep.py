@@ -175,7 +175,10 @@ def result_from_metrics(
 def is_finished(path: Path, cfg: ExperimentConfig) -> bool:
     if not (Path(path) / "config.toml").is_file():
         return False
-    return expected_phases(cfg) <= RunDir.open(path).finished()
+    try:
+        return expected_phases(cfg) <= RunDir.open(path).finished()
+    except (ValueError, FileNotFoundError):
+        return False  # a damaged run is not finished: its seed fails, naming the file
 
 
 def run_seed(out: str, seed: int, base: dict[str, Any]) -> dict[str, Any]:
