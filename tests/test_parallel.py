@@ -43,6 +43,9 @@ def setup():
     return system, model, init
 
 
+TRACE = {"save_trace": True}  # the per-step costs compared below
+
+
 def _policy(system):
     return RBFPolicy(
         system.spec, 1, system.u_max, num_basis=10, generator=torch.Generator().manual_seed(0)
@@ -198,7 +201,7 @@ def test_whole_run_with_two_processes_equals_one(tmp_path, monkeypatch):
     monkeypatch.setattr(ParticlePool, "cost", lambda self, *a: calls.append(1) or cost(self, *a))
     rows = {}
     for n in (1, 2):
-        cfg = config.load("pendulum", config._merge(TINY, {"processes": n}))
+        cfg = config.load("pendulum", config._merge(TINY, {"processes": n, "optim": TRACE}))
         run = RunDir.create(tmp_path / f"p{n}", config.to_toml(cfg))
         make_algorithm(cfg, run).run()
         rows[n] = [
@@ -236,7 +239,8 @@ def test_pms_run_with_two_processes_equals_one(tmp_path, monkeypatch):
     monkeypatch.setattr(ParticlePool, "cost", lambda self, *a: calls.append(1) or cost(self, *a))
     rows = {}
     for n in (1, 2):
-        cfg = config.load("cartpole-pms", config._merge(TINY_PMS, {"processes": n}))
+        over = {"processes": n, "optim": TRACE}
+        cfg = config.load("cartpole-pms", config._merge(TINY_PMS, over))
         run = RunDir.create(tmp_path / f"p{n}", config.to_toml(cfg))
         make_algorithm(cfg, run).run()
         rows[n] = read_jsonl(tmp_path / f"p{n}" / "trial_001" / "optim.jsonl")
