@@ -17,7 +17,7 @@ RELIED_ON = [
     "trial_000/data.npz",
     "trial_001/model.pt",
     "trial_001/policy.pt",
-    "trial_002/optim.jsonl",
+    "trial_002/policy.pt",
     "trial_002/particles.npz",
     "trial_002/data.npz",
 ]
