@@ -30,6 +30,15 @@ how many trials that failed on the system at least ``--threshold`` of them were 
 succeed (where the stop could have cut an optimisation that was still needed), and in how many
 successful ones (where it can stop early). Seconds, no running; written to the same file under
 the key ``saved_particles_screen``.
+
+    python benchmarks/phase_replay.py --project [--stop-steps 200] [SWEEP_DIR]
+
+projects what ``optim.solved_stop`` would make of each run, from its metrics alone: every policy
+phase from the first successful trial on that did not run to its step limit takes
+``--stop-steps`` steps (the first check) at its recorded seconds per step, every other phase as
+recorded (the trials before the first success are not cut, see ``--screen-saved``; the data of
+later trials are assumed unchanged). Median and quartiles of steps, run time and time to the
+first success, written under the key ``projection``. A projection, not a measurement.
 """
 
 from __future__ import annotations
@@ -43,6 +52,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from common import commit, machine
@@ -175,6 +185,42 @@ def screen_saved(sweep: Path, threshold: float) -> dict[str, Any]:
     }
 
 
+def project(sweep: Path, stop_steps: int) -> dict[str, Any]:
+    """See the module docstring (``--project``)."""
+    per_run = []
+    for run_path in sorted(p.parent for p in sweep.glob("seed_*/config.toml")):
+        cfg = config.load(run_path / "config.toml")
+        rows = RunDir.open(run_path).metrics()
+        k = first_success(rows)
+        if k is None:
+            continue
+        steps, secs, first = 0, 0.0, None
+        old_steps, old_secs = 0, 0.0
+        for r in rows:
+            sec = float(r["seconds"])
+            old_secs += sec
+            if r["phase"] == "policy":
+                first_trial = r["trial"] == cfg.exploration_trials
+                limit = cfg.optim.max_steps_first if first_trial else cfg.optim.max_steps
+                old_steps += r["steps"]
+                if r["trial"] >= k and r["steps"] < limit:
+                    sec = stop_steps * sec / r["steps"]
+                    steps += min(stop_steps, r["steps"])
+                else:
+                    steps += r["steps"]
+            secs += sec
+            if r["trial"] == k and r["phase"] == "execute":
+                first = (secs, old_secs)
+        per_run.append({"seed": cfg.seed, "steps": (steps, old_steps), "run_s": (secs, old_secs),
+                        "first_success_s": first})  # fmt: skip
+    out: dict[str, Any] = {"stop_steps": stop_steps, "runs": len(per_run)}
+    for key in ("steps", "run_s", "first_success_s"):
+        for i, name in ((0, "projected"), (1, "recorded")):
+            v = [r[key][i] for r in per_run]
+            out[f"{key}_{name}_quartiles"] = [float(x) for x in np.percentile(v, [25, 50, 75])]
+    return out
+
+
 def save(entry: dict[str, Any], out: Path = OUT) -> None:
     """Record ``entry`` in ``out``; the cases of an earlier entry with the same label and
     ``--set`` are kept for the seeds this one has not replayed (a screen continued later)."""
@@ -195,6 +241,8 @@ def main() -> None:
     ap.add_argument("--label")
     ap.add_argument("--screen-saved", action="store_true", help="the saved-particle screen")
     ap.add_argument("--threshold", type=float, default=0.9)
+    ap.add_argument("--project", action="store_true", help="project the steps and times")
+    ap.add_argument("--stop-steps", type=int, default=200)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--seeds", type=int, nargs="*", help="default: every seed of the sweep")
     ap.add_argument(
@@ -210,6 +258,14 @@ def main() -> None:
         data["saved_particles_screen"] = res
         atomic_write_bytes(out, (json.dumps(data, indent=1) + "\n").encode())
         print(json.dumps({k: v for k, v in res.items() if k != "trials"}, indent=1))
+        return
+    if args.project:
+        res = project(sweep, args.stop_steps)
+        out = Path(args.json)
+        data = json.loads(out.read_text()) if out.exists() else {"results": []}
+        data["projection"] = res
+        atomic_write_bytes(out, (json.dumps(data, indent=1) + "\n").encode())
+        print(json.dumps(res, indent=1))
         return
     if not args.label:
         raise SystemExit("--label: name the screen (e.g. solved_stop=0.9)")

@@ -13,7 +13,7 @@ run that was stopped and resumed do not count, and the part of an interrupted po
 before its checkpoint does. Per seed: seconds of the full run and up to the end of the first
 successful trial's execution, the trial it was solved by, steps and seconds per step of each
 trial. Over the seeds: median and quartiles (a seed never solved counts as solved after infinite
-time, so the median is given while at least half of the seeds were solved), the fraction solved
+time, so the median is given while more than half of the seeds were solved), the fraction solved
 by each learning trial with a 95 % Wilson interval, median steps of a run and per trial, peak
 resident memory of the seed processes when this script ran them (the largest one, from
 ``getrusage``), the hosts the phases ran on and the commit.
@@ -91,11 +91,14 @@ def seed_figures(run_path: Path) -> dict[str, Any]:
 
 
 def quartiles(values: list[float]) -> list[float | None]:
-    """25, 50 and 75 % points (lower interpolation, so infinity stays infinity, as None)."""
+    """25, 50 and 75 % points (linear interpolation; a point that depends on an infinite value,
+    a seed never solved, is None)."""
     if not values:
         return [None, None, None]
-    q = np.quantile(np.asarray(values, dtype=float), [0.25, 0.5, 0.75], method="lower")
-    return [None if not math.isfinite(v) else float(v) for v in q]
+    big = 1e300  # stands for infinity, so that interpolating next to it stays huge
+    v = np.minimum(np.asarray(values, dtype=float), big)
+    q = np.quantile(v, [0.25, 0.5, 0.75])
+    return [None if x >= big / 10 else float(x) for x in q]
 
 
 def collect(sweep: Path, label: str, peak_rss_mb: float | None = None) -> dict[str, Any]:
