@@ -225,10 +225,12 @@ def _default_out(cfg: ExperimentConfig) -> Path:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from mcpilco.algorithms import make_algorithm
+    from mcpilco.layout import prepare
     from mcpilco.runs import RunDir
 
     cfg = _load_config(args)
     _check_device(cfg)
+    cfg = prepare(cfg)  # checked against the system; what the run uses goes to config.toml
     out = Path(args.out) if args.out else _default_out(cfg)
     created = not out.exists()
     # The lock is taken before anything in the folder is touched and kept until the run ends.
@@ -594,7 +596,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     else:
         if args.replace is not None:
             raise ConfigError(f"--replace {args.replace}: {out} holds no run yet")
-        cfg = _load_config(args)
+        from mcpilco.layout import prepare
+
+        cfg = prepare(_load_config(args))
         _check_device(cfg)
         run = RunDir.create(out, config_mod.to_toml(cfg), keep_lock=True)
     try:

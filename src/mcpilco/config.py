@@ -28,14 +28,39 @@ class ConfigError(ValueError):
 
 
 @dataclass
+class LayoutConfig:
+    """Declared observation layout of a Gymnasium environment (``[system.layout]``, system
+    ``gym`` only; see :mod:`mcpilco.systems.gym` and docs/gym_mujoco.md).
+
+    ``observation``: one entry per observation component, in order: a name, or ``cos(NAME)`` /
+    ``sin(NAME)`` (both present: the pair becomes one angle ``NAME``, unwrapped along an
+    episode). The state is the names in order of first appearance; empty: no declared layout.
+    ``angles``: names of observation components that are raw angles. ``velocities``: position
+    name -> the name of its velocity. ``set_state``: how a state is put into the environment:
+    ``auto`` (a known environment's setter, or MuJoCo ``set_state`` when the state is
+    ``[qpos, qvel]``), ``qpos_qvel``, ``attribute`` (``env.unwrapped.state = x``) or ``reset``
+    (a state cannot be set: every episode starts from ``reset()``). ``reset_samples``: how many
+    ``reset()`` samples estimate the start distribution when ``[initial]`` gives no ``mean``.
+    """
+
+    observation: list[str] = field(default_factory=list)
+    angles: list[str] = field(default_factory=list)
+    velocities: dict[str, str] = field(default_factory=dict)
+    set_state: str = "auto"
+    reset_samples: int = 100
+
+
+@dataclass
 class SystemConfig:
-    """The plant. ``params`` overrides fields of the system's parameter dataclass."""
+    """The plant. ``params`` overrides fields of the system's parameter dataclass; ``name``
+    may also be ``"module:Class"``, a :class:`~mcpilco.systems.base.System` imported by path."""
 
     name: str = "cartpole"
     dt: float = 0.05
     u_max: float = 10.0
     noise_std: float = 0.01
     params: dict[str, float] = field(default_factory=dict)
+    layout: LayoutConfig = field(default_factory=LayoutConfig)
 
 
 @dataclass
@@ -106,7 +131,9 @@ class PolicyConfig:
 
 @dataclass
 class CostConfig:
-    """Cost by registry name with its keyword parameters."""
+    """Cost by registry name with its keyword parameters; ``name`` may also be
+    ``"module:function"``, a cost ``f(x, **params)`` imported by path (see
+    :func:`mcpilco.costs.make_cost`)."""
 
     name: str = "cartpole"
     params: dict[str, Any] = field(default_factory=dict)
@@ -223,6 +250,7 @@ class ExperimentConfig:
     threads: int = 1
     processes: int = 1
     success: str = "cartpole"
+    success_params: dict[str, Any] = field(default_factory=dict)
     system: SystemConfig = field(default_factory=SystemConfig)
     initial: InitialConfig = field(default_factory=InitialConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -245,7 +273,11 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.kind": ("speed", "delta"),
     "model.kernel": ("se", "se+poly", "poly", "se+features"),
     "model.fit_optimizer": ("adam", "lbfgs"),
+    "system.layout.set_state": ("auto", "qpos_qvel", "attribute", "reset"),
 }
+
+REFERENCE_FIELDS = ("system.name", "cost.name", "success")
+"""Fields that also take user code by import path, ``"module:attribute"``."""
 
 
 def registry_choices() -> dict[str, tuple[str, ...]]:
@@ -316,6 +348,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "measurement.velocity_cutoff_hz": (0, None, False),
     "measurement.offline_order": (1, 8, True),
     "measurement.offline_cutoff_hz": (0, None, False),
+    "system.layout.reset_samples": (2, 10**6, True),
 }
 
 
@@ -432,7 +465,7 @@ def _check_system_params(cfg: ExperimentConfig) -> None:
 
     cls = SYSTEM_PARAMS.get(cfg.system.name)
     if cls is None:
-        if cfg.system.params:
+        if cfg.system.params and ":" not in cfg.system.name:  # a reference takes keywords
             raise ConfigError(f"system.params: system {cfg.system.name!r} takes no parameters")
         return
     hints = typing.get_type_hints(cls)
@@ -450,6 +483,11 @@ def _check_system_params(cfg: ExperimentConfig) -> None:
 def _check_ranges(cfg: ExperimentConfig) -> None:
     flat = _flatten(cfg.to_dict())
     for path, allowed in {**CHOICES, **registry_choices()}.items():
+        if path in REFERENCE_FIELDS and ":" in str(flat[path]):
+            from mcpilco.references import resolve
+
+            resolve(path, flat[path])
+            continue
         if flat[path] not in allowed:
             raise ConfigError(f"{path}: {flat[path]!r} is not allowed; choose one of {allowed}")
     for path, (lo, hi, lo_incl) in RANGES.items():
@@ -488,6 +526,9 @@ def _check_ranges(cfg: ExperimentConfig) -> None:
 
     check_measurement(cfg)
     check_exploration_params(cfg.exploration, cfg.exploration_params)
+    from mcpilco.layout import check_config as check_layout
+
+    check_layout(cfg)
 
 
 def _check_solved_stop(cfg: ExperimentConfig) -> None:
@@ -586,6 +627,9 @@ def from_dict(data: dict[str, Any]) -> ExperimentConfig:
     if not isinstance(data, dict):
         raise ConfigError(f"the config must be a table of fields, got {type(data).__name__}")
     cfg = _build(ExperimentConfig, data)
+    from mcpilco.layout import check_declared
+
+    check_declared(cfg, data)
     _check_ranges(cfg)
     return cfg
 

@@ -19,6 +19,8 @@ from collections.abc import Callable, Sequence
 
 import torch
 
+from mcpilco.spec import StateSpec
+
 Cost = Callable[[torch.Tensor], torch.Tensor]
 """``cost(x [..., dx]) -> [...]``."""
 
@@ -160,12 +162,85 @@ def trajectory_cost(
     return _saturate(diff, _vector(lengthscales, x))
 
 
+def state_cost(
+    x: torch.Tensor,
+    target: dict[str, float] | None = None,
+    widths: dict[str, float] | None = None,
+    angle_distance: str = "circle",
+    spec: StateSpec | None = None,
+) -> torch.Tensor:
+    """Saturating distance to a target state, components by name (``cost.name = "state"``).
+
+    ``c(x) = 1 - exp(-sum_k ((x_k - target_k) / width_k)^2)`` over the components named in
+    ``widths`` (others are not in the cost; a target left out is 0). For angle components of
+    ``spec`` (raw angles and cos/sin pairs of a declared layout) the difference is taken on
+    the circle, wrapped to ``(-pi, pi]``, with ``angle_distance = "circle"`` (any number of
+    turns reaches the target), or as it is with ``"raw"`` (a turn too many costs again). A
+    width on a velocity is the velocity term (it asks the target to be reached at rest). The
+    distance in angle space keeps a gradient at the point opposite the target, where a
+    saturating cost on ``cos``/``sin`` has none.
+
+    Args:
+        x: ``[..., dx]`` states.
+        target: State name -> target value.
+        widths: State name -> lengthscale (> 0; ``inf`` leaves the component out).
+        angle_distance: ``circle`` or ``raw``.
+        spec: The state description (bound by :func:`cost_from_config`).
+
+    Returns:
+        ``[...]`` costs in ``[0, 1)``.
+    """
+    idx, tgt, wid, ang = _state_terms(target, widths, angle_distance, spec)
+    diff = x[..., idx] - _vector(tgt, x)
+    if ang:
+        diff = diff.clone()
+        diff[..., ang] = wrap_angle(diff[..., ang])
+    return _saturate(diff, _vector(wid, x))
+
+
+def _state_terms(
+    target: dict[str, float] | None,
+    widths: dict[str, float] | None,
+    angle_distance: str,
+    spec: StateSpec | None,
+) -> tuple[list[int], list[float], list[float], list[int]]:
+    """Indices, targets, widths and (positions among them of) wrapped angles of
+    :func:`state_cost`; ``ValueError`` names the parameter."""
+    if spec is None:
+        raise ValueError("cost 'state' needs the state description (spec)")
+    names = spec.names
+    target, widths = dict(target or {}), dict(widths or {})
+    for field, table in (("target", target), ("widths", widths)):
+        if not isinstance(table, dict):
+            raise ValueError(f"cost.params.{field}: expected a table of state name = number")
+        for k, v in table.items():
+            if k not in names:
+                raise ValueError(
+                    f"cost.params.{field}.{k}: not a state component; the state is {list(names)}"
+                )
+            if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v):
+                raise ValueError(f"cost.params.{field}.{k}: expected a number, got {v!r}")
+    if not widths:
+        raise ValueError("cost.params.widths: name at least one state component")
+    bad = [k for k, v in widths.items() if not v > 0]
+    if bad:
+        raise ValueError(f"cost.params.widths.{bad[0]}: must be > 0 (inf leaves it out)")
+    if angle_distance not in ("circle", "raw"):
+        raise ValueError(
+            f"cost.params.angle_distance: {angle_distance!r} is not allowed; choose circle or raw"
+        )
+    idx = [names.index(k) for k in widths]
+    ang = [j for j, i in enumerate(idx) if i in spec.angles] if angle_distance == "circle" else []
+    return idx, [float(target.get(k, 0.0)) for k in widths], [float(widths[k]) for k in widths], ang
+
+
 COSTS: dict[str, Callable[..., torch.Tensor]] = {
     "saturating": saturating_cost,
     "cartpole": cartpole_cost,
     "pendulum": pendulum_cost,
     "furuta": furuta_cost,
     "trajectory": trajectory_cost,
+    "state": state_cost,
 }
 """Name -> cost function ``f(x, **params)``."""
 
@@ -177,12 +252,7 @@ def make_cost(name: str, **params: object) -> Cost:
         ValueError: for an unknown cost name, an unknown parameter or a missing required
             parameter; the message lists the allowed names.
     """
-    try:
-        fn = COSTS[name]
-    except KeyError:
-        raise ValueError(
-            f"unknown cost {name!r}; known costs: {', '.join(sorted(COSTS))}"
-        ) from None
+    fn = resolve_cost(name)
     sig = inspect.signature(fn)
     allowed = [p for p in sig.parameters if p != "x"]
     for key in params:
@@ -199,4 +269,37 @@ def make_cost(name: str, **params: object) -> Cost:
         raise ValueError(f"cost {name!r}: missing required parameter(s) {', '.join(missing)}")
     if "angles" in params:
         params["angles"] = tuple(int(i) for i in params["angles"])  # type: ignore[union-attr]
+    if fn is state_cost:
+        _state_terms(
+            params.get("target"),  # type: ignore[arg-type]
+            params.get("widths"),  # type: ignore[arg-type]
+            params.get("angle_distance", "circle"),  # type: ignore[arg-type]
+            params.get("spec"),  # type: ignore[arg-type]
+        )
     return functools.partial(fn, **params)
+
+
+def cost_from_config(name: str, params: dict[str, object], spec: StateSpec) -> Cost:
+    """:func:`make_cost` for a config: a cost with a ``spec`` parameter (``state``, or user
+    code by reference) gets the system's state description bound to it."""
+    params = dict(params)
+    if "spec" in params:
+        raise ValueError("cost.params.spec: set by the system, not by the config")
+    fn = resolve_cost(name)
+    if "spec" in inspect.signature(fn).parameters:
+        params["spec"] = spec
+    return make_cost(name, **params)
+
+
+def resolve_cost(name: str) -> Callable[..., torch.Tensor]:
+    """The cost function a config's ``cost.name`` names (registry name or reference)."""
+    if ":" in name:
+        from mcpilco.references import resolve
+
+        return resolve("cost.name", name)
+    try:
+        return COSTS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown cost {name!r}; known costs: {', '.join(sorted(COSTS))}"
+        ) from None

@@ -475,11 +475,11 @@ def check_config(cfg: Any) -> None:
                 "system; list the measured components, e.g. measured = ['p', 'theta']"
             )
         return
-    from mcpilco.systems import build_system
+    from mcpilco.systems import system_from_config
 
     sc = cfg.system
     try:
-        system = build_system(sc.name, sc.dt, sc.u_max, sc.noise_std, sc.params)
+        system = system_from_config(sc)
     except ValueError as e:
         raise ConfigError(str(e)) from None
     try:

@@ -33,7 +33,9 @@ def _spec_names(run: RunDir) -> list[str]:
 
     s = tomllib.loads((run.path / "config.toml").read_text())["system"]
     return list(
-        build_system(s["name"], s["dt"], s["u_max"], s["noise_std"], s["params"]).spec.names
+        build_system(
+            s["name"], s["dt"], s["u_max"], s["noise_std"], s["params"], s.get("layout")
+        ).spec.names
     )
 
 

@@ -9,6 +9,7 @@ value set by the user is kept. Systems that can be rendered: :class:`MujocoSyste
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import sys
@@ -124,7 +125,7 @@ def render_run_trial(cfg: Any, true_states: np.ndarray, out: Path) -> Path:
     from mcpilco.systems import build_system
 
     sc = cfg.system
-    system = build_system(sc.name, sc.dt, sc.u_max, 0.0, sc.params)
+    system = build_system(sc.name, sc.dt, sc.u_max, 0.0, sc.params, dataclasses.asdict(sc.layout))
     frames = render_states(system, true_states)
     out = Path(out)
     tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")

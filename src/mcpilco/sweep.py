@@ -363,8 +363,10 @@ def sweep(
     Returns:
         One :class:`SeedResult` per seed, in seed order.
     """
+    from mcpilco.layout import prepare
+
     events = events or (lambda kind, info: None)
-    cfg = config_mod.load(source, overrides)
+    cfg = prepare(config_mod.load(source, overrides))
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
     if not seed_list:
         raise ConfigError("--seeds: expected at least one seed")

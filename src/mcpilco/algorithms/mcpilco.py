@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from mcpilco.config import ConfigError, ExperimentConfig
-from mcpilco.costs import make_cost
+from mcpilco.costs import cost_from_config
 from mcpilco.distributions import InitialDistribution
 from mcpilco.faults import with_faults
 from mcpilco.gp.exact import GPNumericalError
@@ -31,7 +31,7 @@ from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.recovery import ModelFitError, OptimisationError, RunFailure, counting, note
 from mcpilco.rollout import rollout
 from mcpilco.runs import CHECKPOINT, RunDir, code_version, host_description
-from mcpilco.systems import build_system, success_fn
+from mcpilco.systems import success_fn, system_from_config
 from mcpilco.systems.base import System, Trajectory
 
 log = logging.getLogger(__name__)
@@ -151,14 +151,16 @@ class MCPILCO:
         self.device = torch.device(cfg.device)
         self.dtype = _dtype(cfg.dtype)
         sc = cfg.system
-        self.system: System = build_system(sc.name, sc.dt, sc.u_max, sc.noise_std, sc.params)
+        self.system: System = system_from_config(sc)
         # Partial measurements: reset/step then return the online estimate the policy acts on.
         self.system = measured_system(self.system, cfg.measurement)
         self.spec = self.system.spec
         self.initial = InitialDistribution.from_config(cfg.initial, self.spec.dim)
-        self.cost_fn = make_cost(cfg.cost.name, **cfg.cost.params)
+        self.cost_fn = cost_from_config(cfg.cost.name, cfg.cost.params, self.spec)
         # Keyword arguments of the criterion named like system parameters follow the config.
-        self.success = success_fn(cfg.success, getattr(self.system, "params", None))
+        self.success = success_fn(
+            cfg.success, getattr(self.system, "params", None), cfg.success_params, self.spec
+        )
         self._check_cost_and_success()
         self.model = self._new_model()
         self.policy = self._new_policy()

@@ -22,7 +22,7 @@ import numpy as np
 from mcpilco.algorithms.mcpilco import MCPILCO, Events
 from mcpilco.config import ConfigError, ExperimentConfig
 from mcpilco.runs import RunDir
-from mcpilco.systems import build_system
+from mcpilco.systems import system_from_config
 from mcpilco.tracking import TrackingPolicy
 
 log = logging.getLogger(__name__)
@@ -56,7 +56,7 @@ class TrackingMCPILCO(MCPILCO):
             raise ConfigError(
                 "cost.params.reference: the reference comes from the system; remove it"
             )
-        system = build_system(sc.name, sc.dt, sc.u_max, sc.noise_std, sc.params)
+        system = system_from_config(sc)
         if not callable(getattr(system, "reference", None)):
             raise ConfigError(
                 f"system.name: {sc.name!r} has no reference trajectory (reference(times)); "

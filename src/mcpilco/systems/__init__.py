@@ -33,6 +33,7 @@ from mcpilco.systems.cartpole import (
     cartpole_energy,
     cartpole_success,
 )
+from mcpilco.systems.criteria import check_state_success, state_success
 from mcpilco.systems.furuta import (
     FURUTA_SPEC,
     Furuta,
@@ -86,6 +87,7 @@ SUCCESS = {
 SYSTEMS.update({"mujoco_cartpole": MujocoCartPole, "ur5": UR5Arm, "gym": GymEnvSystem})
 SYSTEM_PARAMS.update({"mujoco_cartpole": MujocoCartPoleParams, "ur5": UR5Params, "gym": GymParams})
 SUCCESS["mujoco_cartpole"] = cartpole_success
+SUCCESS["state"] = state_success  # declared in the config by success_params (spec bound)
 
 
 def make_system(name: str, **kwargs: Any) -> System:
@@ -110,11 +112,30 @@ def make_system(name: str, **kwargs: Any) -> System:
 
 
 def build_system(
-    name: str, dt: float, u_max: float, noise_std: float, params: dict[str, Any] | None = None
+    name: str,
+    dt: float,
+    u_max: float,
+    noise_std: float,
+    params: dict[str, Any] | None = None,
+    layout: dict[str, Any] | None = None,
 ) -> System:
-    """Build a system from config values; ``params`` overrides its parameter dataclass fields."""
+    """Build a system from config values; ``params`` overrides its parameter dataclass fields.
+
+    ``name`` may be ``"module:Class"`` (:mod:`mcpilco.references`): the class is called with
+    ``dt``, ``u_max``, ``noise_std`` and ``params`` as keyword arguments. ``layout`` (the
+    ``[system.layout]`` table) goes to the ``gym`` system only.
+    """
     params = dict(params or {})
     kwargs: dict[str, Any] = {"dt": dt, "u_max": u_max, "noise_std": noise_std}
+    if ":" in name:
+        from mcpilco.references import resolve
+
+        system = resolve("system.name", name)(**kwargs, **params)
+        if not isinstance(system, System):
+            raise ValueError(f"system.name: {name!r} built a {type(system).__name__}, not a System")
+        return system
+    if layout and name == "gym":
+        kwargs["layout"] = layout
     if name in SYSTEM_PARAMS:
         cls = SYSTEM_PARAMS[name]
         allowed = [f.name for f in dataclasses.fields(cls) if f.init]
@@ -130,7 +151,18 @@ def build_system(
     return make_system(name, **kwargs)
 
 
-def success_fn(name: str, params: Any = None):
+def system_from_config(sc: Any) -> System:
+    """The system of a :class:`~mcpilco.config.SystemConfig`."""
+    layout = dataclasses.asdict(sc.layout) if dataclasses.is_dataclass(sc.layout) else sc.layout
+    return build_system(sc.name, sc.dt, sc.u_max, sc.noise_std, sc.params, layout)
+
+
+def success_fn(
+    name: str,
+    params: Any = None,
+    success_params: dict[str, Any] | None = None,
+    spec: Any = None,
+):
     """``success(true_states, dt) -> bool`` by name; ``"none"`` gives ``None``.
 
     Args:
@@ -142,6 +174,27 @@ def success_fn(name: str, params: Any = None):
     """
     if name == "none":
         return None
+    if name == "state" or ":" in name or success_params:
+        from mcpilco.references import resolve
+
+        fn = state_success if name == "state" else SUCCESS.get(name)
+        if fn is None and ":" in name:
+            fn = resolve("success", name)
+        if fn is None:
+            raise ValueError(
+                f"unknown success criterion {name!r}; known: none, state, "
+                f"{', '.join(sorted(SUCCESS))}"
+            )
+        kw = dict(success_params or {})
+        if "spec" in inspect.signature(fn).parameters:
+            kw["spec"] = spec
+        try:
+            inspect.signature(fn).bind(None, 0.0, **kw)
+        except TypeError as e:
+            raise ValueError(f"success_params: {e}") from None
+        if fn is state_success:
+            check_state_success(spec, **{k: v for k, v in kw.items() if k != "spec"})
+        return functools.partial(fn, **kw)
     try:
         fn = SUCCESS[name]
     except KeyError:
@@ -192,6 +245,7 @@ __all__ = [
     "cartpole_dynamics",
     "cartpole_energy",
     "cartpole_success",
+    "check_state_success",
     "furuta_dynamics",
     "furuta_energy",
     "furuta_success",
@@ -200,5 +254,7 @@ __all__ = [
     "pendulum_energy",
     "pendulum_success",
     "run_episode",
+    "state_success",
     "success_fn",
+    "system_from_config",
 ]

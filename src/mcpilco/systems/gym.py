@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -75,6 +76,142 @@ limited to +-90 degrees, so kept raw) and their velocities. Pendulum-v1 observes
 ``sin`` and the angular velocity: not a position/velocity layout, so use the delta model."""
 
 
+_PAIR = re.compile(r"(cos|sin)\((.+)\)")
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """A declared observation layout (``[system.layout]``): how observations map to states.
+
+    Every observation component is a name, or ``cos(NAME)`` / ``sin(NAME)``; a complete pair
+    becomes one angle ``NAME`` of the state, ``atan2(sin, cos)`` unwrapped to the branch nearest
+    the previous state (so an angle is continuous along an episode and a raw-angle cost sees
+    whole turns). The state holds the names in order of first appearance.
+
+    Attributes:
+        observation: The declared observation entries.
+        spec: The state description (angles: raw angles and pairs; positions and velocities
+            from ``velocities``).
+        sources: Per state component, ``(i,)`` (observation component ``i``) or
+            ``(i_cos, i_sin)`` (an angle from a pair).
+
+    Example:
+        >>> lay = ObservationLayout.parse(["cos(theta)", "sin(theta)", "dtheta"],
+        ...                               velocities={"theta": "dtheta"})
+        >>> lay.spec.names, lay.spec.angles, lay.spec.velocities
+        (('theta', 'dtheta'), (0,), (1,))
+        >>> x = lay.to_state(np.array([-1.0, 0.0, 0.5]), previous=np.array([-3.0, 0.0]))
+        >>> x.round(3).tolist()  # the branch nearest the previous angle
+        [-3.142, 0.5]
+    """
+
+    observation: tuple[str, ...]
+    spec: StateSpec
+    sources: tuple[tuple[int, ...], ...]
+
+    @classmethod
+    def parse(
+        cls,
+        observation: list[str] | tuple[str, ...],
+        angles: list[str] | tuple[str, ...] = (),
+        velocities: dict[str, str] | None = None,
+    ) -> ObservationLayout:
+        """Build a layout; ``ValueError`` names the field (``observation``, ``angles``,
+        ``velocities``) and the offending entry."""
+        velocities = dict(velocities or {})
+        names: list[str] = []
+        pairs: dict[str, dict[str, int]] = {}
+        plain: dict[str, int] = {}
+        for i, entry in enumerate(observation):
+            if not isinstance(entry, str) or not entry.strip():
+                raise ValueError(f"observation[{i}]: expected a name, got {entry!r}")
+            m = _PAIR.fullmatch(entry.strip())
+            name = m.group(2).strip() if m else entry.strip()
+            if m:
+                if m.group(1) in pairs.setdefault(name, {}) or name in plain:
+                    raise ValueError(f"observation[{i}]: {entry!r} appears twice")
+                pairs[name][m.group(1)] = i
+            else:
+                if name in plain or name in pairs:
+                    raise ValueError(f"observation[{i}]: name {name!r} appears twice")
+                plain[name] = i
+            if name not in names:
+                names.append(name)
+        for name, pair in pairs.items():
+            if len(pair) != 2:
+                have = next(iter(pair))
+                other = "sin" if have == "cos" else "cos"
+                raise ValueError(
+                    f"observation: {have}({name}) needs {other}({name}) as well (a cos/sin pair "
+                    "makes one angle)"
+                )
+        for a in angles:
+            if a not in names:
+                raise ValueError(f"angles: {a!r} is not a name of observation {list(names)}")
+        for q, v in velocities.items():
+            for what, n in (("position", q), ("velocity", v)):
+                if not isinstance(n, str) or n not in names:
+                    raise ValueError(
+                        f"velocities.{q}: {what} {n!r} is not a name of observation {list(names)}"
+                    )
+            if v in pairs or v in angles:
+                raise ValueError(f"velocities.{q}: {v!r} is an angle, not a velocity")
+        if len(set(velocities.values())) != len(velocities):
+            raise ValueError("velocities: two positions share one velocity")
+        idx = {n: k for k, n in enumerate(names)}
+        spec = StateSpec(
+            names=tuple(names),
+            angles=tuple(sorted(idx[n] for n in {*pairs, *angles})),
+            positions=tuple(idx[q] for q in velocities),
+            velocities=tuple(idx[v] for v in velocities.values()),
+        )
+        sources = tuple(
+            (pairs[n]["cos"], pairs[n]["sin"]) if n in pairs else (plain[n],) for n in names
+        )
+        return cls(tuple(observation), spec, sources)
+
+    @property
+    def obs_dim(self) -> int:
+        return len(self.observation)
+
+    def to_state(self, obs: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
+        """State ``[dx]`` of an observation; pair angles on the branch nearest ``previous``
+        (in ``(-pi, pi]`` without one)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        x = np.empty(self.spec.dim)
+        for k, src in enumerate(self.sources):
+            if len(src) == 1:
+                x[k] = obs[src[0]]
+                continue
+            a = math.atan2(obs[src[1]], obs[src[0]])
+            if previous is not None and np.isfinite(previous[k]):
+                a = previous[k] + (a - previous[k] + math.pi) % (2 * math.pi) - math.pi
+            x[k] = a
+        return x
+
+    def to_observation(self, x: np.ndarray) -> np.ndarray:
+        """Observation ``[n]`` of a state (the inverse of :meth:`to_state`)."""
+        obs = np.empty(self.obs_dim)
+        for k, src in enumerate(self.sources):
+            if len(src) == 1:
+                obs[src[0]] = x[k]
+            else:
+                obs[src[0]], obs[src[1]] = math.cos(x[k]), math.sin(x[k])
+        return obs
+
+
+def set_state_attribute(env: Any, x: np.ndarray) -> None:
+    """``env.unwrapped.state = x``: for environments whose internal state is the declared
+    state (classic control: ``Pendulum-v1`` keeps ``[theta, dtheta]``,
+    ``MountainCarContinuous-v0`` ``[position, velocity]``)."""
+    env.unwrapped.state = np.array(x, dtype=np.float64)
+
+
+SET_STATE_MODES = ("auto", "qpos_qvel", "attribute", "reset")
+"""``[system.layout] set_state``: how a state is put into an environment (see
+:class:`GymSystem`)."""
+
+
 def _env_name(env: Any) -> str:
     spec = getattr(env, "spec", None)
     return getattr(spec, "id", None) or type(getattr(env, "unwrapped", env)).__name__
@@ -93,6 +230,12 @@ class GymSystem(System):
             environment's setter, or :func:`set_mujoco_state` for MuJoCo environments that
             observe ``[qpos, qvel]``.
         terminate: Honour the environment's ``terminated`` flag by freezing the state.
+        layout: Declared observation layout (then ``spec`` must be None): the state is built
+            from each observation by :meth:`ObservationLayout.to_state`.
+        set_state_mode: ``auto`` (``set_state`` or the default above), ``qpos_qvel`` (MuJoCo
+            ``set_state``, the state must be ``[qpos, qvel]``), ``attribute``
+            (:func:`set_state_attribute`) or ``reset`` (reset-only: a state cannot be set;
+            :meth:`reset` ignores ``x0`` and every episode starts from ``env.reset()``).
 
     Raises:
         ValueError: for a non-Box (e.g. Discrete) action or observation space, a state
@@ -110,6 +253,8 @@ class GymSystem(System):
         noise_std: float | np.ndarray = 0.0,
         set_state: StateSetter | None = None,
         terminate: bool = False,
+        layout: ObservationLayout | None = None,
+        set_state_mode: str = "auto",
     ) -> None:
         from gymnasium import spaces
 
@@ -128,6 +273,16 @@ class GymSystem(System):
             )
         n = obs.shape[0]
         known = KNOWN_ENVS.get(name)
+        self.layout = layout
+        if layout is not None:
+            if spec is not None:
+                raise ValueError(f"environment {name}: give a layout or a spec, not both")
+            if layout.obs_dim != n:
+                raise ValueError(
+                    f"environment {name}: system.layout.observation has {layout.obs_dim} entries "
+                    f"but observation space {obs} has {n}; expected {n} entries"
+                )
+            spec, known, n = layout.spec, None, layout.spec.dim
         if spec is None:
             if known is None:
                 raise ValueError(
@@ -168,7 +323,40 @@ class GymSystem(System):
             noise_std,
             input_dim=act.shape[0],
         )
-        if set_state is None:
+        if set_state_mode not in SET_STATE_MODES:
+            raise ValueError(
+                f"system.layout.set_state: {set_state_mode!r} is not allowed; choose one of "
+                f"{SET_STATE_MODES}"
+            )
+        self.reset_only = set_state_mode == "reset"
+        if set_state_mode == "qpos_qvel":
+            model = getattr(env.unwrapped, "model", None)
+            if model is None or model.nq + model.nv != n:
+                size = (
+                    "not a MuJoCo environment"
+                    if model is None
+                    else (f"nq + nv = {model.nq} + {model.nv}")
+                )
+                raise ValueError(
+                    f"system.layout.set_state: 'qpos_qvel' needs a MuJoCo environment whose state "
+                    f"is [qpos, qvel]; {name} is {size}, the state has {n} components; use "
+                    "set_state = 'reset'"
+                )
+            set_state = set_mujoco_state
+        elif set_state_mode == "attribute":
+            env.reset(seed=0)
+            inner = getattr(env.unwrapped, "state", None)
+            if inner is None or np.shape(inner) != (n,):
+                raise ValueError(
+                    f"system.layout.set_state: 'attribute' needs env.unwrapped.state of shape "
+                    f"({n},) (the state); {name} has "
+                    f"{'none' if inner is None else f'shape {np.shape(inner)}'}; use set_state = "
+                    "'reset'"
+                )
+            set_state = set_state_attribute
+        elif set_state_mode == "reset":
+            set_state = None
+        elif set_state is None:
             set_state = known.set_state if known is not None else self._default_setter(env, n)
         self.set_state = set_state
         self.terminate = bool(terminate)
@@ -183,22 +371,29 @@ class GymSystem(System):
             return set_mujoco_state
         return None
 
+    def _state_of(self, obs: Any, previous: np.ndarray | None = None) -> np.ndarray:
+        if self.layout is None:
+            return np.asarray(obs, dtype=np.float64)
+        return self.layout.to_state(obs, previous)
+
     def sample_initial(self, rng: np.random.Generator) -> np.ndarray:
-        """The environment's own initial observation (``env.reset`` seeded from ``rng``)."""
+        """The environment's own initial state (``env.reset`` seeded from ``rng``)."""
         obs, _ = self.env.reset(seed=int(rng.integers(2**31)))
-        return np.asarray(obs, dtype=np.float64)
+        return self._state_of(obs)
 
     def reset(self, x0: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
-        """Reset the environment, then put it into ``x0`` (when given) with ``set_state``."""
+        """Reset the environment, then put it into ``x0`` (when given) with ``set_state``; a
+        reset-only environment ignores ``x0`` and starts where ``env.reset()`` puts it."""
         self._terminated = False
-        if x0 is None:
+        if x0 is None or self.reset_only:
             x = self.sample_initial(rng)
             self._state = x
             return self.measure(x, rng)
         if self.set_state is None:
             raise ValueError(
-                f"environment {self.env_name}: cannot start from a given state; pass "
-                "set_state=(env, x) -> None to GymSystem"
+                f"environment {self.env_name}: cannot start from a given state; declare "
+                "[system.layout] set_state = 'reset' (start from reset()), 'attribute' or "
+                "'qpos_qvel', or pass set_state=(env, x) -> None to GymSystem"
             )
         x = np.asarray(x0, dtype=np.float64).reshape(-1)
         if x.shape != (self.state_dim,):
@@ -223,7 +418,7 @@ class GymSystem(System):
             np.asarray(u).astype(self._action_dtype)
         )
         self._terminated = bool(terminated)
-        return np.asarray(obs, dtype=np.float64)
+        return self._state_of(obs, np.asarray(x, dtype=np.float64))
 
 
 @dataclass(frozen=True)
@@ -268,6 +463,9 @@ class GymEnvSystem(GymSystem):
         dt: Sampling time (s); must be the environment's.
         u_max: Input bound (limited to the action space's).
         noise_std: Measurement noise std.
+        layout: The ``[system.layout]`` table (``observation``, ``angles``, ``velocities``,
+            ``set_state``, ``reset_samples``); with ``observation`` empty, the state
+            description comes from ``params`` or :data:`KNOWN_ENVS`.
     """
 
     def __init__(
@@ -276,6 +474,7 @@ class GymEnvSystem(GymSystem):
         dt: float = 0.05,
         u_max: float = 10.0,
         noise_std: float | np.ndarray = 0.0,
+        layout: dict[str, Any] | None = None,
     ) -> None:
         try:
             import gymnasium as gym
@@ -284,6 +483,20 @@ class GymEnvSystem(GymSystem):
                 "system 'gym' needs the 'gymnasium' package: pip install 'mcpilco[mujoco]'"
             ) from e
         self.params = params if params is not None else GymParams()
+        layout = dict(layout or {})
+        parsed = None
+        if layout.get("observation"):
+            if self.params.names:
+                raise ValueError(
+                    "system.layout: declare the state by system.layout.observation or by "
+                    "system.params.names, not both"
+                )
+            try:
+                parsed = ObservationLayout.parse(
+                    layout["observation"], layout.get("angles", ()), layout.get("velocities")
+                )
+            except ValueError as e:
+                raise ValueError(f"system.layout.{e}") from None
         try:
             env = gym.make(self.params.env_id, disable_env_checker=True)
         except gym.error.Error as e:
@@ -295,4 +508,15 @@ class GymEnvSystem(GymSystem):
             u_max=u_max,
             noise_std=noise_std,
             terminate=self.params.terminate,
+            layout=parsed,
+            set_state_mode=layout.get("set_state", "auto"),
         )
+        self.reset_samples = int(layout.get("reset_samples", 100))
+
+    def estimate_initial(self, samples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std ``[dx]`` of the state after ``samples`` seeded ``env.reset()`` calls:
+        the start distribution of an environment that sets its own initial state. A component
+        that never varies gets std 1e-6 (a Gaussian needs a positive std)."""
+        rng = np.random.default_rng(seed)
+        xs = np.array([self.sample_initial(rng) for _ in range(samples)])
+        return xs.mean(axis=0), np.maximum(xs.std(axis=0), 1e-6)

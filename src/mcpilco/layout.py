@@ -1,0 +1,176 @@
+"""Checks and resolution of the Gymnasium parts of a config, before any run directory exists.
+
+:func:`check_declared` and :func:`check_config` run inside :func:`mcpilco.config.from_dict`
+(no environment is built there). :func:`prepare` builds the system once, checks the declared
+layout, cost and success criterion against it and returns the config of what the run will
+actually use: the input bound the environment allows (``system.u_max``), and for an
+environment without a declared start (``initial.mean`` empty) the Gaussian estimated from
+``reset()`` samples. ``mcpilco run`` and ``mcpilco sweep`` write that config to
+``config.toml``, so ``resume`` and ``eval`` rebuild the same run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Any
+
+import numpy as np
+
+from mcpilco.config import ConfigError, ExperimentConfig
+
+log = logging.getLogger(__name__)
+
+FIXED_LAYOUT = {
+    "cartpole": "the cart-pole state [p, theta, dp, dtheta]",
+    "pendulum": "the pendulum state [theta, dtheta]",
+    "furuta": "the Furuta state [theta, alpha, dtheta, dalpha]",
+    "ball-plate": "the ball-and-plate state",
+}
+"""Built-in costs and success criteria written for one plant's state."""
+
+
+def check_declared(cfg: ExperimentConfig, data: dict[str, Any]) -> None:
+    """A ``gym`` system must declare its cost and success criterion: the defaults are the
+    cart-pole's and would be applied to whatever the observation is."""
+    if cfg.system.name != "gym":
+        return
+    if "cost" not in data or "name" not in data.get("cost", {}):
+        raise ConfigError(
+            "cost.name: system 'gym' needs a declared cost (the default 'cartpole' cost assumes "
+            "the cart-pole state); e.g. [cost] name = 'state' with params = { target = {...}, "
+            "widths = {...} } (docs/gym_mujoco.md)"
+        )
+    if "success" not in data:
+        raise ConfigError(
+            "success: system 'gym' needs a declared success criterion: success = 'state' with "
+            "[success_params] target, tolerances and window, or success = 'none'"
+        )
+
+
+def check_config(cfg: ExperimentConfig) -> None:
+    """Structure of ``[system.layout]`` and ``[success_params]`` (no environment built)."""
+    lay = cfg.system.layout
+    declared = lay != type(lay)()
+    if declared and cfg.system.name != "gym":
+        raise ConfigError(
+            f"system.layout: only system 'gym' takes an observation layout, not {cfg.system.name!r}"
+        )
+    for k, v in lay.velocities.items():
+        if not isinstance(v, str):
+            raise ConfigError(f"system.layout.velocities.{k}: expected a name, got {v!r}")
+    if lay.observation:
+        from mcpilco.systems.gym import ObservationLayout
+
+        try:
+            ObservationLayout.parse(lay.observation, lay.angles, lay.velocities)
+        except ValueError as e:
+            raise ConfigError(f"system.layout.{e}") from None
+    elif lay.angles or lay.velocities:
+        raise ConfigError("system.layout: angles and velocities need observation as well")
+    if cfg.success_params and cfg.success in ("none",):
+        raise ConfigError("success_params: success = 'none' takes no parameters")
+
+
+def prepare(cfg: ExperimentConfig) -> ExperimentConfig:
+    """Check the config against its system and return what the run will actually use.
+
+    Builds the system once (for ``gym``: makes the environment), checks the declared layout
+    against the observation space, the state-setting mode against the environment, and the
+    cost and success criterion against the state (names, widths, tolerances); then records
+    the input bound actually applied in ``system.u_max`` and, for a ``gym`` system whose
+    ``[initial]`` gives no ``mean`` (gaussian), the mean and std of
+    ``system.layout.reset_samples`` seeded ``reset()`` states in ``initial``.
+
+    Raises:
+        ConfigError: naming the field, before anything is written.
+    """
+    from mcpilco.costs import cost_from_config
+    from mcpilco.systems import success_fn, system_from_config
+
+    sc = cfg.system
+    try:
+        system = system_from_config(sc)
+    except ImportError as e:
+        raise ConfigError(f"system.name: {e}") from None
+    except ValueError as e:
+        msg = str(e)
+        raise ConfigError(msg if msg.startswith("system.") else f"system: {msg}") from None
+    spec = system.spec
+    if sc.name == "gym" and system.set_state is None and not system.reset_only:
+        raise ConfigError(
+            f"system.layout.set_state: environment {system.env_name} cannot be put into a given "
+            "state (its observation is not [qpos, qvel] and it is not a known environment); "
+            "declare set_state = 'reset' (every episode starts from reset(), the start "
+            "distribution estimated from reset() samples), 'attribute' or 'qpos_qvel'"
+        )
+    if cfg.model.kind == "speed" and not spec.is_mechanical:
+        other = [
+            n for i, n in enumerate(spec.names) if i not in (*spec.positions, *spec.velocities)
+        ]
+        raise ConfigError(
+            f"model.kind: 'speed' integrates velocities into positions and needs every state "
+            f"component to be one; {other or list(spec.names)} of the state {list(spec.names)} "
+            "are neither (declare system.layout.velocities) - or use model.kind = 'delta'"
+        )
+    if sc.name == "gym":
+        for field, name in (("cost.name", cfg.cost.name), ("success", cfg.success)):
+            if name in FIXED_LAYOUT and spec.dim != _fixed_dim(name):
+                raise ConfigError(
+                    f"{field}: {name!r} is written for {FIXED_LAYOUT[name]}, not the state "
+                    f"{list(spec.names)} of {sc.params.get('env_id')}; use 'state' "
+                    "(docs/gym_mujoco.md)"
+                )
+    try:
+        cost_from_config(cfg.cost.name, cfg.cost.params, spec)
+    except ValueError as e:
+        msg = str(e)
+        raise ConfigError(msg if msg.startswith("cost.") else f"cost.params: {msg}") from None
+    try:
+        success_fn(cfg.success, getattr(system, "params", None), cfg.success_params, spec)
+    except ValueError as e:
+        msg = str(e)
+        raise ConfigError(msg if msg.startswith("success") else f"success: {msg}") from None
+    out = dataclasses.replace(cfg)
+    bound = float(np.max(system.u_max))
+    if bound < sc.u_max:
+        out.system = dataclasses.replace(sc, u_max=bound)
+        log.info("system.u_max: %s recorded as %s, the bound applied", sc.u_max, bound)
+    ic = cfg.initial
+    estimate = getattr(system, "estimate_initial", None)
+    if estimate is not None and ic.kind == "gaussian" and not ic.mean:
+        mean, std = estimate(sc.layout.reset_samples, cfg.seed)
+        given = np.asarray(ic.std, dtype=float) if ic.std else None
+        if given is not None and given.shape != std.shape:
+            raise ConfigError(f"initial.std: has {given.size} entries, the state has {std.size}")
+        out.initial = dataclasses.replace(
+            ic,
+            mean=[float(v) for v in mean],
+            std=[float(v) for v in (given if given is not None else std)],
+        )
+        log.info(
+            "initial: estimated from %d reset() samples: mean %s std %s",
+            sc.layout.reset_samples,
+            np.round(mean, 4).tolist(),
+            np.round(std, 4).tolist(),
+        )
+    if getattr(system, "reset_only", False) and ic.kind != "gaussian":
+        raise ConfigError(
+            f"initial.kind: {ic.kind!r} with system.layout.set_state = 'reset'; a reset-only "
+            "environment starts where reset() puts it, described by a Gaussian"
+        )
+    close = getattr(getattr(system, "env", None), "close", None)
+    if close is not None:
+        close()
+    return out
+
+
+def _fixed_dim(name: str) -> int:
+    from mcpilco import systems
+
+    return {
+        "cartpole": systems.CARTPOLE_SPEC,
+        "pendulum": systems.PENDULUM_SPEC,
+        "furuta": systems.FURUTA_SPEC,
+        "ball-plate": systems.BALL_PLATE_SPEC,
+    }[name].dim
