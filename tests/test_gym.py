@@ -92,6 +92,7 @@ def test_inverted_pendulum_cost_improves(tmp_path):
         "seed": 1,
         "trials": 1,
         "episode_steps": 25,
+        "success_params": {"window": 1.0},  # the preset's 2 s need 50 steps
         "model": {"fit_iterations": 150},
         "policy": {"num_basis": 20},
         "optim": {

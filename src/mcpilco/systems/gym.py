@@ -358,6 +358,12 @@ class GymSystem(System):
             set_state = None
         elif set_state is None:
             set_state = known.set_state if known is not None else self._default_setter(env, n)
+            if set_state is not None and layout is not None:
+                # a declared layout is [qpos, qvel] only when it says so
+                nq = env.unwrapped.model.nq
+                s = layout.spec
+                if s.positions != tuple(range(nq)) or s.velocities != tuple(range(nq, n)):
+                    set_state = None
         self.set_state = set_state
         self.terminate = bool(terminate)
         self._action_dtype = act.dtype
