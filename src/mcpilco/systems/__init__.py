@@ -171,6 +171,10 @@ def success_fn(
             keyword argument of the criterion named like one of its fields is bound to the
             field's value, so the criterion follows the configured plant (e.g. the ball-plate
             criterion's ``half_width`` follows ``system.params.half_width``).
+        success_params: The config's ``[success_params]``, keyword arguments of the
+            criterion (they win over ``params``); ``name`` may be ``"state"``
+            (:func:`~mcpilco.systems.criteria.state_success`) or ``"module:function"``.
+        spec: The state description, bound to a criterion with a ``spec`` parameter.
     """
     if name == "none":
         return None
@@ -186,7 +190,11 @@ def success_fn(
                 f"{', '.join(sorted(SUCCESS))}"
             )
         kw = dict(success_params or {})
-        if "spec" in inspect.signature(fn).parameters:
+        keywords = list(inspect.signature(fn).parameters)[2:]  # after (true_states, dt)
+        if params is not None and dataclasses.is_dataclass(params):
+            fields = {f.name for f in dataclasses.fields(params)}
+            kw.update({k: getattr(params, k) for k in keywords if k in fields and k not in kw})
+        if "spec" in keywords:
             kw["spec"] = spec
         try:
             inspect.signature(fn).bind(None, 0.0, **kw)

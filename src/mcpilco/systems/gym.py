@@ -1,8 +1,10 @@
 """Any Gymnasium environment with Box observation and action spaces, as a :class:`System`.
 
-The observation is the state. The user declares what its components are (a
-:class:`~mcpilco.spec.StateSpec`), or the adapter takes the description of a known environment
-(:data:`KNOWN_ENVS`); the sampling time is the environment's own ``dt`` when it has one; the
+The observation is the state, or the state is built from it by a declared
+:class:`ObservationLayout` (``[system.layout]``: cos/sin pairs become unwrapped angles). The
+user declares what its components are (a layout or a :class:`~mcpilco.spec.StateSpec`), or the
+adapter takes the description of a known environment (:data:`KNOWN_ENVS`); the sampling
+time is the environment's own ``dt`` when it has one; the
 input bound is the action space's. Episodes have the fixed length the learner asks for: the
 environment's ``terminated`` flag is ignored unless ``terminate=True`` (then the state stays
 where it was when the environment terminated, until the end of the episode). The rewards are
