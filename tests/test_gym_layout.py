@@ -305,3 +305,12 @@ def dataclasses_replace_noise(sc):
     import dataclasses
 
     return dataclasses.replace(sc, noise_std=0.0)
+
+
+def test_prepare_changes_nothing_for_the_other_presets():
+    from mcpilco.layout import prepare
+
+    for name in config.preset_names():
+        if not name.startswith("gym-"):
+            cfg = config.load(name)
+            assert prepare(cfg) == cfg, name

@@ -122,7 +122,8 @@ def prepare(cfg: ExperimentConfig) -> ExperimentConfig:
                     "(docs/gym_mujoco.md)"
                 )
     try:
-        cost_from_config(cfg.cost.name, cfg.cost.params, spec)
+        if cfg.algorithm != "mcpilco-tracking":  # its cost gets the system's reference later
+            cost_from_config(cfg.cost.name, cfg.cost.params, spec)
     except ValueError as e:
         msg = str(e)
         raise ConfigError(msg if msg.startswith("cost.") else f"cost.params: {msg}") from None
