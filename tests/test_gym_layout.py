@@ -310,7 +310,13 @@ def dataclasses_replace_noise(sc):
 def test_prepare_changes_nothing_for_the_other_presets():
     from mcpilco.layout import prepare
 
+    try:
+        import mujoco  # noqa: F401
+
+        simulated = ()
+    except ImportError:
+        simulated = ("mujoco_cartpole", "ur5")
     for name in config.preset_names():
-        if not name.startswith("gym-"):
-            cfg = config.load(name)
+        cfg = config.load(name)
+        if not name.startswith("gym-") and cfg.system.name not in simulated:
             assert prepare(cfg) == cfg, name
