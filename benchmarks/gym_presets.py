@@ -1,0 +1,83 @@
+"""The table of docs/gym_mujoco.md: Gymnasium environments learned from a config file alone.
+
+    python benchmarks/gym_presets.py [--seeds 5] [--presets gym-pendulum ...] [--runs DIR]
+                                     [--workers N] [--out FILE] [--quick]
+
+Sweeps each preset (``gym-pendulum``, ``gym-mountain-car``, ``gym-inverted-pendulum``,
+``gym-reacher``) over the seeds, one sweep directory per preset under ``--runs`` (default
+``/tmp/gym_presets``; interrupted sweeps resume), and writes ``--out`` (default
+``benchmarks/results/gym_presets.json``): per preset the success rate of the last trial over
+the seeds, the first successful trial of each seed (None: never) and each seed's wall time,
+plus a markdown table on stdout in the layout of the docs table. ``--quick`` shrinks every
+setting to check the script works (its numbers mean nothing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from common import commit, machine
+from mcpilco import sweep
+from mcpilco.runs import atomic_write_bytes
+
+HERE = Path(__file__).resolve().parent
+PRESETS = ["gym-pendulum", "gym-mountain-car", "gym-inverted-pendulum", "gym-reacher"]
+QUICK_STEPS = {"gym-pendulum": 20, "gym-mountain-car": 10, "gym-inverted-pendulum": 50}
+QUICK = {
+    "trials": 1,
+    "episode_steps": 10,
+    "model": {"fit_iterations": 8},
+    "policy": {"num_basis": 4},
+    "optim": {"particles": 4, "max_steps_first": 5, "min_steps": 2, "n_s": 2},
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--presets", nargs="+", default=PRESETS, choices=PRESETS)
+    ap.add_argument("--runs", type=Path, default=Path("/tmp/gym_presets"))
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=HERE / "results" / "gym_presets.json")
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    rows = []
+    for preset in args.presets:
+        over = None
+        if args.quick:
+            over = {**QUICK, "episode_steps": QUICK_STEPS.get(preset, 10)}
+        res = sweep.sweep(
+            preset, args.seeds, args.runs / preset, overrides=over, workers=args.workers
+        )
+        rows.append(
+            {
+                "preset": preset,
+                "seeds": len(res),
+                "finished": sum(r.status in ("done", "skipped") for r in res),
+                "success_rate": float(np.mean([r.succeeded for r in res])),
+                "first_success": [r.solved_by for r in res],
+                "trials": max(len(r.cost) - 1 for r in res),
+                "seconds": [r.seconds for r in res],
+            }
+        )
+    out = {"machine": machine(), "commit": commit(), "quick": args.quick, "presets": rows}
+    if not args.quick:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(args.out, (json.dumps(out, indent=1) + "\n").encode())
+    print("| preset | success rate | first successful trial per seed | trials | wall time |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        first = ", ".join("-" if k is None else str(k) for k in r["first_success"])
+        minutes = np.median(r["seconds"]) / 60
+        print(
+            f"| `{r['preset']}` | {r['success_rate']:.0%} of {r['seeds']} | {first} | "
+            f"{r['trials']} | median {minutes:.1f} min per seed |"
+        )
+
+
+if __name__ == "__main__":
+    main()
