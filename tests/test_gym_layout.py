@@ -320,3 +320,24 @@ def test_prepare_changes_nothing_for_the_other_presets():
         cfg = config.load(name)
         if not name.startswith("gym-") and cfg.system.name not in simulated:
             assert prepare(cfg) == cfg, name
+
+
+def test_state_setting_modes_refused_where_they_cannot_work():
+    pytest.importorskip("gymnasium")
+    pytest.importorskip("mujoco")
+    from mcpilco.systems import build_system
+
+    pend = {"observation": ["cos(t)", "sin(t)", "dt"], "velocities": {"t": "dt"}}
+    with pytest.raises(ValueError, match=r"'qpos_qvel' needs a MuJoCo .* not a MuJoCo environment"):
+        build_system(
+            "gym", 0.05, 2.0, 0.0, {"env_id": "Pendulum-v1"}, {**pend, "set_state": "qpos_qvel"}
+        )
+    ip = {"observation": ["p", "t", "dp", "dt"], "set_state": "attribute"}
+    with pytest.raises(ValueError, match=r"'attribute' needs env.unwrapped.state of shape \(4,\)"):
+        build_system("gym", 0.04, 3.0, 0.0, {"env_id": "InvertedPendulum-v5"}, ip)
+    # reset-only: the episode starts where reset() puts it, whatever x0 says
+    s = build_system(
+        "gym", 0.05, 2.0, 0.0, {"env_id": "Pendulum-v1"}, {**pend, "set_state": "reset"}
+    )
+    x = s.reset(np.array([3.0, 0.0]), np.random.default_rng(0))
+    assert not np.allclose(x, [3.0, 0.0]) and -math.pi < x[0] <= math.pi
