@@ -30,6 +30,7 @@ HERE = Path(__file__).resolve().parent
 QUICK = {
     "trials": 1,
     "episode_steps": 20,
+    "success_params": {"window": 0.8},  # the preset's 2 s window needs 50 steps
     "model": {"fit_iterations": 50},
     "policy": {"num_basis": 10},
     "optim": {
