@@ -190,6 +190,8 @@ def test_reference_refused_when_not_importable():
         config.from_dict({"cost": {"name": "math:nope"}})
     with pytest.raises(ConfigError, match=r"^success: 'a:b:c' is not a reference"):
         config.from_dict({"success": "a:b:c"})
+    with pytest.raises(ConfigError, match=r"^cost.name: 'mine' is not allowed.*'module:attribute'"):
+        config.from_dict({"cost": {"name": "mine"}})
 
 
 def test_referenced_cost_run_resumes_evaluates_and_sweeps(tmp_path, user_module):

@@ -489,7 +489,15 @@ def _check_ranges(cfg: ExperimentConfig) -> None:
             resolve(path, flat[path])
             continue
         if flat[path] not in allowed:
-            raise ConfigError(f"{path}: {flat[path]!r} is not allowed; choose one of {allowed}")
+            hint = (
+                ", or 'module:attribute' to import your own (a name registered from Python is "
+                "unknown to a later process: use the import path)"
+                if path in REFERENCE_FIELDS
+                else ""
+            )
+            raise ConfigError(
+                f"{path}: {flat[path]!r} is not allowed; choose one of {allowed}{hint}"
+            )
     for path, (lo, hi, lo_incl) in RANGES.items():
         v = flat[path]
         if lo is not None and (v < lo or (v == lo and not lo_incl)):
