@@ -19,8 +19,9 @@ venv: $(STAMP)
 run: $(STAMP)
 	$(BIN)/mcpilco run cartpole
 
+# The suite runs on every core (pytest-xdist); the slowest tests are listed at the end.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --durations=15
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
