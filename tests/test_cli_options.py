@@ -35,6 +35,8 @@ BAD_OPTIONS = [
     (["run", "pendulum", "--particles", "0"], "--particles"),
     (["run", "pendulum", "--threads", "0"], "--threads"),
     (["run", "pendulum", "--threads", "2000"], "--threads"),
+    (["run", "pendulum", "--processes", "0"], "--processes"),
+    (["sweep", "pendulum", "--processes", "2000"], "--processes"),
     (["sweep", "pendulum", "--seeds", "0"], "--seeds"),
     (["sweep", "pendulum", "--first-seed", "-2"], "--first-seed"),
     (["sweep", "pendulum", "--workers", "-1"], "--workers"),

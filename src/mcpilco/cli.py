@@ -708,7 +708,7 @@ def _config_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--processes",
-        type=int,
+        type=_int_option(None, field="processes"),
         help="processes sharing each policy optimisation step's particles (per seed in a "
         "sweep; default 1)",
     )
