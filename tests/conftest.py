@@ -40,6 +40,20 @@ def pendulum_data(episodes: int, steps: int = 60, seed: int = 0):
     return system, trajs
 
 
+def fitted_pendulum_model(fit_iterations: int, steps: int = 60):
+    """(system, speed-integration SE model fitted on 2 random pendulum episodes, initial
+    distribution): the small setting of the policy-optimisation tests."""
+    from mcpilco.config import InitialConfig, ModelConfig
+    from mcpilco.distributions import InitialDistribution
+    from mcpilco.models import SpeedIntegrationModel, make_kernel_factory
+
+    system, trajs = pendulum_data(2, steps=steps)
+    model_cfg = ModelConfig(fit_iterations=fit_iterations, fit_lr=0.05)
+    model = SpeedIntegrationModel(system.spec, 1, system.dt, make_kernel_factory("se"), model_cfg)
+    model.fit([(t.states, t.inputs) for t in trajs])
+    return system, model, InitialDistribution.from_config(InitialConfig(), 2)
+
+
 def reference_trajectory(system, x0, inputs, rtol: float, atol: float) -> np.ndarray:
     """Tight-tolerance DOP853 solution of an ODE plant, restarted at every zero-order-hold
     interval: ``[T+1, dx]``."""

@@ -5,11 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import pendulum_data
-from mcpilco.config import InitialConfig, ModelConfig, OptimConfig
+from conftest import fitted_pendulum_model
+from mcpilco.config import OptimConfig
 from mcpilco.costs import make_cost
-from mcpilco.distributions import InitialDistribution
-from mcpilco.models import SpeedIntegrationModel, make_kernel_factory
 from mcpilco.optimize import MonitoringSchedule, optimize_policy
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.rollout import dropout_keep, rollout
@@ -94,17 +92,7 @@ def test_dropout_keep_decisions_are_byte_comparisons(p):
 
 @pytest.fixture(scope="module")
 def setup():
-    system, trajs = pendulum_data(2)
-    model = SpeedIntegrationModel(
-        system.spec,
-        1,
-        system.dt,
-        make_kernel_factory("se"),
-        ModelConfig(fit_iterations=100, fit_lr=0.05),
-    )
-    model.fit([(t.states, t.inputs) for t in trajs])
-    init = InitialDistribution.from_config(InitialConfig(), 2)
-    return system, model, init
+    return fitted_pendulum_model(100)
 
 
 def _policy(system, seed=0):

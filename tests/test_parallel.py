@@ -12,13 +12,11 @@ import time
 import pytest
 import torch
 
-from conftest import TINY, pendulum_data
+from conftest import TINY, fitted_pendulum_model
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
-from mcpilco.config import ConfigError, InitialConfig, ModelConfig, OptimConfig
+from mcpilco.config import ConfigError, OptimConfig
 from mcpilco.costs import make_cost
-from mcpilco.distributions import InitialDistribution
-from mcpilco.models import SpeedIntegrationModel, make_kernel_factory
 from mcpilco.optimize import optimize_policy
 from mcpilco.parallel import ParticlePool, WorkerError, slices
 from mcpilco.policies.rbf import RBFPolicy
@@ -30,17 +28,7 @@ HORIZON = 15
 
 @pytest.fixture(scope="module")
 def setup():
-    system, trajs = pendulum_data(2, steps=40)
-    model = SpeedIntegrationModel(
-        system.spec,
-        1,
-        system.dt,
-        make_kernel_factory("se"),
-        ModelConfig(fit_iterations=40, fit_lr=0.05),
-    )
-    model.fit([(t.states, t.inputs) for t in trajs])
-    init = InitialDistribution.from_config(InitialConfig(), 2)
-    return system, model, init
+    return fitted_pendulum_model(40, steps=40)
 
 
 TRACE = {"save_trace": True}  # the per-step costs compared below
@@ -266,9 +254,8 @@ def test_processes_option_of_the_command_line():
         extra = ["--seeds", "2", "--workers", "1"] if cmd == "sweep" else []
         args = build_parser().parse_args([cmd, "pendulum", "--processes", "3", *extra])
         assert _load_config(args).processes == 3
-    args = build_parser().parse_args(["run", "pendulum", "--processes", "0"])
     with pytest.raises(ConfigError, match="processes: 0 is out of range"):
-        _load_config(args)
+        config.load("pendulum", {"processes": 0})  # the option itself: test_cli_options.py
     assert config.load("pendulum").processes == 1
 
 

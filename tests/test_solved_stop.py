@@ -7,13 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import pendulum_data
+from conftest import fitted_pendulum_model
 from mcpilco import config
 from mcpilco.algorithms.mcpilco import MCPILCO
-from mcpilco.config import ConfigError, InitialConfig, ModelConfig, OptimConfig
+from mcpilco.config import ConfigError, OptimConfig
 from mcpilco.costs import make_cost
-from mcpilco.distributions import InitialDistribution
-from mcpilco.models import SpeedIntegrationModel, make_kernel_factory
 from mcpilco.optimize import optimize_policy, predicted_success
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.rollout import rollout
@@ -22,17 +20,7 @@ from mcpilco.runs import RunDir
 
 @pytest.fixture(scope="module")
 def setup():
-    system, trajs = pendulum_data(2)
-    model = SpeedIntegrationModel(
-        system.spec,
-        1,
-        system.dt,
-        make_kernel_factory("se"),
-        ModelConfig(fit_iterations=60, fit_lr=0.05),
-    )
-    model.fit([(t.states, t.inputs) for t in trajs])
-    init = InitialDistribution.from_config(InitialConfig(), 2)
-    return system, model, init
+    return fitted_pendulum_model(60)
 
 
 def _policy(system):
