@@ -3,19 +3,20 @@
     # run 20 seeds of a preset (one process per seed, two at a time), then summarise them
     python benchmarks/time_to_solve.py --label solved_stop=0.9 --preset cartpole \\
         --seeds 20 --workers 2 --out /tmp/tts-solved --set optim.solved_stop=0.9
-    # summarise a finished sweep
-    python benchmarks/time_to_solve.py --label paper --collect benchmarks/results/runs/cartpole
+    # summarise a finished sweep (its folder or its study record)
+    python benchmarks/time_to_solve.py --label paper \\
+        --collect benchmarks/results/records/cartpole.jsonl
 
-Run mode calls ``mcpilco sweep`` (which resumes a sweep directory that exists) and then collects
-it. Collect mode reads only: every run's ``metrics.jsonl`` (``optim.jsonl`` traces are not
-needed). Times are the sums of the recorded phase seconds, i.e. computing time: the pauses of a
-run that was stopped and resumed do not count, and the part of an interrupted policy phase done
-before its checkpoint does. Per seed: seconds of the full run and up to the end of the first
-successful trial's execution, the trial it was solved by, steps and seconds per step of each
-trial. Over the seeds: median and quartiles (a seed never solved counts as solved after infinite
-time, so the median is given while more than half of the seeds were solved), the fraction solved
-by each learning trial with a 95 % Wilson interval, median steps of a run and per trial, peak
-resident memory of the seed processes when this script ran them (the largest one, from
+Run mode calls ``mcpilco sweep`` (which resumes a sweep directory that exists) and then collects it.
+Collect mode reads only: every run's metrics, from its ``metrics.jsonl`` or a study record
+(``optim.jsonl`` traces are not needed). Times are the sums of the recorded phase seconds, i.e.
+computing time: the pauses of a run that was stopped and resumed do not count, and the part of an
+interrupted policy phase done before its checkpoint does. Per seed: seconds of the full run and up
+to the end of the first successful trial's execution, the trial it was solved by, steps and seconds
+per step of each trial. Over the seeds: median and quartiles (a seed never solved counts as solved
+after infinite time, so the median is given while more than half of the seeds were solved), the
+fraction solved by each learning trial with a 95 % Wilson interval, median steps of a run and per
+trial, peak resident memory of the seed processes when this script ran them (the largest one, from
 ``getrusage``), the hosts the phases ran on and the commit.
 
 Writes (or updates, keyed by ``--label``) ``benchmarks/results/time_to_solve.json``: a list
@@ -33,6 +34,7 @@ import os
 import resource
 import subprocess
 import sys
+import tomllib
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -41,7 +43,8 @@ import numpy as np
 
 from common import commit, machine
 from mcpilco import config
-from mcpilco.runs import RunDir, atomic_write_bytes
+from mcpilco.record import RunRecord, Sweep, load_sweep
+from mcpilco.runs import atomic_write_bytes
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "results/time_to_solve.json"
@@ -58,11 +61,25 @@ def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
     return [max(0.0, mid - half), min(1.0, mid + half)]
 
 
-def seed_figures(run_path: Path) -> dict[str, Any]:
-    """What one run's ``metrics.jsonl`` says about its time to success."""
-    cfg = config.load(run_path / "config.toml")
-    rows = RunDir.open(run_path).metrics()
-    learning = range(cfg.exploration_trials, cfg.exploration_trials + cfg.trials)
+def run_settings(sweep: Sweep, run: RunRecord) -> dict[str, Any]:
+    """The run's config as its file says (a record: its sweep's first run's config), with the
+    defaults of the fields it leaves out."""
+    raw = sweep.config
+    if raw is None:
+        raw = tomllib.loads((run.path / "config.toml").read_text())
+    defaults = config.ExperimentConfig()
+    keys = ("name", "seed", "exploration_trials", "trials")
+    out = {k: raw.get(k, getattr(defaults, k)) for k in keys}
+    out["seed"] = run.seed if run.seed is not None else out["seed"]
+    return out
+
+
+def seed_figures(sweep: Sweep, run: RunRecord) -> dict[str, Any]:
+    """What one run's metrics say about its time to success."""
+    cfg = run_settings(sweep, run)
+    rows = run.rows
+    explore, n = int(cfg["exploration_trials"]), int(cfg["trials"])
+    learning = range(explore, explore + n)
     elapsed, first_s, solved_by = 0.0, None, None
     trials: dict[int, dict[str, Any]] = {}
     for r in rows:  # in the order the phases finished
@@ -76,10 +93,10 @@ def seed_figures(run_path: Path) -> dict[str, Any]:
         if r["phase"] == "execute":
             t["success"] = bool(r.get("success"))
             if r.get("success") and first_s is None and int(r["trial"]) in learning:
-                first_s, solved_by = elapsed, int(r["trial"]) - cfg.exploration_trials + 1
+                first_s, solved_by = elapsed, int(r["trial"]) - explore + 1
     finished = all((k in trials and "success" in trials[k]) for k in learning)
     return {
-        "seed": cfg.seed,
+        "seed": cfg["seed"],
         "finished": finished,
         "run_s": elapsed if finished else None,
         "first_success_s": first_s,
@@ -101,14 +118,16 @@ def quartiles(values: list[float]) -> list[float | None]:
     return [None if x >= big / 10 else float(x) for x in q]
 
 
-def collect(sweep: Path, label: str, peak_rss_mb: float | None = None) -> dict[str, Any]:
-    runs = sorted(p.parent for p in sweep.glob("*/config.toml"))
-    if not runs:
-        raise SystemExit(f"{sweep}: holds no run directories")
-    seeds = [seed_figures(r) for r in runs]
+def collect(source: Path, label: str, peak_rss_mb: float | None = None) -> dict[str, Any]:
+    """The entry of a sweep folder or a study record (``benchmarks/results/records``)."""
+    try:
+        sw = load_sweep(source)
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(str(e)) from None
+    seeds = [seed_figures(sw, r) for r in sw.runs]
     done = [s for s in seeds if s["finished"]]
     if not done:
-        raise SystemExit(f"{sweep}: no run has finished all its trials")
+        raise SystemExit(f"{source}: no run has finished all its trials")
     n_trials = len(done[0]["trials"])
     run_q = quartiles([s["run_s"] for s in done])
     first_q = quartiles([s["first_success_s"] or math.inf for s in done])
@@ -120,8 +139,8 @@ def collect(sweep: Path, label: str, peak_rss_mb: float | None = None) -> dict[s
     hosts: Counter[str] = Counter(h for s in done for h in s["hosts"] or ["not recorded"])
     return {
         "label": label,
-        "sweep": str(sweep.relative_to(HERE) if sweep.is_relative_to(HERE) else sweep),
-        "preset": config.load(runs[0] / "config.toml").name,
+        "sweep": str(source.relative_to(HERE) if source.is_relative_to(HERE) else source),
+        "preset": run_settings(sw, sw.runs[0])["name"],
         "seeds": len(done),
         "seeds_unfinished": len(seeds) - len(done),
         "median_run_s": run_q[1],
@@ -180,7 +199,11 @@ def run_sweep(args: argparse.Namespace) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--label", required=True)
-    ap.add_argument("--collect", metavar="SWEEP_DIR", help="summarise finished runs only")
+    ap.add_argument(
+        "--collect",
+        metavar="SOURCE",
+        help="summarise the finished runs of a sweep folder or a study record (runs nothing)",
+    )
     ap.add_argument("--preset", default="cartpole")
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--first-seed", type=int, default=0)
