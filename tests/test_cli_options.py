@@ -65,11 +65,11 @@ def test_eval_episodes_show_progress(tiny_run, capsys):
 @pytest.mark.parametrize(
     ("sets", "match"),
     [
-        (["optim.lr=0.01", "optim={ lr = 0.02 }"], "optim is already set field by field"),
-        (["optim={ lr = 0.02 }", "optim.lr=0.01"], "optim is already set as a whole table"),
-        (["optim={ lr = 0.02 }", "optim.dropout=0.1"], "optim is already set as a whole"),
-        (["seed=1", "seed=2"], "seed is already set"),
-        (["optim.particles=5"], "optim.particles is already set"),  # and --particles 4
+        (["optim.lr=0.01", "optim={ lr = 0.02 }"], "'optim' is already set field by field"),
+        (["optim={ lr = 0.02 }", "optim.lr=0.01"], "'optim' is already set as a whole table"),
+        (["optim={ lr = 0.02 }", "optim.dropout=0.1"], "'optim' is already set as a whole"),
+        (["seed=1", "seed=2"], "'seed' is already set"),
+        (["optim.particles=5"], "'optim.particles' is already set"),  # and --particles 4
     ],
 )
 def test_a_field_given_twice_is_refused(tmp_path, capsys, sets, match):

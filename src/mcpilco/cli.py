@@ -44,11 +44,11 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
             prefix = ".".join(parts[: i + 1])
             if not isinstance(d, dict):
                 raise ConfigError(
-                    f"--set {item!r}: {prefix} is already set to a value, not a table"
+                    f"--set {item!r}: {prefix!r} is already set to a value, not a table"
                 )
             if prefix in whole:
                 raise ConfigError(
-                    f"--set {item!r}: {prefix} is already set as a whole table (by an earlier "
+                    f"--set {item!r}: {prefix!r} is already set as a whole table (by an earlier "
                     "option); set it either whole or field by field"
                 )
         if parts[-1] in d:  # two values for one field: which one was meant is not known
@@ -58,7 +58,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
                 else "is already set"
             )
             raise ConfigError(
-                f"--set {item!r}: {key} {what} (by an earlier option); give each field once"
+                f"--set {item!r}: {key!r} {what} (by an earlier option); give each field once"
             )
         d[parts[-1]] = value
         if isinstance(value, dict):
