@@ -10,7 +10,9 @@ velocities are estimated online; they differ only in the algorithm. Each runs th
 seed under ``--out``/runs/PRESET), so an interrupted comparison resumes where it stopped. The
 table (success rate per trial, seeds solved by each trial, median real and predicted cost) is
 written to ``--out``/pms_comparison.md and the raw per-seed results to
-``--out``/pms_comparison.json after each preset. ``--quick`` shrinks every setting (it checks
+``--out``/pms_comparison.json after each preset. ``--records DIR`` redraws both from the study
+records ``DIR/PRESET.jsonl`` instead (runs nothing; the committed files come from
+``benchmarks/results/records``). ``--quick`` shrinks every setting (it checks
 the script, its numbers mean nothing).
 """
 
@@ -25,8 +27,9 @@ import numpy as np
 
 from common import commit, hosts, machine, seed_sweeps
 from mcpilco import config, report
+from mcpilco.record import load_sweep
 from mcpilco.runs import atomic_write_bytes, read_jsonl
-from mcpilco.sweep import SeedResult, seed_dir, summarise, sweep
+from mcpilco.sweep import SeedResult, result_from_metrics, seed_dir, summarise, sweep
 
 HERE = Path(__file__).resolve().parent
 PRESETS = {"cartpole-pms-plain": "MC-PILCO", "cartpole-pms": "MC-PILCO4PMS"}
@@ -46,6 +49,19 @@ QUICK = {
 }
 
 
+def seed_metrics(root: Path, seed: int) -> list[dict]:
+    """The metrics rows of one seed: from its run folder, or from the study record ``root``."""
+    if root.is_file():
+        return next(r.rows for r in load_sweep(root).runs if r.seed == seed)
+    return read_jsonl(seed_dir(root, seed) / "metrics.jsonl")
+
+
+def from_record(path: Path, seeds: int) -> list[SeedResult]:
+    """The finished seeds ``0 .. seeds-1`` of a study record, as :func:`sweep` reports them."""
+    runs = [r for r in load_sweep(path, finished_only=True).runs if r.seed < seeds]
+    return [result_from_metrics(r.seed, r.rows, "skipped") for r in runs]  # nothing re-run
+
+
 def predicted(root: Path, results: list[SeedResult]) -> list[float]:
     """Per trial, the median over the finished seeds of the cost their policy optimisation
     ended with: what the particles predicted for the policy that then ran (NaN for the
@@ -55,7 +71,7 @@ def predicted(root: Path, results: list[SeedResult]) -> list[float]:
     for r in results:
         if r.status in ("done", "skipped"):
             costs = [np.nan] * len(r.cost)
-            for m in read_jsonl(seed_dir(root, r.seed) / "metrics.jsonl"):
+            for m in seed_metrics(root, r.seed):
                 if m["phase"] == "policy" and m["trial"] < len(costs):
                     costs[m["trial"]] = float(m["cost"])
             rows.append(costs)
@@ -159,6 +175,12 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--out", default=str(HERE / "results"), help="results folder")
     ap.add_argument("--quick", action="store_true", help="tiny settings, to check the script")
+    ap.add_argument(
+        "--records",
+        metavar="DIR",
+        help="redraw from the study records DIR/PRESET.jsonl (runs nothing), e.g. "
+        "benchmarks/results/records",
+    )
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -166,10 +188,15 @@ def main() -> None:
     t0 = time.perf_counter()
     results: dict[str, list[SeedResult]] = {}
     runs = {p: out / "runs" / (p + ("-quick" if args.quick else "")) for p in PRESETS}
+    if args.records:
+        runs = {p: Path(args.records) / f"{p}.jsonl" for p in PRESETS}
     for preset in PRESETS:
-        results[preset] = sweep(
-            preset, args.seeds, runs[preset], overrides=over, workers=args.workers
-        )
+        if args.records:
+            results[preset] = from_record(runs[preset], args.seeds)
+        else:
+            results[preset] = sweep(
+                preset, args.seeds, runs[preset], overrides=over, workers=args.workers
+            )
         lines = notes(runs, args.seeds, pair=len(results) == len(PRESETS))
         write(out, results, runs, args.quick, time.perf_counter() - t0, lines)
     print((out / "pms_comparison.md").read_text())

@@ -117,3 +117,17 @@ def test_committed_report_redrawn_from_its_records(tmp_path, name, presets):
     committed = ROOT / "benchmarks" / "results" / f"{name}.md"
     assert body(tmp_path / f"{name}.md") == body(committed)
     assert (tmp_path / f"{name}.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_committed_pms_comparison_redrawn_from_its_records(tmp_path):
+    subprocess.run(
+        [sys.executable, "pms_comparison.py", "--records", str(RECORDS), "--out", str(tmp_path)],
+        cwd=ROOT / "benchmarks",
+        check=True,
+        capture_output=True,
+    )
+    committed = ROOT / "benchmarks" / "results"
+    for name in ("pms_comparison.md", "pms_comparison.json"):
+        new, old = (tmp_path / name).read_text(), (committed / name).read_text()
+        keep = [x for x in old.splitlines() if "Report written at commit" not in x]
+        assert [x for x in new.splitlines() if "Report written at commit" not in x] == keep
