@@ -15,6 +15,9 @@ that never succeed count as one more than the last trial), and ``paired``: the s
 arm against SE seed by seed (:func:`mcpilco.report.paired_with_first`: trials to the first
 success later, earlier or the same, sign test, paired bootstrap intervals).
 
+``--records DIR`` summarises the study records ``DIR/PRESET.jsonl`` instead of running
+(``benchmarks/results/records``: the committed results file comes back from them).
+
 ``--quick`` runs 2 seeds of 1 trial with tiny settings into a temporary folder and writes its
 results there (it checks that the script works, not which kernel is better).
 """
@@ -31,8 +34,9 @@ import numpy as np
 from common import commit, machine, seed_sweeps
 from mcpilco import report
 from mcpilco.cli import _overrides
+from mcpilco.record import load_sweep
 from mcpilco.runs import atomic_write_bytes
-from mcpilco.sweep import SeedResult, summarise, sweep
+from mcpilco.sweep import SeedResult, result_from_metrics, summarise, sweep
 
 HERE = Path(__file__).resolve().parent
 PRESETS = ("furuta", "furuta-semiparametric")
@@ -54,16 +58,27 @@ def trials_to_success(results: list[SeedResult]) -> float | None:
     return float(np.median([r.solved_by if r.solved_by is not None else never for r in done]))
 
 
-def paired(runs: Path, seeds: range) -> dict | None:
+def sources(runs: Path, records: bool) -> dict[str, Path]:
+    """Per preset its sweep folder ``runs/PRESET`` or (``records``) its record ``PRESET.jsonl``."""
+    return {p: runs / (f"{p}.jsonl" if records else p) for p in PRESETS}
+
+
+def from_record(path: Path, seeds: range) -> list[SeedResult]:
+    """The finished seeds of a study record among ``seeds``, as :func:`sweep` reports them."""
+    runs = [r for r in load_sweep(path, finished_only=True).runs if r.seed in seeds]
+    return [result_from_metrics(r.seed, r.rows, "skipped") for r in runs]  # nothing re-run
+
+
+def paired(src: dict[str, Path], seeds: range) -> dict | None:
     """:func:`mcpilco.report.paired_with_first` of the semi-parametric sweep against SE over
     ``seeds`` (None until both arms have finished a common seed)."""
-    sweeps = seed_sweeps({p: runs / p for p in PRESETS}, seeds)
+    sweeps = seed_sweeps(src, seeds)
     pairs = report.paired_with_first(sweeps) if sweeps else []
     return pairs[0] if pairs else None
 
 
 def write(
-    out: Path, results: dict[str, list[SeedResult]], quick: bool, runs: Path, seeds: range
+    out: Path, results: dict[str, list[SeedResult]], quick: bool, src: dict[str, Path], seeds: range
 ) -> None:
     doc: dict = {"commit": commit(), "machine": machine(), "threads_per_seed": 1, "quick": quick}
     for preset, res in results.items():
@@ -77,7 +92,7 @@ def write(
             "summary": summarise(res),
             "median_trials_to_success": trials_to_success(res),
         }
-    doc["paired"] = paired(runs, seeds)
+    doc["paired"] = paired(src, seeds)
     atomic_write_bytes(out, (json.dumps(doc, indent=1) + "\n").encode())
 
 
@@ -90,6 +105,12 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--quick", action="store_true", help="2 seeds, tiny settings, temp folder")
+    ap.add_argument(
+        "--records",
+        metavar="DIR",
+        help="summarise the study records DIR/PRESET.jsonl instead of running (e.g. "
+        "benchmarks/results/records)",
+    )
     args = ap.parse_args()
     overrides = _overrides(argparse.Namespace(set=args.set))
     if args.quick:
@@ -100,8 +121,13 @@ def main() -> None:
         runs = Path(args.runs or HERE / "results" / "runs")
         out = Path(args.out or HERE / "results" / "furuta_semiparametric.json")
         seeds = range(args.first_seed, args.first_seed + args.seeds)
+    src = sources(Path(args.records) if args.records else runs, bool(args.records))
     results: dict[str, list[SeedResult]] = {p: [] for p in PRESETS}
-    for preset in PRESETS:
+    for preset in PRESETS if args.records else ():
+        results[preset] = from_record(src[preset], seeds)
+    if args.records:
+        write(out, results, args.quick, src, seeds)
+    for preset in () if args.records else PRESETS:
 
         def events(kind: str, info: dict, preset: str = preset) -> None:
             if kind != "seed_end":
@@ -111,7 +137,7 @@ def main() -> None:
                 print(f"{preset} seed {res.seed} {res.status}: {res.error}", flush=True)
                 return
             results[preset].append(res)
-            write(out, results, args.quick, runs, seeds)
+            write(out, results, args.quick, src, seeds)
             print(
                 f"{preset} seed {res.seed}: success per trial {res.success}, solved by "
                 f"{res.solved_by}, {res.seconds:.0f} s",
@@ -125,7 +151,7 @@ def main() -> None:
             f"{preset}: success rate per trial {s['success_rate_per_trial']}, median trials to "
             f"success {trials_to_success(results[preset])}"
         )
-    pair = paired(runs, seeds)
+    pair = paired(src, seeds)
     if pair:
         print(report.paired_lines([pair])[0])
     print(f"results: {out}")

@@ -131,3 +131,16 @@ def test_committed_pms_comparison_redrawn_from_its_records(tmp_path):
         new, old = (tmp_path / name).read_text(), (committed / name).read_text()
         keep = [x for x in old.splitlines() if "Report written at commit" not in x]
         assert [x for x in new.splitlines() if "Report written at commit" not in x] == keep
+
+
+def test_committed_furuta_comparison_recomputed_from_its_records(tmp_path):
+    out = tmp_path / "furuta_semiparametric.json"
+    cmd = [sys.executable, "furuta_semiparametric.py", "--records", str(RECORDS), "--seeds", "6"]
+    subprocess.run(
+        [*cmd, "--out", str(out)], cwd=ROOT / "benchmarks", check=True, capture_output=True
+    )
+    new = json.loads(out.read_text())
+    old = json.loads((ROOT / "benchmarks" / "results" / "furuta_semiparametric.json").read_text())
+    for doc in (new, old):  # where and when it was written
+        del doc["commit"], doc["machine"]
+    assert new == old
