@@ -3,11 +3,13 @@ sweeps of a comparison restricted to its seeds (from sweep folders or study reco
 
 from __future__ import annotations
 
+import json
 import subprocess
 import time
 from collections import Counter
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -15,7 +17,7 @@ import torch
 from mcpilco import config, report
 from mcpilco.algorithms.mcpilco import MCPILCO
 from mcpilco.policies.exploration import RandomPolicy
-from mcpilco.runs import RunDir, host_description
+from mcpilco.runs import RunDir, atomic_write_bytes, host_description
 from mcpilco.sweep import seed_dir
 from mcpilco.systems import run_episode
 
@@ -54,6 +56,23 @@ def hosts(sweep: report.Sweep) -> str:
     for r in sweep.runs:
         count.update({m.get("host", "not recorded") for m in r.rows if m["phase"] != "explore"})
     return "; ".join(f"{h} ({n} runs)" for h, n in sorted(count.items()))
+
+
+def read_results(path: Path) -> dict[str, Any]:
+    """A benchmark's results file (``{"results": [...]}`` and any other keys), empty if new."""
+    return json.loads(path.read_text()) if path.exists() else {"results": []}
+
+
+def write_results(path: Path, data: dict[str, Any]) -> None:
+    atomic_write_bytes(path, (json.dumps(data, indent=1) + "\n").encode())
+
+
+def write_labelled(path: Path, entry: dict[str, Any]) -> None:
+    """Put ``entry`` into the results file's ``results`` list in place of the one with its
+    ``label``."""
+    data = read_results(path)
+    data["results"] = [r for r in data["results"] if r["label"] != entry["label"]] + [entry]
+    write_results(path, data)
 
 
 def git_commit_of(path: Path) -> str | None:

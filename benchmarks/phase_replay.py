@@ -48,39 +48,20 @@ import json
 import statistics
 import tempfile
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from common import commit, machine
+from common import commit, machine, read_results, write_labelled, write_results
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
-from mcpilco.runs import RunDir, atomic_write_bytes
+from mcpilco.cli import _overrides
+from mcpilco.runs import RunDir
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "results/phase_replay.json"
-
-
-def parse_sets(items: list[str]) -> dict[str, Any]:
-    """``FIELD=VALUE`` items (TOML values, e.g. ``optim.solved_stop=0.9``) as nested overrides."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE, e.g. optim.solved_stop=0.9")
-        try:
-            value = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = raw
-        d = out
-        *head, last = key.split(".")
-        for p in head:
-            d = d.setdefault(p, {})
-        d[last] = value
-    return out
 
 
 def first_success(rows: list[dict[str, Any]]) -> int | None:
@@ -224,15 +205,14 @@ def project(sweep: Path, stop_steps: int) -> dict[str, Any]:
 def save(entry: dict[str, Any], out: Path = OUT) -> None:
     """Record ``entry`` in ``out``; the cases of an earlier entry with the same label and
     ``--set`` are kept for the seeds this one has not replayed (a screen continued later)."""
-    data = json.loads(out.read_text()) if out.exists() else {"results": []}
+    data = read_results(out)
     old = next((r for r in data["results"] if r["label"] == entry["label"]), None)
     if old is not None and old.get("set") == entry["set"]:
         seeds = {c["seed"] for c in entry["cases"]}
         cases = [c for c in old["cases"] if c["seed"] not in seeds] + entry["cases"]
         entry = {**entry, "cases": sorted(cases, key=lambda c: c["seed"])}
         entry["summary"] = summary(entry["cases"])
-    data["results"] = [r for r in data["results"] if r["label"] != entry["label"]] + [entry]
-    atomic_write_bytes(out, (json.dumps(data, indent=1) + "\n").encode())
+    write_labelled(out, entry)
 
 
 def main() -> None:
@@ -253,18 +233,14 @@ def main() -> None:
     sweep = Path(args.sweep)
     if args.screen_saved:
         res = screen_saved(sweep, args.threshold)
-        out = Path(args.json)
-        data = json.loads(out.read_text()) if out.exists() else {"results": []}
-        data["saved_particles_screen"] = res
-        atomic_write_bytes(out, (json.dumps(data, indent=1) + "\n").encode())
+        data = read_results(Path(args.json))
+        write_results(Path(args.json), {**data, "saved_particles_screen": res})
         print(json.dumps({k: v for k, v in res.items() if k != "trials"}, indent=1))
         return
     if args.project:
         res = project(sweep, args.stop_steps)
-        out = Path(args.json)
-        data = json.loads(out.read_text()) if out.exists() else {"results": []}
-        data["projection"] = res
-        atomic_write_bytes(out, (json.dumps(data, indent=1) + "\n").encode())
+        data = read_results(Path(args.json))
+        write_results(Path(args.json), {**data, "projection": res})
         print(json.dumps(res, indent=1))
         return
     if not args.label:
@@ -272,7 +248,7 @@ def main() -> None:
     runs = sorted(p.parent for p in sweep.glob("seed_*/config.toml"))
     if args.seeds is not None:
         runs = [r for r in runs if int(r.name.split("_")[1]) in args.seeds]
-    overrides = parse_sets(args.set)
+    overrides = _overrides(argparse.Namespace(set=args.set))
     entry: dict[str, Any] = {
         "label": args.label,
         "set": args.set,

@@ -41,10 +41,9 @@ from typing import Any
 
 import numpy as np
 
-from common import commit, machine
+from common import commit, machine, write_labelled
 from mcpilco import config
 from mcpilco.record import RunRecord, Sweep, load_sweep
-from mcpilco.runs import atomic_write_bytes
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "results/time_to_solve.json"
@@ -166,12 +165,6 @@ def collect(source: Path, label: str, peak_rss_mb: float | None = None) -> dict[
     }
 
 
-def save(entry: dict[str, Any], out: Path = OUT) -> None:
-    data = json.loads(out.read_text()) if out.exists() else {"results": []}
-    data["results"] = [r for r in data["results"] if r["label"] != entry["label"]] + [entry]
-    atomic_write_bytes(out, (json.dumps(data, indent=1) + "\n").encode())
-
-
 def run_sweep(args: argparse.Namespace) -> float:
     """Run the sweep with ``mcpilco sweep``; returns the peak RSS (MB) of its largest child."""
     cmd = [
@@ -220,7 +213,7 @@ def main() -> None:
         rss = run_sweep(args)
         entry = collect(Path(args.out), args.label, peak_rss_mb=rss)
         entry["set"] = args.set
-    save(entry, Path(args.json))
+    write_labelled(Path(args.json), entry)
     show = ("seeds", "median_run_s", "median_first_success_s", "solved_by_trial", "median_steps")
     print(json.dumps({k: entry[k] for k in ("label", *show)}, indent=1))
 
