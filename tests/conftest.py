@@ -1,3 +1,7 @@
+import shutil
+import subprocess
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -38,6 +42,26 @@ def pendulum_data(episodes: int, steps: int = 60, seed: int = 0):
         run_episode(system, RandomPolicy(system.u_max, rng), steps, rng) for _ in range(episodes)
     ]
     return system, trajs
+
+
+CC = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler (cc, gcc or clang) on PATH")
+
+
+def compile_c(folder: Path, header: str, main: str) -> Path:
+    """Write ``policy.h`` and ``main.c`` into ``folder`` and compile them strictly (C99, all
+    warnings as errors); returns the executable."""
+    (folder / "policy.h").write_text(header)
+    (folder / "main.c").write_text(main)
+    exe = folder / "policy_test"
+    flags = ["-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror"]
+    res = subprocess.run(
+        [CC, *flags, "-o", str(exe), str(folder / "main.c"), "-lm"],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 0, res.stderr
+    return exe
 
 
 def fitted_pendulum_model(fit_iterations: int, steps: int = 60):

@@ -2,20 +2,17 @@
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 
 import numpy as np
 import pytest
 import torch
 
+from conftest import compile_c, needs_cc
 from mcpilco.deploy import DeployedPolicy, load_policy, save_policy
 from mcpilco.deploy_c import c_header
 from mcpilco.policies import RBFPolicy
 from mcpilco.systems import BALL_PLATE_SPEC, CARTPOLE_SPEC, FURUTA_SPEC
-
-CC = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
-needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler (cc, gcc or clang) on PATH")
 
 MAIN = r"""
 #include <stdio.h>
@@ -56,17 +53,8 @@ def _policy(spec, du, u_max, seed):
 
 
 def _compile_and_run(tmp_path, header: str, prefix: str, real: str, x: np.ndarray) -> np.ndarray:
-    (tmp_path / "policy.h").write_text(header)
     main = MAIN.replace("PREFIX_", prefix.upper() + "_").replace("prefix_", prefix + "_")
-    (tmp_path / "main.c").write_text(f"#define REAL {real}\n" + main)
-    exe = tmp_path / "policy_test"
-    flags = ["-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror"]
-    res = subprocess.run(
-        [CC, *flags, "-o", str(exe), str(tmp_path / "main.c"), "-lm"],
-        capture_output=True,
-        text=True,
-    )
-    assert res.returncode == 0, res.stderr
+    exe = compile_c(tmp_path, header, f"#define REAL {real}\n" + main)
     np.savetxt(tmp_path / "x.txt", x, fmt="%.17g")
     out = subprocess.run(
         [str(exe), str(tmp_path / "x.txt")], capture_output=True, text=True, check=True

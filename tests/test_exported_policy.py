@@ -2,19 +2,17 @@
 non-real states (ValueError), the C header returns POLICY_BAD_STATE with u = 0; huge finite
 states give finite commands in both."""
 
-import shutil
 import subprocess
 
 import numpy as np
 import pytest
 import torch
 
+from conftest import compile_c, needs_cc
 from mcpilco.deploy import DeployedPolicy
 from mcpilco.deploy_c import c_header
 from mcpilco.policies import RBFPolicy
 from mcpilco.systems import CARTPOLE_SPEC
-
-CC = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
 
 BAD_STATES = [
     ([np.nan, 0.0, 0.0, 0.0], r"state\[0\]: nan is not a finite number"),
@@ -80,18 +78,9 @@ int main(int argc, char **argv)
 """
 
 
-@pytest.mark.skipif(CC is None, reason="no C compiler on PATH")
+@needs_cc
 def test_c_header_returns_bad_state_and_a_safe_action(policy, tmp_path):
-    (tmp_path / "policy.h").write_text(c_header(policy))
-    (tmp_path / "main.c").write_text(MAIN)
-    exe = tmp_path / "p"
-    flags = ["-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic", "-Werror"]
-    res = subprocess.run(
-        [CC, *flags, "-o", str(exe), str(tmp_path / "main.c"), "-lm"],
-        capture_output=True,
-        text=True,
-    )
-    assert res.returncode == 0, res.stderr
+    exe = compile_c(tmp_path, c_header(policy), MAIN)
     header = (tmp_path / "policy.h").read_text()
     assert "#define POLICY_BAD_STATE 1" in header and "#define POLICY_OK 0" in header
 
