@@ -566,11 +566,13 @@ class RunDir:
         finished = self.finished()
         if finished or "config.toml" in sums:
             self.verify("config.toml")
-        for trial, phase in sorted(finished):
+        checked = {"config.toml"}
+        for trial, phase in sorted(finished):  # also those whose checksum entry is gone
             for name in PHASE_FILES.get(phase, ())[:1]:
+                checked.add(f"trial_{trial:03d}/{name}")
                 self.verify(f"trial_{trial:03d}/{name}")
         for rel in sorted(sums):
-            if rel.endswith(PENDING) or rel == "config.toml":
+            if rel.endswith(PENDING) or rel in checked:  # each file is hashed once
                 continue
             owner = _phase_of(rel)
             if owner is None:
