@@ -25,7 +25,7 @@ from mcpilco.gp.exact import GPNumericalError
 from mcpilco.gp.features import model_feature_map
 from mcpilco.measurement import measured_system
 from mcpilco.models.dynamics import MODELS, DynamicsModel, make_kernel_factory
-from mcpilco.optimize import OptimResult, optimize_policy
+from mcpilco.optimize import OptimResult, expected_cost, optimize_policy
 from mcpilco.policies.exploration import make_exploration
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.recovery import ModelFitError, OptimisationError, RunFailure, counting, note
@@ -540,6 +540,19 @@ class MCPILCO:
         crit, dt = self.success, self.system.dt
         return lambda states: bool(crit(states, dt))
 
+    def _predicted(self, states: torch.Tensor) -> dict[str, float]:
+        """What the model predicts for the policy on the saved particles ``states [T+1, M, dx]``
+        (rolled out without dropout): ``predicted_cost``, their mean cumulative cost (the real
+        cost's counterpart), and with a success criterion ``predicted_success``, the fraction
+        of them that meets it."""
+        with torch.no_grad():
+            out = {"predicted_cost": float(expected_cost(states, self.cost_fn))}
+        crit = self._particle_success()
+        if crit is not None:
+            x = states.detach().cpu().double().numpy()
+            out["predicted_success"] = sum(crit(x[:, i]) for i in range(x.shape[1])) / x.shape[1]
+        return out
+
     def _optimise(self, trial: int) -> None:
         t0 = self._start(trial, "policy")
         first = trial == self.cfg.exploration_trials
@@ -601,6 +614,7 @@ class MCPILCO:
                 "grad_clips": res.grad_clips,
                 "restored_best": res.restored_best,
                 "beyond_bound": self.model.beyond_bounds(states, inputs),
+                **self._predicted(states),
                 **({"solved_checks": res.solved_checks} if oc.solved_stop > 0 else {}),
                 **resumed,
             }
