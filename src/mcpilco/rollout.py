@@ -12,6 +12,7 @@ from torch import Tensor
 from mcpilco.gp.fused import predict_backward, predict_forward
 from mcpilco.models.dynamics import DeltaStateModel, DynamicsModel, SpeedIntegrationModel
 from mcpilco.policies.rbf import RBFConstants, RBFPolicy, rbf_backward, rbf_constants, rbf_forward
+from mcpilco.rollout_kernel import RolloutKernel, check_kernel
 
 
 def dropout_keep(
@@ -239,6 +240,7 @@ def rollout(
     fused: bool = True,
     observe: Callable[[int, Tensor], Tensor] | None = None,
     noise: Noise | None = None,
+    kernel: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Propagate M particles for ``steps`` steps with reparameterised GP samples.
 
@@ -266,18 +268,28 @@ def rollout(
         noise: The random numbers of :func:`draw_noise` for these particles (``generator``,
             ``dropout`` and ``sample`` are then not used): :mod:`mcpilco.parallel` draws them
             for the whole batch and rolls out slices of it.
+        kernel: ``"auto"`` (default) or ``"numba"``: where the fused step applies with a SE,
+            polynomial or SE + polynomial GP kernel on the CPU and without ``observe``, roll
+            out all steps as one compiled :class:`mcpilco.rollout_kernel.RolloutKernel` (same
+            numbers up to rounding; ``"numba"`` refuses to run without numba); ``"torch"``:
+            never (``optim.kernel`` in the config).
 
     Returns:
         ``states [T+1, M, dx]`` and ``inputs [T, M, du]``.
     """
+    if kernel != "auto":
+        check_kernel(kernel, "kernel")
     if noise is None:
         noise = draw_noise(model, policy, x0.shape[0], steps, generator, dropout, sample, x0)
     eps, masks = noise
+    timed = bool(getattr(policy, "time_varying", False))
+    step = FusedStep.build(model, policy, x0.dtype) if fused and not timed else None
+    if kernel != "torch" and RolloutKernel.reason(model, policy, x0, step, observe) is None:
+        assert step is not None
+        return RolloutKernel(step)(x0, steps, eps, masks)
     xs, us = [x0], []
     x = x0
     xp = None if observe is None else observe(0, x0)
-    timed = bool(getattr(policy, "time_varying", False))
-    step = FusedStep.build(model, policy, x0.dtype) if fused and not timed else None
     k = None if step is None else step.constants(1.0 if masks is None else masks[1])
     for t in range(steps):
         e = None if eps is None else eps[t]

@@ -1,0 +1,645 @@
+"""The whole particle rollout as one compiled kernel (numba) with a hand-written backward.
+
+:class:`mcpilco.rollout.FusedStep` makes each time step one autograd node, but a step still
+dispatches about 185 torch operations (forward and backward), which on the reference
+cart-pole costs more than its arithmetic. :class:`RolloutKernel` takes all ``T`` steps of the
+same computation (features, RBF policy, fused GP prediction of :mod:`mcpilco.gp.fused`,
+reparameterised sample, output bounds, integration) as one :class:`torch.autograd.Function`
+whose forward and backward are numba-compiled loops over the particles, with BLAS (``np.dot``)
+for the products with ``N`` or ``nb`` columns: per step and GP ``[K_se, phi] @ [W1; W2]``,
+``(K_se * A) @ [c, 1]`` and the policy's ``z @ c'^T``, ``P @ W'``, ``g_E @ c'``. The backward
+keeps what :mod:`mcpilco.gp.fused` keeps (``B x M x (D + S)`` terms per step, no ``B x M x N``
+tensor) and, like the torch path, the policy's ``M x nb`` activations of every step; the
+policy's parameter gradient ``g_E^T z`` of all steps is one product at the end.
+
+Same maths as the torch path, same numbers up to floating-point rounding, in the dtype of the
+tensors (float64 or float32). It applies where :class:`~mcpilco.rollout.FusedStep` does, with a
+SE, polynomial (MPK) or SE + MPK kernel, on the CPU, without ``observe`` (MC-PILCO4PMS) and
+when numba can be imported; ``optim.kernel`` chooses (``"auto"``: this kernel where it
+applies, ``"torch"``: never, ``"numba"``: like auto but numba must be importable). The
+compiled code is cached on disk (numba ``cache=True``); where no cache directory is writable it
+is compiled in every process instead (about as long as the first call of a cached one).
+``tests/test_rollout_kernel.py`` checks states, inputs and gradients against the torch paths.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import threading
+import warnings
+import weakref
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from mcpilco.numerics import exp_floor
+
+log = logging.getLogger(__name__)
+
+KERNELS = ("auto", "numba", "torch")
+"""Values of ``optim.kernel`` (see the module docstring)."""
+
+try:  # numba is a dependency, but the torch path must keep working without it
+    import numba
+
+    _IMPORT_ERROR: str | None = None
+except Exception as e:  # pragma: no cover - depends on the installation
+    numba = None
+    _IMPORT_ERROR = f"{type(e).__name__}: {e}"
+
+
+def available() -> bool:
+    """Whether numba can be imported (the kernel can run)."""
+    return numba is not None
+
+
+def import_error() -> str | None:
+    """Why numba cannot be imported, or None."""
+    return _IMPORT_ERROR
+
+
+def check_kernel(value: str, field: str = "optim.kernel") -> None:
+    """Refuse an unknown kernel name, or ``"numba"`` without numba (ValueError naming
+    ``field``)."""
+    if value not in KERNELS:
+        raise ValueError(f"{field}: {value!r} is not allowed; choose one of {list(KERNELS)}")
+    if value == "numba" and numba is None:
+        raise ValueError(
+            f"{field}: 'numba' needs the numba package, which cannot be imported "
+            f"({_IMPORT_ERROR}); use 'auto' or 'torch'"
+        )
+
+
+def _jit(fn):
+    """``numba.njit(cache=True)``, without the disk cache where numba finds no place for it."""
+    if numba is None:  # pragma: no cover
+        return fn
+    try:
+        return numba.njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return numba.njit(nogil=True)(fn)
+
+
+# --------------------------------------------------------------------------------------------
+# The compiled loops. Every scalar constant comes in the tensors' dtype through ``cst`` (a
+# float64 literal would promote float32 arithmetic): cst = [exp floor, 0.5, 1, 0, 2].
+
+
+@_jit
+def _features(x, lin, ang, f):  # pragma: no cover - compiled
+    """``f [M, F]`` = non-angle components, sines, cosines of the angles of ``x [M, dx]``."""
+    nl, na = lin.shape[0], ang.shape[0]
+    for m in range(x.shape[0]):
+        for j in range(nl):
+            f[m, j] = x[m, lin[j]]
+        for j in range(na):
+            v = x[m, ang[j]]
+            f[m, nl + j] = np.sin(v)
+            f[m, nl + na + j] = np.cos(v)
+
+
+@_jit
+def _forward(
+    x0, a_mat, b_mat, lin, ang, inv, czt, czn, w_eff, umax,
+    se, poly, il, ct, cbase, w12, c1, idx, coef, palpha, pkp, s2,
+    ymean, ystd, yvar, nvar, vfloor, sample, eps, has_mask, mask, bounded, lo, hi, cst, save,
+    states, inputs, pp, su_s, q_s, s_s, g_s, keep_s, sd_s, ins_s, qq_s,
+):  # fmt: skip  # pragma: no cover - compiled
+    t_steps, m_num, dx = inputs.shape[0], x0.shape[0], x0.shape[1]
+    du, nf, nb = inputs.shape[2], czt.shape[0], czt.shape[1]
+    dq, nout = nf + du, ymean.shape[0]
+    n = ct.shape[2] if se else 0
+    ns = idx.shape[0] if poly else 0
+    deg = idx.shape[1]
+    w = w12.shape[2]
+    floor, half, one, zero = cst[0], cst[1], cst[2], cst[3]
+    dt = x0.dtype
+    f = np.empty((m_num, nf), dt)
+    z = np.empty((m_num, nf), dt)
+    act = np.empty((m_num, du), dt)
+    kp = np.empty((m_num, n + ns), dt)  # [K_se / s2, phi]
+    ka = np.empty((m_num, n), dt)
+    r = np.empty((m_num, w), dt)
+    sb = np.empty((m_num, dq + 1), dt)
+    gb = np.empty((m_num, ns), dt)
+    aq = np.empty((m_num, dq), dt)
+    dpoly = np.empty(m_num, dt)
+    d = np.empty((m_num, nout), dt)
+    for i in range(m_num):
+        for j in range(dx):
+            states[0, i, j] = x0[i, j]
+    for t in range(t_steps):
+        ts = t if save else 0
+        x = states[t]
+        _features(x, lin, ang, f)
+        # policy: P = exp(z c'^T - |z|^2/2 - |c'|^2/2) * keep, u = u_max tanh(P W' / u_max)
+        for i in range(m_num):
+            for j in range(nf):
+                z[i, j] = f[i, j] * inv[j]
+        p = pp[ts]
+        np.dot(z, czt, p)
+        for i in range(m_num):
+            zz = zero
+            for j in range(nf):
+                zz += z[i, j] * z[i, j]
+            zz *= half
+            for k in range(nb):
+                e = p[i, k] + czn[k] - zz
+                if e < floor:
+                    e = floor
+                e = np.exp(e)
+                if has_mask and mask[t, i, k] == 0:
+                    e = zero
+                p[i, k] = e
+        np.dot(p, w_eff, act)
+        q = qq_s[ts]  # GP queries [f, u]
+        for i in range(m_num):
+            for j in range(nf):
+                q[i, j] = f[i, j]
+            for k in range(du):
+                sv = np.tanh(act[i, k] / umax[k])
+                su_s[ts, i, k] = sv
+                u = umax[k] * sv
+                inputs[t, i, k] = u
+                q[i, nf + k] = u
+        if poly:  # monomials of [q, 1] into kp[:, n:]
+            for i in range(m_num):
+                for s in range(ns):
+                    v = one
+                    for c in range(deg):
+                        j = idx[s, c]
+                        v = v * (q[i, j] if j < dq else one)
+                    kp[i, n + s] = v
+        for b in range(nout):
+            if poly:
+                for i in range(m_num):
+                    acc = zero
+                    for s in range(ns):
+                        v = kp[i, n + s]
+                        acc += v * v * coef[b, s]
+                    dpoly[i] = acc
+            if se:
+                for i in range(m_num):
+                    for j in range(dq):
+                        aq[i, j] = q[i, j] * il[b, j]
+                np.dot(aq, ct[b], ka)  # a . c
+                for i in range(m_num):
+                    aa = zero
+                    for j in range(dq):
+                        aa += aq[i, j] * aq[i, j]
+                    aa *= half
+                    for c in range(n):
+                        e = ka[i, c] + cbase[b, c] - aa
+                        if e < floor:
+                            e = floor
+                        elif e > zero:
+                            e = zero
+                        kp[i, c] = np.exp(e)
+                np.dot(kp, w12[b], r)  # [K_se A, K alpha, A Psi^T, K_se (alpha [c, 1])]
+                for i in range(m_num):
+                    for c in range(n):
+                        ka[i, c] = kp[i, c] * r[i, c]
+                np.dot(ka, c1[b], sb)  # (K_se * A) [c, 1]
+            else:
+                np.dot(kp, pkp[b], gb)  # phi Psi Kinv Psi^T
+            for i in range(m_num):
+                if se:
+                    mean = r[i, n]
+                    quad = sb[i, dq]
+                    for j in range(dq + 1):
+                        q_s[ts, b, i, j] = r[i, w - dq - 1 + j]
+                        s_s[ts, b, i, j] = sb[i, j]
+                    if poly:
+                        acc = zero
+                        for s in range(ns):
+                            g = r[i, n + 1 + s]
+                            g_s[ts, b, i, s] = g
+                            acc += g * kp[i, n + s]
+                        quad = quad + acc
+                        diag = dpoly[i] + s2[b]
+                    else:
+                        diag = s2[b]
+                else:
+                    mean = zero
+                    quad = zero
+                    for s in range(ns):
+                        v = kp[i, s]
+                        mean += v * palpha[b, s]
+                        g = gb[i, s]
+                        g_s[ts, b, i, s] = g
+                        quad += g * v
+                    diag = dpoly[i]
+                var = diag - quad + nvar[b]
+                keep_s[ts, b, i] = var > vfloor
+                if var < vfloor:
+                    var = vfloor
+                mean = ymean[b] + mean * ystd[b]
+                var = var * yvar[b]
+                if sample:
+                    sd = np.sqrt(var)
+                    sd_s[ts, i, b] = sd
+                    out = mean + sd * eps[t, i, b]
+                else:
+                    out = mean
+                if bounded:
+                    oc = out
+                    if oc < lo[b]:
+                        oc = lo[b]
+                    if oc > hi[b]:
+                        oc = hi[b]
+                    ins_s[ts, i, b] = oc == out
+                    out = oc
+                d[i, b] = out
+        for i in range(m_num):  # x_next = x A^T + d B^T
+            for j in range(dx):
+                acc = zero
+                for c in range(dx):
+                    acc += x[i, c] * a_mat[j, c]
+                for c in range(nout):
+                    acc += d[i, c] * b_mat[j, c]
+                states[t + 1, i, j] = acc
+
+
+@_jit
+def _backward(
+    g_states, g_inputs, a_mat, b_mat, lin, ang, inv, cz, w_eff,
+    se, poly, il, idx, coef, palpha, ystd, yvar, sample, eps, bounded, cst,
+    pp, su_s, q_s, s_s, g_s, keep_s, sd_s, ins_s, qq_s,
+    g_x0, g_inv, g_cz, g_w,
+):  # fmt: skip  # pragma: no cover - compiled
+    t_steps, m_num, dx = g_inputs.shape[0], g_states.shape[1], g_states.shape[2]
+    du, nb, nf = g_inputs.shape[2], cz.shape[0], cz.shape[1]
+    dq, nout = nf + du, ystd.shape[0]
+    nl, na = lin.shape[0], ang.shape[0]
+    ns = idx.shape[0] if poly else 0
+    deg = idx.shape[1]
+    half, one, zero, two = cst[1], cst[2], cst[3], cst[4]
+    dt = g_states.dtype
+    carry = np.zeros((m_num, dx), dt)
+    gx = np.empty((m_num, dx), dt)
+    gd = np.empty((m_num, nout), dt)
+    gm = np.empty(nout, dt)
+    gv = np.empty(nout, dt)
+    gq = np.empty((m_num, dq), dt)
+    ga = np.empty((m_num, du), dt)
+    rows = np.empty(m_num, dt)
+    cols = np.zeros(nb, dt)
+    xt = np.empty(dq + 1, dt)
+    phi = np.empty(ns, dt)
+    zall = np.empty((t_steps, m_num, nf), dt)
+    g_inv[:] = zero
+    g_w[:] = zero
+    for t in range(t_steps - 1, -1, -1):
+        q = qq_s[t]
+        for i in range(m_num):
+            for j in range(dq):
+                gq[i, j] = zero
+            for b in range(nout):
+                acc = zero
+                for c in range(dx):
+                    acc += (g_states[t + 1, i, c] + carry[i, c]) * b_mat[c, b]
+                if bounded and not ins_s[t, i, b]:
+                    acc = zero
+                gd[i, b] = acc
+            for j in range(dx):
+                acc = zero
+                for c in range(dx):
+                    acc += (g_states[t + 1, i, c] + carry[i, c]) * a_mat[c, j]
+                gx[i, j] = acc
+            for b in range(nout):
+                gm[b] = gd[i, b] * ystd[b]
+                if sample and keep_s[t, b, i]:
+                    gv[b] = gd[i, b] * eps[t, i, b] * (half / sd_s[t, i, b]) * yvar[b]
+                else:
+                    gv[b] = zero
+            if se:
+                for b in range(nout):
+                    q1, s1, g2 = q_s[t, b, i, dq], s_s[t, b, i, dq], -two * gv[b]
+                    for j in range(dq):
+                        aj = q[i, j] * il[b, j]
+                        gaj = gm[b] * (q_s[t, b, i, j] - aj * q1) + g2 * (s_s[t, b, i, j] - aj * s1)
+                        gq[i, j] += gaj * il[b, j]
+            if poly:
+                for j in range(dq):
+                    xt[j] = q[i, j]
+                xt[dq] = one
+                for s in range(ns):
+                    v = one
+                    for c in range(deg):
+                        v = v * xt[idx[s, c]]
+                    phi[s] = v
+                for s in range(ns):
+                    g1 = zero
+                    g2 = zero
+                    g3 = zero
+                    for b in range(nout):
+                        g1 += gm[b] * palpha[b, s]
+                        g2 += -two * gv[b] * g_s[t, b, i, s]
+                        g3 += gv[b] * coef[b, s]
+                    gphi = g1 + g2 + two * phi[s] * g3
+                    for c in range(deg):
+                        h = gphi
+                        for c2 in range(deg):
+                            if c2 != c:
+                                h = h * xt[idx[s, c2]]
+                        j = idx[s, c]
+                        if j < dq:
+                            gq[i, j] += h
+            for k in range(du):
+                sv = su_s[t, i, k]
+                ga[i, k] = (gq[i, nf + k] + g_inputs[t, i, k]) * (one - sv * sv)
+        # the policy: g_E = P * (g_a W'^T) in place of P; g_W' = P^T g_a
+        p = pp[t]
+        for i in range(m_num):
+            acc_r = zero
+            for c in range(nb):
+                pic = p[i, c]
+                h = zero
+                for k in range(du):
+                    g_w[c, k] += pic * ga[i, k]
+                    h += ga[i, k] * w_eff[c, k]
+                ge = pic * h
+                p[i, c] = ge
+                acc_r += ge
+                cols[c] += ge
+            rows[i] = acc_r
+        gzc = np.dot(p, cz)  # g_E c'
+        for i in range(m_num):
+            for j in range(nf):
+                zj = q[i, j] * inv[j]
+                zall[t, i, j] = zj
+                gz = gzc[i, j] - zj * rows[i]
+                g_inv[j] += gz * q[i, j]
+                gq[i, j] += gz * inv[j]  # now the gradient on the features
+            for j in range(nl):
+                gx[i, lin[j]] += gq[i, j]
+            for j in range(na):
+                gx[i, ang[j]] += gq[i, nl + j] * q[i, nl + na + j] - gq[i, nl + na + j] * q[i, nl + j]
+            for j in range(dx):
+                carry[i, j] = gx[i, j]
+    for i in range(m_num):
+        for j in range(dx):
+            g_x0[i, j] = g_states[0, i, j] + carry[i, j]
+    # g_c' = sum_t g_E^T z - c' colsum(g_E), one product over all steps
+    if t_steps > 0:
+        ge_all = pp.reshape(t_steps * m_num, nb)
+        np.dot(ge_all.T, zall.reshape(t_steps * m_num, nf), g_cz)
+    else:
+        g_cz[:] = zero
+    for c in range(nb):
+        for j in range(nf):
+            g_cz[c, j] -= cz[c, j] * cols[c]
+
+
+# --------------------------------------------------------------------------------------------
+# BLAS threads: numba's np.dot calls scipy's OpenBLAS, which starts one thread per core by
+# default; the rollout runs on as many threads as torch (``threads`` in the config).
+
+_blas_lock = threading.Lock()
+_blas_setters: list[Any] | None = None
+_blas_threads: int | None = None
+
+
+def _find_blas_setters() -> list[Any]:
+    setters = []
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = {ln.split()[-1] for ln in fh if "openblas" in ln and "scipy" in ln}
+    except OSError:  # pragma: no cover - not Linux
+        return setters
+    for path in sorted(paths):
+        if not os.path.isfile(path):
+            continue
+        try:
+            lib = ctypes.CDLL(path, mode=os.RTLD_NOLOAD | os.RTLD_GLOBAL)
+        except OSError:  # pragma: no cover
+            continue
+        for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads"):
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn.argtypes, fn.restype = [ctypes.c_int], None
+                setters.append(fn)
+                break
+    return setters
+
+
+def _set_blas_threads(n: int) -> None:
+    global _blas_setters, _blas_threads
+    if _blas_threads == n:
+        return
+    with _blas_lock:
+        if _blas_setters is None:
+            import scipy.linalg.cython_blas  # noqa: F401  (what numba's np.dot calls)
+
+            _blas_setters = _find_blas_setters()
+        for fn in _blas_setters:
+            fn(n)
+        _blas_threads = n
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def _np(t: Tensor | None, like: np.ndarray | None = None, ndim: int = 1) -> np.ndarray:
+    """A zero-copy numpy view of a CPU tensor (made contiguous), or an empty placeholder."""
+    if t is None:
+        assert like is not None
+        return np.empty((0,) * ndim, like.dtype)
+    return t.detach().contiguous().numpy()
+
+
+_CONSTANTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _gp_constants(fp: Any) -> dict[str, np.ndarray]:
+    """The fused predictor's terms in the layout of the kernel (made once per predictor)."""
+    got = _CONSTANTS.get(fp)
+    if got is not None:
+        return got
+    d = fp.d
+    dt = fp.y_std.dtype
+    ref = torch.empty(0, dtype=dt)
+    out: dict[str, Any] = {}
+    with torch.no_grad():
+        if fp.se:
+            out["il"] = fp.il.contiguous()
+            out["ct"] = fp.c_aug_t[:, :d].contiguous()  # [B, D, N]
+            out["cbase"] = fp.c_aug_t[:, d].contiguous()  # [B, N]: -|c|^2/2
+            w12 = fp.w1 if fp.w2 is None else torch.cat([fp.w1, fp.w2], 1)
+            out["w12"] = w12.contiguous()
+            out["c1"] = fp.c1t.transpose(1, 2).contiguous()  # [B, N, D+1] (times s2)
+            out["s2"] = fp.s2.contiguous()
+        if fp.poly:
+            idx = torch.stack([pk.argmax(0) for pk in fp.pick], 1)  # [S, degree]
+            out["idx"] = idx.to(torch.int64).contiguous()
+            out["coef"] = fp.coef.contiguous()
+            out["palpha"] = fp.psi_alpha.contiguous()
+            out["pkp"] = fp.psi_kinv_psi.contiguous()
+    arrays = {k: v.numpy() for k, v in out.items()}
+    e = np.empty
+    npdt = ref.numpy().dtype
+    arrays.setdefault("il", e((0, 0), npdt))
+    arrays.setdefault("ct", e((0, 0, 0), npdt))
+    arrays.setdefault("cbase", e((0, 0), npdt))
+    arrays.setdefault("w12", e((0, 0, 0), npdt))
+    arrays.setdefault("c1", e((0, 0, 0), npdt))
+    arrays.setdefault("s2", e(0, npdt))
+    arrays.setdefault("idx", e((0, 1), np.int64))
+    arrays.setdefault("coef", e((0, 0), npdt))
+    arrays.setdefault("palpha", e((0, 0), npdt))
+    arrays.setdefault("pkp", e((0, 0, 0), npdt))
+    for name in ("y_mean", "y_std", "y_var", "noise_var"):
+        arrays[name] = getattr(fp, name).detach().contiguous().numpy()
+    _CONSTANTS[fp] = arrays
+    return arrays
+
+
+class RolloutKernel:
+    """The compiled rollout of one (model, policy) pair; build with :meth:`build`."""
+
+    def __init__(self, step: Any) -> None:
+        self.step = step
+        fp = step.fp
+        self.fp = fp
+        self.gp = _gp_constants(fp)
+        spec = step.policy.spec
+        self.lin = np.asarray(spec._non_angles, dtype=np.int64)
+        self.ang = np.asarray(spec.angles, dtype=np.int64)
+        self.a = step.a.contiguous().numpy()
+        self.b = step.b.contiguous().numpy()
+        dt = fp.y_std.dtype
+        self.dtype = dt
+        npdt = torch.empty(0, dtype=dt).numpy().dtype
+        self.cst = np.array([exp_floor(dt), 0.5, 1.0, 0.0, 2.0], dtype=npdt)
+        self.vfloor = npdt.type(fp.var_floor)
+        bounds = step.bounds
+        self.bounded = bounds is not None
+        if bounds is None:
+            self.lo = self.hi = np.empty(0, npdt)
+        else:
+            self.lo = bounds[0].detach().contiguous().numpy()
+            self.hi = bounds[1].detach().contiguous().numpy()
+        self.umax = step.policy.u_max.detach().contiguous().numpy()
+
+    @staticmethod
+    def reason(model: Any, policy: Any, x0: Tensor, step: Any, observe: Any) -> str | None:
+        """Why the kernel does not apply, or None when it does (``step``: the
+        :class:`~mcpilco.rollout.FusedStep` of the pair, or None)."""
+        if numba is None:
+            return f"numba cannot be imported ({_IMPORT_ERROR})"
+        if step is None:
+            return "policy and model are not a fused RBF / GP pair"
+        if observe is not None:
+            return "the policy observes another state (observe)"
+        if step.fp.feature_fn is not None:
+            return "the GP has a linear kernel on features"
+        if not (step.fp.se or step.fp.poly):
+            return "the GP kernel is neither SE nor polynomial"
+        if x0.device.type != "cpu" or step.a.device.type != "cpu":
+            return "the particles are not on the CPU"
+        if x0.dtype not in (torch.float32, torch.float64):
+            return f"dtype {x0.dtype}"
+        return None
+
+    def __call__(
+        self,
+        x0: Tensor,
+        steps: int,
+        eps: Tensor | None,
+        masks: tuple[Tensor, float] | None,
+    ) -> tuple[Tensor, Tensor]:
+        k = self.step.constants(1.0 if masks is None else masks[1])
+        keep = None if masks is None else masks[0]
+        return _KernelFn.apply(x0, k.inv, k.cz, k.w_eff, self, steps, eps, keep)
+
+
+class _KernelFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x0, inv, cz, w_eff, kern: RolloutKernel, steps, eps, keep):  # type: ignore[override]
+        gp = kern.gp
+        dt = kern.dtype
+        m, dx = x0.shape
+        du = w_eff.shape[1]
+        nb, nf = cz.shape
+        nout = gp["y_mean"].shape[0]
+        dq = nf + du
+        ns = gp["idx"].shape[0] if kern.fp.poly else 0
+        save = any(ctx.needs_input_grad[:4])  # (grad mode is off inside forward)
+        ts = steps if save else 1
+        states = torch.empty(steps + 1, m, dx, dtype=dt)
+        inputs = torch.empty(steps, m, du, dtype=dt)
+        bufs = {
+            "pp": np.empty((ts, m, nb), kern.cst.dtype),
+            "su_s": np.empty((ts, m, du), kern.cst.dtype),
+            "q_s": np.empty((ts, nout, m, dq + 1) if kern.fp.se else (0, 0, 0, 0), kern.cst.dtype),
+            "s_s": np.empty((ts, nout, m, dq + 1) if kern.fp.se else (0, 0, 0, 0), kern.cst.dtype),
+            "g_s": np.empty((ts, nout, m, ns), kern.cst.dtype),
+            "keep_s": np.empty((ts, nout, m), np.bool_),
+            "sd_s": np.empty((ts, m, nout) if eps is not None else (0, 0, 0), kern.cst.dtype),
+            "ins_s": np.empty((ts, m, nout) if kern.bounded else (0, 0, 0), np.bool_),
+            "qq_s": np.empty((ts, m, dq), kern.cst.dtype),
+        }
+        czd = cz.detach()
+        xn = _np(x0)
+        invn, czn_, wn = _np(inv), _np(czd), _np(w_eff)
+        czt = czd.t().contiguous().numpy()
+        czsq = (-0.5 * (czd * czd).sum(-1)).contiguous().numpy()
+        epsn = _np(eps, xn, 3)
+        maskn = (
+            np.empty((0, 0, 0), np.uint8)
+            if keep is None
+            else keep.contiguous().view(torch.uint8).numpy()
+        )
+        _set_blas_threads(torch.get_num_threads())
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", module="numba")
+            _forward(
+                xn, kern.a, kern.b, kern.lin, kern.ang, invn, czt, czsq, wn, kern.umax,
+                kern.fp.se, kern.fp.poly, gp["il"], gp["ct"], gp["cbase"], gp["w12"], gp["c1"],
+                gp["idx"], gp["coef"], gp["palpha"], gp["pkp"], gp["s2"],
+                gp["y_mean"], gp["y_std"], gp["y_var"], gp["noise_var"], kern.vfloor,
+                eps is not None, epsn, keep is not None, maskn, kern.bounded, kern.lo, kern.hi,
+                kern.cst, save,
+                states.numpy(), inputs.numpy(), bufs["pp"], bufs["su_s"], bufs["q_s"],
+                bufs["s_s"], bufs["g_s"], bufs["keep_s"], bufs["sd_s"], bufs["ins_s"],
+                bufs["qq_s"],
+            )  # fmt: skip
+        if save:
+            ctx.kern, ctx.bufs, ctx.eps, ctx.sample = kern, bufs, epsn, eps is not None
+            ctx.consts = (invn, czn_, wn)
+            ctx.x_grad = ctx.needs_input_grad[0]
+        else:
+            ctx.bufs = None
+        return states, inputs
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_states, g_inputs):  # type: ignore[override]
+        if ctx.bufs is None:
+            raise RuntimeError("the rollout kernel ran without saving for the backward")
+        kern: RolloutKernel = ctx.kern
+        gp, b = kern.gp, ctx.bufs
+        invn, czn_, wn = ctx.consts
+        dt = kern.dtype
+        m = g_states.shape[1]
+        g_x0 = torch.empty(m, g_states.shape[2], dtype=dt)
+        g_inv = torch.empty(invn.shape[0], dtype=dt)
+        g_cz = torch.empty(czn_.shape, dtype=dt)
+        g_w = torch.empty(wn.shape, dtype=dt)
+        _set_blas_threads(torch.get_num_threads())
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", module="numba")
+            _backward(
+                _np(g_states), _np(g_inputs), kern.a, kern.b, kern.lin, kern.ang, invn, czn_, wn,
+                kern.fp.se, kern.fp.poly, gp["il"], gp["idx"], gp["coef"], gp["palpha"],
+                gp["y_std"], gp["y_var"], ctx.sample, ctx.eps, kern.bounded, kern.cst,
+                b["pp"], b["su_s"], b["q_s"], b["s_s"], b["g_s"], b["keep_s"], b["sd_s"],
+                b["ins_s"], b["qq_s"], g_x0.numpy(), g_inv.numpy(), g_cz.numpy(), g_w.numpy(),
+            )  # fmt: skip
+        ctx.bufs = None  # the activations were overwritten: once differentiable
+        return (g_x0 if ctx.x_grad else None), g_inv, g_cz, g_w, None, None, None, None
+
