@@ -157,6 +157,10 @@ class OptimConfig:
     rollouts (no dropout) of the current policy meets the success criterion, checked every
     ``n_s // 4`` steps from ``min_steps`` on (0: off, the paper's schedule; needs a
     ``success`` criterion; see :mod:`mcpilco.optimize`).
+    ``kernel``: how the particle rollouts run: ``"auto"`` (default) as one compiled numba
+    kernel where the model and policy qualify (:mod:`mcpilco.rollout_kernel`; same numbers as
+    the torch path up to rounding, several times faster) and in torch elsewhere, ``"numba"``
+    the same but refused when numba cannot be imported, ``"torch"`` always in torch.
     """
 
     particles: int = 400
@@ -178,6 +182,7 @@ class OptimConfig:
     restore_best: float = 0.1
     save_trace: bool = False
     solved_stop: float = 0.0
+    kernel: str = "auto"
 
 
 @dataclass
@@ -273,6 +278,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.kind": ("speed", "delta"),
     "model.kernel": ("se", "se+poly", "poly", "se+features"),
     "model.fit_optimizer": ("adam", "lbfgs"),
+    "optim.kernel": ("auto", "numba", "torch"),
     "system.layout.set_state": ("auto", "qpos_qvel", "attribute", "reset"),
 }
 
@@ -513,6 +519,13 @@ def _check_ranges(cfg: ExperimentConfig) -> None:
     if cfg.optim.sigma_s_min > cfg.optim.sigma_s:
         raise ConfigError("optim.sigma_s_min: must not exceed optim.sigma_s")
     _check_solved_stop(cfg)
+    if cfg.optim.kernel == "numba":
+        from mcpilco.rollout_kernel import check_kernel
+
+        try:
+            check_kernel(cfg.optim.kernel)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
     if cfg.exploration == "pd" and cfg.algorithm != "mcpilco-tracking":
         raise ConfigError(
             "exploration: 'pd' follows the system's reference trajectory and needs "

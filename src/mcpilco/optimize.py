@@ -40,6 +40,7 @@ the same result as without the interruption.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -212,6 +213,7 @@ def optimize_policy(
         rollout_fn: The particle rollout, called like :func:`mcpilco.rollout.rollout`
             (``model, policy, x0, horizon, generator, dropout=``) and returning ``states
             [T+1, M, dx]`` first; MC-PILCO4PMS passes one that simulates the measurement chain.
+            The default, :func:`~mcpilco.rollout.rollout`, runs with ``kernel=cfg.kernel``.
         checkpoint: Called with the loop's state (tensors and plain containers, for
             ``torch.save``) after a step when ``checkpoint_every_s`` seconds have passed since
             the start or the last call. The tensors are the loop's own (policy parameters,
@@ -231,6 +233,8 @@ def optimize_policy(
         ValueError: ``cfg.solved_stop > 0`` without a ``success`` criterion.
     """
     t0 = time.perf_counter()
+    if rollout_fn is rollout:
+        rollout_fn = functools.partial(rollout, kernel=cfg.kernel)
     dtype = next(policy.parameters()).dtype
     device = next(policy.parameters()).device
     sched = MonitoringSchedule(cfg)

@@ -155,6 +155,7 @@ class ParticlePool:
         measurement: Roll out with the online measurement chain of MC-PILCO4PMS
             (:func:`mcpilco.algorithms.pms.pms_rollout` with this measurement model) instead
             of :func:`mcpilco.rollout.rollout`.
+        kernel: ``kernel`` of :func:`mcpilco.rollout.rollout` (``optim.kernel``).
 
     Raises:
         ValueError: for fewer than 1 or more than ``particles`` processes, or a policy or
@@ -172,6 +173,7 @@ class ParticlePool:
         particles: int,
         timeout_s: float = 3600.0,
         measurement: MeasurementModel | None = None,
+        kernel: str = "auto",
     ) -> None:
         if not 1 <= processes <= particles:
             raise ValueError(
@@ -185,6 +187,7 @@ class ParticlePool:
         self.initial, self.cost_fn = initial, cost_fn
         self.horizon, self.particles, self.timeout_s = horizon, particles, timeout_s
         self.measurement = measurement
+        self.kernel = kernel
         self.dtype = params[0].dtype
         self.bounds = slices(particles, processes)
         self.sizes = [p.numel() for p in params]
@@ -238,8 +241,9 @@ class ParticlePool:
             masks = (self.keep[:, a:b].contiguous().view(torch.bool), scale)
         if self.measurement is None:
             states, _ = rollout(
-                self.model, self.policy, x0, self.horizon, self._dummy, noise=(eps, masks)
-            )
+                self.model, self.policy, x0, self.horizon, self._dummy, noise=(eps, masks),
+                kernel=self.kernel,
+            )  # fmt: skip
         else:
             from mcpilco.algorithms.pms import pms_rollout
 

@@ -88,7 +88,8 @@ def _jit(fn):
 # exp: numba's np.exp is a scalar libm call (about 20 ns here against torch's 3 ns); this one
 # vectorises. 2^k exp(r) with k = round(x / ln 2), |r| <= ln(2) / 2 and the degree-13 Taylor
 # polynomial of exp(r) (truncation below 1e-17 relative): within 1.01 ulp of numpy's exp over
-# [-745, 709] (tests/test_rollout_kernel.py), NaN for NaN, inf above 709.78. The only
+# [-708, 709] (tests/test_rollout_kernel.py), NaN for NaN, inf above 709.78 and 0 below -708
+# (no subnormal results; the callers clamp the exponents at -700 anyway). The only
 # fast-math flag is "contract" (multiply-adds as FMAs: one rounding instead of two).
 
 
@@ -142,7 +143,7 @@ def _exp(v):  # pragma: no cover - compiled
     p = p * r + 0.5
     p = p * r + 1.0
     p = p * r + 1.0
-    if v < -745.0:
+    if v < -708.0:
         return 0.0
     if v > 709.78:
         return np.inf
@@ -443,7 +444,9 @@ def _backward(
             for j in range(nl):
                 gx[i, lin[j]] += gq[i, j]
             for j in range(na):
-                gx[i, ang[j]] += gq[i, nl + j] * q[i, nl + na + j] - gq[i, nl + na + j] * q[i, nl + j]
+                gx[i, ang[j]] += (
+                    gq[i, nl + j] * q[i, nl + na + j] - gq[i, nl + na + j] * q[i, nl + j]
+                )
             for j in range(dx):
                 carry[i, j] = gx[i, j]
     for i in range(m_num):
@@ -707,4 +710,3 @@ class _KernelFn(torch.autograd.Function):
             )  # fmt: skip
         ctx.bufs = None  # the activations were overwritten: once differentiable
         return (g_x0 if ctx.x_grad else None), g_inv, g_cz, g_w, None, None, None, None
-

@@ -500,7 +500,10 @@ class MCPILCO:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The particle rollout of policy optimisation (:func:`mcpilco.rollout.rollout`);
         subclasses that simulate more of the loop (e.g. MC-PILCO4PMS) override it."""
-        return rollout(model, policy, x0, steps, generator, dropout=dropout, sample=sample)
+        return rollout(
+            model, policy, x0, steps, generator, dropout=dropout, sample=sample,
+            kernel=self.cfg.optim.kernel,
+        )  # fmt: skip
 
     def _particle_pool(self) -> Any:
         """The processes of ``cfg.processes > 1`` (:class:`mcpilco.parallel.ParticlePool`),
@@ -523,6 +526,7 @@ class MCPILCO:
             self.cost_fn,
             self.cfg.episode_steps,
             self.cfg.optim.particles,
+            kernel=self.cfg.optim.kernel,
             **options,
         )
 
