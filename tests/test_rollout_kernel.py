@@ -42,7 +42,7 @@ CASES = {
 TIGHT = {"speed-se+poly-tight": (SpeedIntegrationModel, CARTPOLE, "se+poly", 1, 0.02)}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _setup(case: str, dtype: torch.dtype):
     """A model fitted on 20 points of smooth random trajectories and an RBF policy."""
     model_cls, spec, kernel, du, bound = {**CASES, **TIGHT}[case]
