@@ -3,6 +3,7 @@ cart-pole configuration: M = 400 particles, T = 60 steps, 200 basis functions, d
 
     python benchmarks/policy_step.py [--quick] [--profile] [--out FILE]
     python benchmarks/policy_step.py --processes 1 2 --slices 2 4 8 --dtypes float64
+    python benchmarks/policy_step.py --kernels torch numba --points 60 300 --particles 400 100
 
 
 For each N (kept points per GP) and dtype it reports the median step time, the FLOPs the
@@ -14,6 +15,13 @@ config, :mod:`mcpilco.parallel`) and, with ``--slices K``, one process on M/K pa
 work of one of K processes), all interleaved round by round; the K-core estimate is that time
 plus the splitting overhead seen at 2 processes. Results go to
 benchmarks/results/policy_step_processes.json.
+
+With ``--kernels`` it times the step with each rollout kernel (``optim.kernel``: the torch
+path of fused steps against the compiled whole-rollout kernel of :mod:`mcpilco.rollout_kernel`),
+interleaved round by round in one process, for every N, dtype and number of particles
+(``--particles``), with the wall and CPU seconds of each step, the GEMM bound and the numba
+compile (or cache load) time of the first call. Results go to
+benchmarks/results/policy_step_kernel.json.
 """
 
 from __future__ import annotations
@@ -53,9 +61,9 @@ def step_flops(m: int, n: int, t: int, d: int, b: int, nb: int, f: int, poly_deg
     return t * (gp + pol)
 
 
-def stepper(algo, particles: int | None = None):
+def stepper(algo, particles: int | None = None, kernel: str = "auto"):
     """A function running one optimisation step on ``algo``'s rollout and returning seconds
-    (on ``particles`` particles, default the config's)."""
+    (on ``particles`` particles, default the config's, with rollout kernel ``kernel``)."""
     cfg = algo.cfg
     policy = algo.policy
     policy.train()
@@ -66,7 +74,9 @@ def stepper(algo, particles: int | None = None):
     def step() -> float:
         t0 = time.perf_counter()
         x0 = algo.initial.sample(m, g, dtype=algo.dtype)
-        states, _ = rollout(algo.model, policy, x0, cfg.episode_steps, g, dropout=cfg.optim.dropout)
+        states, _ = rollout(
+            algo.model, policy, x0, cfg.episode_steps, g, dropout=cfg.optim.dropout, kernel=kernel
+        )
         J = expected_cost(states, algo.cost_fn)
         opt.zero_grad()
         J.backward()
@@ -206,6 +216,86 @@ def processes_main(args: argparse.Namespace) -> None:
     tmp_out.replace(args.out)
 
 
+def kernels_main(args: argparse.Namespace) -> None:
+    """Seconds per step with each rollout kernel (``--kernels``), interleaved round by round,
+    for every dtype, N and particle count; the GEMM rate is measured between the rounds."""
+    from mcpilco import rollout_kernel
+
+    results, rates = [], {}
+    load_before = os.getloadavg()
+    first_call = {}
+    for dname in args.dtypes:
+        dtype = getattr(torch, dname)
+        for n in args.points:
+            with tempfile.TemporaryDirectory() as tmp:
+                algo = model_setup(n, dtype, f"{tmp}/run{n}")
+                cfg = algo.cfg
+                if "numba" in args.kernels and dname not in first_call:
+                    # the first call compiles (or loads from numba's cache) the kernel
+                    t0 = time.perf_counter()
+                    stepper(algo, 4, "numba")()
+                    first_call[dname] = time.perf_counter() - t0
+                labels = [(k, m) for m in args.particles for k in args.kernels]
+                steps = [cpu_timed(stepper(algo, m, k)) for k, m in labels]
+                seen = [gemm_rate(dtype)]
+
+                def measure_rate(r: int, seen: list = seen, dt: torch.dtype = dtype) -> None:
+                    if r % 4 == 3:
+                        seen.append(gemm_rate(dt))
+
+                times = round_robin(steps, args.repeats, 2, measure_rate)
+                rate = max(*seen, gemm_rate(dtype))
+                rates.setdefault(dname, []).append(rate / 1e9)
+            med = {lab: float(np.median(t)) for lab, t in zip(labels, times)}
+            cpu = {lab: float(np.median(st.cpu[2:])) for lab, st in zip(labels, steps)}
+            for lab, t in zip(labels, times):
+                k, m = lab
+                flops = step_flops(
+                    m, n, cfg.episode_steps, algo.model.gp_input_dim, algo.model.num_outputs,
+                    cfg.policy.num_basis, algo.spec.feature_dim, cfg.model.poly_degree,
+                )  # fmt: skip
+                row = {
+                    "kernel": k,
+                    "N": n,
+                    "M": m,
+                    "T": cfg.episode_steps,
+                    "dtype": dname,
+                    "threads": torch.get_num_threads(),
+                    "median_s": med[lab],
+                    "min_s": float(np.min(t)),
+                    "median_cpu_s": cpu[lab],
+                    "repeats": args.repeats,
+                    "gemm_gflops": rate / 1e9,
+                    "gemm_bound_s": flops / rate,
+                    "ratio_to_gemm_bound": cpu[lab] / (flops / rate),
+                    "speedup_vs_torch": (
+                        cpu[("torch", m)] / cpu[lab] if ("torch", m) in cpu else None
+                    ),
+                }
+                results.append(row)
+                print(
+                    f"N={n:4d} M={m:4d} {dname} {k:6s}: median {med[lab]:.4f} s/step "
+                    f"(cpu {cpu[lab]:.4f} s), GEMM bound {row['gemm_bound_s']:.4f} s",
+                    flush=True,
+                )
+    out = {
+        "benchmark": "policy_step --kernels",
+        "machine": machine(),
+        "commit": commit(),
+        "device": "cpu",
+        "threads": torch.get_num_threads(),
+        "numba": getattr(rollout_kernel.numba, "__version__", None),
+        "torch": torch.__version__,
+        "first_numba_call_s": first_call,
+        "note": args.note,
+        "load_average_1_5_15_min": {"before": load_before, "after": os.getloadavg()},
+        "gemm_gflops": rates,
+        "results": results,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+
+
 def round_robin(steps: list, repeats: int, warmup: int, between=None) -> list[list[float]]:
     """Seconds of ``repeats`` calls of every stepper, taken one call each per round after
     ``warmup`` rounds, so that the drifting speed of a shared machine affects all alike;
@@ -242,8 +332,24 @@ def main() -> None:
         help="with --processes: also time one process on M/K particles for these K",
     )
     ap.add_argument("--note", default="", help="with --processes: a remark kept in the file")
+    ap.add_argument(
+        "--kernels",
+        nargs="*",
+        choices=["torch", "numba"],
+        help="time the step with these rollout kernels instead (optim.kernel), interleaved",
+    )
+    ap.add_argument(
+        "--particles", type=int, nargs="*", default=[400], help="with --kernels: values of M"
+    )
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.kernels:
+        if args.out.endswith("policy_step.json"):
+            args.out = args.out.replace("policy_step.json", "policy_step_kernel.json")
+        if args.quick:
+            args.points, args.repeats = [60], 3
+        kernels_main(args)
+        return
     if args.processes or args.slices:
         if args.out.endswith("policy_step.json"):
             args.out = args.out.replace("policy_step.json", "policy_step_processes.json")

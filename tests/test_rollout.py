@@ -65,7 +65,11 @@ def _run(model, policy, fused, dtype, dropout, sample):
     g = torch.Generator().manual_seed(7)
     x0 = 0.1 * torch.randn(40, 4, generator=g, dtype=dtype)
     policy.zero_grad()
-    states, inputs = rollout(model, policy, x0, 12, g, dropout=dropout, sample=sample, fused=fused)
+    # kernel="torch": these tests are about the torch path's FusedStep (the compiled rollout
+    # kernel is checked against it in tests/test_rollout_kernel.py)
+    states, inputs = rollout(
+        model, policy, x0, 12, g, dropout=dropout, sample=sample, fused=fused, kernel="torch"
+    )
     # A cost on states and inputs, so that gradients enter through both outputs of a step.
     (states.square().sum() + 0.1 * inputs.square().sum()).backward()
     grads = [p.grad.clone() for p in policy.parameters()]
@@ -124,7 +128,7 @@ def test_output_bound_keeps_a_diverging_model_finite():
         g = torch.Generator().manual_seed(7)
         x0 = 3 * torch.randn(40, 4, generator=g, dtype=torch.float64)
         policy.zero_grad()
-        states, inputs = rollout(model, policy, x0, 40, g, fused=fused)
+        states, inputs = rollout(model, policy, x0, 40, g, fused=fused, kernel="torch")
         states.square().mean().backward()
         return [states.detach(), inputs.detach(), *(p.grad.clone() for p in policy.parameters())]
 
