@@ -173,3 +173,92 @@ def test_registry_and_errors():
         make_cost("cartpole", l_x=1.0)
     with pytest.raises(ValueError, match="target"):
         make_cost("saturating", lengthscales=1.0)
+
+
+# -- input terms ------------------------------------------------------------------------------
+def _pendulum_state_cost(**params):
+    from mcpilco.costs import cost_from_config
+    from mcpilco.systems.pendulum import PENDULUM_SPEC
+
+    base = {"target": {"theta": math.pi}, "widths": {"theta": 2.0, "dtheta": 8.0}}
+    return cost_from_config("state", {**base, **params}, PENDULUM_SPEC)
+
+
+def test_state_cost_input_terms_hand_values():
+    from mcpilco.costs import takes_inputs, trajectory_costs
+
+    x = torch.tensor([[[0.0, 1.0]], [[3.0, -2.0]], [[math.pi, 0.0]]], dtype=torch.float64)
+    u = torch.tensor([[[1.5]], [[-0.5]]], dtype=torch.float64)  # [T=2, M=1, du=1]
+    plain = _pendulum_state_cost()
+    state_part = plain(x)
+    quad = _pendulum_state_cost(input_weight=0.2, input_widths=[2.0])
+    sat = _pendulum_state_cost(input_weight=0.2, input_widths=2.0, input_penalty="saturating")
+    assert takes_inputs(quad) and takes_inputs(plain) and not takes_inputs(make_cost("cartpole"))
+    q = torch.tensor([[(1.5 / 2) ** 2], [(0.5 / 2) ** 2], [0.0]], dtype=torch.float64)
+    torch.testing.assert_close(trajectory_costs(quad, x, u), state_part + 0.2 * q)
+    torch.testing.assert_close(trajectory_costs(sat, x, u), state_part + 0.2 * -torch.expm1(-q))
+    # no input term: the same numbers with or without the inputs, as every existing cost
+    assert torch.equal(trajectory_costs(plain, x, u), state_part)
+    xc = torch.randn(3, 5, 4, generator=_gen(3), dtype=torch.float64)
+    uc = torch.randn(2, 5, 1, generator=_gen(4), dtype=torch.float64)
+    for cost in (make_cost("cartpole"), make_cost("saturating", target=0.0, lengthscales=1.0)):
+        assert torch.equal(trajectory_costs(cost, xc, uc), cost(xc))
+    # the gradient reaches the inputs
+    ug = u.clone().requires_grad_()
+    (g,) = torch.autograd.grad(trajectory_costs(quad, x, ug).sum(), ug)
+    torch.testing.assert_close(g, 0.2 * 2 * u / 4.0)
+
+
+def test_state_cost_input_term_errors_name_the_field():
+    from mcpilco.costs import trajectory_costs
+
+    for params, match in (
+        ({"input_weight": -1.0}, r"cost.params.input_weight: expected a number >= 0"),
+        ({"input_weight": "big"}, r"cost.params.input_weight: expected a number"),
+        ({"input_weight": 1.0, "input_widths": 0.0}, r"cost.params.input_widths: expected"),
+        ({"input_weight": 1.0, "input_widths": []}, r"cost.params.input_widths: give one"),
+        ({"input_penalty": "cubic"}, r"cost.params.input_penalty: 'cubic' is not allowed"),
+        ({"input_gain": 1.0}, r"unknown parameter 'input_gain'"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            _pendulum_state_cost(**params)
+    cost = _pendulum_state_cost(input_weight=1.0, input_widths=[1.0, 2.0])
+    x, u = torch.zeros(3, 1, 2), torch.zeros(2, 1, 1)
+    with pytest.raises(ValueError, match=r"cost.params.input_widths: 2 widths for 1 input"):
+        trajectory_costs(cost, x, u)
+    with pytest.raises(ValueError, match=r"cost.params.input_weight: the input term needs"):
+        cost(x)
+    with pytest.raises(ValueError, match=r"one time step fewer"):
+        trajectory_costs(cost, x, torch.zeros(3, 1, 1))
+
+
+def test_policy_optimiser_and_black_drops_pass_the_inputs_to_the_cost():
+    from conftest import fitted_pendulum_model
+    from mcpilco.algorithms.blackdrops import population_cost
+    from mcpilco.config import OptimConfig
+    from mcpilco.optimize import expected_cost, optimize_policy
+    from mcpilco.policies.rbf import RBFPolicy
+    from mcpilco.rollout import rollout
+
+    system, model, init = fitted_pendulum_model(20)
+    seen = []
+
+    def spy(x, u=None):
+        seen.append(u)
+        return x[..., 0] * 0.0 + (u * u).sum(-1)
+
+    pol = RBFPolicy(system.spec, 1, system.u_max, num_basis=5, generator=_gen(0))
+    cfg = OptimConfig(particles=6, min_steps=100)
+    optimize_policy(model, pol, init, spy, 8, cfg, 1, _gen(1))
+    assert len(seen) == 1 and seen[0].shape == (9, 6, 1)
+    x0 = init.sample(6, _gen(5))
+    states, inputs = rollout(model, pol, x0, 8, _gen(6))
+    assert torch.equal(seen[0][-1], torch.zeros(6, 1))  # no input at the last state
+    j = expected_cost(states, spy, inputs)
+    assert float(j.detach()) == pytest.approx(float((inputs**2).sum(-1).mean(1).sum()))
+    # Black-DROPS' batched population rollout: [T+1, P, M, du]
+    theta = torch.nn.utils.parameters_to_vector(pol.parameters()).detach()[None].repeat(2, 1)
+    eps = torch.randn(8, 6, model.num_outputs, generator=_gen(7), dtype=torch.float64)
+    seen.clear()
+    c = population_cost(model, pol, theta, x0, eps, spy)
+    assert seen[0].shape == (9, 2, 6, 1) and c.shape == (2,) and float(c[0]) > 0

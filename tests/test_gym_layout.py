@@ -3,6 +3,7 @@ success criteria by state name, user code by reference, the gym presets."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import subprocess
@@ -157,6 +158,33 @@ def test_state_success_window_and_angles():
     assert not state_success(x, 0.05, window=0.0, **{**kw, "tolerances": {"dtheta": 0.5}})
     with pytest.raises(ValueError, match="need 61"):
         state_success(x, 0.05, window=3.0, **kw)
+
+
+def test_declared_input_term_enters_the_real_cost(tmp_path, capsys):
+    toml = tmp_path / "pend.toml"
+    toml.write_text(
+        'extends = "pendulum"\n[cost]\nname = "state"\n'
+        "params = { target = { theta = 3.141592653589793 }, widths = { theta = 2.0 }, "
+        'input_weight = 0.5, input_widths = 1.5, input_penalty = "quadratic" }\n'
+    )
+    run = tmp_path / "run"
+    assert main(["run", "--config", str(toml), "--out", str(run), "-q", *TINY_SET]) == 0
+    cfg = config.load(run / "config.toml")
+    assert cfg.cost.params["input_weight"] == 0.5
+    rows = [r for r in (run / "metrics.jsonl").read_text().splitlines() if '"cost"' in r]
+    real = {(m["trial"], m["phase"]): m["cost"] for m in map(json.loads, rows)}
+    for k, phase in ((0, "explore"), (1, "execute")):
+        d = np.load(run / f"trial_{k:03d}" / "data.npz")
+        a = np.angle(np.exp(1j * (d["true_states"][:, 0] - math.pi)))  # on the circle
+        want = (1 - np.exp(-((a / 2.0) ** 2))).sum() + 0.5 * ((d["inputs"] / 1.5) ** 2).sum()
+        assert real[(k, phase)] == pytest.approx(want, rel=1e-9)
+    # the widths must match the input size; refused before a run directory is made
+    bad = tmp_path / "bad"
+    toml.write_text(toml.read_text().replace("input_widths = 1.5", "input_widths = [1.0, 2.0]"))
+    capsys.readouterr()
+    assert main(["run", "--config", str(toml), "--out", str(bad), "-q", *TINY_SET]) != 0
+    assert "cost.params.input_widths: 2 widths for 1 input" in capsys.readouterr().err
+    assert not bad.exists()
 
 
 # -- user code by reference -------------------------------------------------------------------

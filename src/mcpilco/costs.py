@@ -1,8 +1,13 @@
-"""Cost functions: pure, differentiable torch functions of particle states.
+"""Cost functions: pure, differentiable torch functions of particle states (and inputs).
 
 Every cost maps states ``[..., dx]`` (typically ``T x M x dx``: time, particles, state) to costs
-``[...]`` (``T x M``), with values in ``[0, 1)``. Costs have no state and no parameters to learn;
-:func:`make_cost` binds their keyword parameters by name for configs.
+``[...]`` (``T x M``), with values in ``[0, 1)`` for the built-in state terms. Costs have no
+state and no parameters to learn; :func:`make_cost` binds their keyword parameters by name for
+configs. A cost whose function has a parameter ``u`` also sees the inputs: it is called as
+``cost(x, u=u)`` with ``u [..., du]`` of the same leading shape, the input applied at each
+state; every caller goes through :func:`trajectory_costs`, which gives the last state of a
+trajectory (no input applied there) a zero input. The ``state`` cost has input terms
+(``input_weight``, ``input_widths``, ``input_penalty``).
 
 Example:
     >>> cost = make_cost("cartpole", l_theta=3.0, l_p=1.0)
@@ -21,8 +26,12 @@ import torch
 
 from mcpilco.spec import StateSpec
 
-Cost = Callable[[torch.Tensor], torch.Tensor]
-"""``cost(x [..., dx]) -> [...]``."""
+Cost = Callable[..., torch.Tensor]
+"""``cost(x [..., dx]) -> [...]``, or ``cost(x, u=u [..., du])`` for a cost that takes inputs
+(:func:`takes_inputs`); call costs through :func:`trajectory_costs`."""
+
+INPUT_PENALTIES = ("quadratic", "saturating")
+"""``state`` cost ``input_penalty`` choices."""
 
 
 def wrap_angle(a: torch.Tensor) -> torch.Tensor:
@@ -167,7 +176,11 @@ def state_cost(
     target: dict[str, float] | None = None,
     widths: dict[str, float] | None = None,
     angle_distance: str = "circle",
+    input_weight: float = 0.0,
+    input_widths: float | Sequence[float] = 1.0,
+    input_penalty: str = "quadratic",
     spec: StateSpec | None = None,
+    u: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Saturating distance to a target state, components by name (``cost.name = "state"``).
 
@@ -180,22 +193,72 @@ def state_cost(
     distance in angle space keeps a gradient at the point opposite the target, where a
     saturating cost on ``cos``/``sin`` has none.
 
+    With ``input_weight > 0`` an input term is added: ``input_weight * q(u)`` with
+    ``q(u) = sum_j (u_j / w_j)^2`` (``input_penalty = "quadratic"``) or
+    ``q(u) = 1 - exp(-sum_j (u_j / w_j)^2)`` (``"saturating"``, at most 1), ``w`` the
+    ``input_widths`` (one per input component, or one for all). The cost then lies in
+    ``[0, 1 + input_weight * q)``; the input of the last state of a trajectory is zero.
+
     Args:
         x: ``[..., dx]`` states.
         target: State name -> target value.
         widths: State name -> lengthscale (> 0; ``inf`` leaves the component out).
         angle_distance: ``circle`` or ``raw``.
+        input_weight: Weight of the input term (>= 0; 0, the default, leaves it out).
+        input_widths: Input scale(s) ``w`` (> 0), a number or one per input component.
+        input_penalty: ``quadratic`` or ``saturating``.
         spec: The state description (bound by :func:`cost_from_config`).
+        u: ``[..., du]`` inputs applied at ``x`` (passed by :func:`trajectory_costs`); needed
+            when ``input_weight > 0``.
 
     Returns:
-        ``[...]`` costs in ``[0, 1)``.
+        ``[...]`` costs.
     """
     idx, tgt, wid, ang = _state_terms(target, widths, angle_distance, spec)
     diff = x[..., idx] - _vector(tgt, x)
     if ang:
         diff = diff.clone()
         diff[..., ang] = wrap_angle(diff[..., ang])
-    return _saturate(diff, _vector(wid, x))
+    c = _saturate(diff, _vector(wid, x))
+    if not input_weight:
+        return c
+    if u is None:
+        raise ValueError("cost.params.input_weight: the input term needs the inputs (u)")
+    return c + input_weight * _input_term(u, input_widths, input_penalty)
+
+
+def _input_term(u: torch.Tensor, widths: float | Sequence[float], penalty: str) -> torch.Tensor:
+    """``q(u) [...]`` of :func:`state_cost` for inputs ``u [..., du]``."""
+    w = _vector(widths, u)
+    if w.ndim > 1 or (w.ndim == 1 and w.shape[0] not in (1, u.shape[-1])):
+        raise ValueError(
+            f"cost.params.input_widths: {w.shape[0] if w.ndim == 1 else tuple(w.shape)} "
+            f"widths for {u.shape[-1]} input component(s); give one, or one per component"
+        )
+    scaled = u * (1.0 / w)
+    s = (scaled * scaled).sum(dim=-1)
+    return s if penalty == "quadratic" else -torch.expm1(-s)
+
+
+def _input_params(weight: object, widths: object, penalty: object) -> None:
+    """Check the input-term parameters of :func:`state_cost`; ``ValueError`` names the field."""
+    if isinstance(weight, bool) or not isinstance(weight, int | float) or not weight >= 0:
+        raise ValueError(f"cost.params.input_weight: expected a number >= 0, got {weight!r}")
+    if not math.isfinite(weight):
+        raise ValueError(f"cost.params.input_weight: must be finite, got {weight!r}")
+    items = widths if isinstance(widths, list | tuple) else [widths]
+    if not items:
+        raise ValueError("cost.params.input_widths: give one width, or one per input component")
+    for v in items:
+        if isinstance(v, bool) or not isinstance(v, int | float) or not (0 < v < math.inf):
+            raise ValueError(
+                f"cost.params.input_widths: expected finite numbers > 0, got {widths!r}"
+            )
+    if penalty not in INPUT_PENALTIES:
+        raise ValueError(
+            f"cost.params.input_penalty: {penalty!r} is not allowed; choose one of "
+            f"{', '.join(INPUT_PENALTIES)}"
+        )
 
 
 def _state_terms(
@@ -254,7 +317,7 @@ def make_cost(name: str, **params: object) -> Cost:
     """
     fn = resolve_cost(name)
     sig = inspect.signature(fn)
-    allowed = [p for p in sig.parameters if p != "x"]
+    allowed = [p for p in sig.parameters if p not in ("x", "u")]
     for key in params:
         if key not in allowed:
             raise ValueError(
@@ -276,7 +339,46 @@ def make_cost(name: str, **params: object) -> Cost:
             params.get("angle_distance", "circle"),  # type: ignore[arg-type]
             params.get("spec"),  # type: ignore[arg-type]
         )
+        _input_params(
+            params.get("input_weight", 0.0),
+            params.get("input_widths", 1.0),
+            params.get("input_penalty", "quadratic"),
+        )
     return functools.partial(fn, **params)
+
+
+def takes_inputs(cost: Cost) -> bool:
+    """True when ``cost`` (a function, or one bound by :func:`make_cost`) has a parameter
+    ``u``: :func:`trajectory_costs` then passes it the inputs."""
+    fn = cost.func if isinstance(cost, functools.partial) else cost
+    try:
+        return "u" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def trajectory_costs(
+    cost: Cost, states: torch.Tensor, inputs: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Per-step costs ``[T+1, ...]`` of states ``[T+1, ..., dx]`` and the inputs ``[T, ...,
+    du]`` applied at the first ``T`` of them: ``cost(states)``, or for a cost that
+    :func:`takes_inputs`, ``cost(states, u=...)`` with the inputs and a zero input at the last
+    state. Every place a run evaluates its cost (particle rollouts, real episodes) calls this.
+    Without ``inputs`` the cost is called on the states alone (the ``state`` cost then refuses
+    an input term).
+
+    Raises:
+        ValueError: inputs whose leading shape is not ``states``' with one time step fewer.
+    """
+    if inputs is None or not takes_inputs(cost):
+        return cost(states)
+    if inputs.shape[0] != states.shape[0] - 1 or inputs.shape[1:-1] != states.shape[1:-1]:
+        raise ValueError(
+            f"inputs of shape {tuple(inputs.shape)} for states of shape {tuple(states.shape)}; "
+            "expected one time step fewer and the same particle dimensions"
+        )
+    u = torch.cat([inputs, torch.zeros_like(inputs[:1])])
+    return cost(states, u=u.to(states.dtype))
 
 
 def cost_from_config(name: str, params: dict[str, object], spec: StateSpec) -> Cost:

@@ -59,7 +59,7 @@ def evaluate_run(
     for done in range(1, episodes + 1):
         x0 = algo.initial.sample_np(rng)
         traj = run_episode(algo.system, algo.policy.controller(), algo.cfg.episode_steps, rng, x0)
-        cost, ok = algo.score(traj.true_states)
+        cost, ok = algo.score(traj.true_states, traj.inputs)
         costs.append(cost)
         wins.append(bool(ok))
         if progress is not None:

@@ -85,7 +85,9 @@ def prepare(cfg: ExperimentConfig) -> ExperimentConfig:
     Raises:
         ConfigError: naming the field, before anything is written.
     """
-    from mcpilco.costs import cost_from_config
+    import torch
+
+    from mcpilco.costs import cost_from_config, trajectory_costs
     from mcpilco.systems import success_fn, system_from_config
 
     sc = cfg.system
@@ -123,7 +125,10 @@ def prepare(cfg: ExperimentConfig) -> ExperimentConfig:
                 )
     try:
         if cfg.algorithm != "mcpilco-tracking":  # its cost gets the system's reference later
-            cost_from_config(cfg.cost.name, cfg.cost.params, spec)
+            cost = cost_from_config(cfg.cost.name, cfg.cost.params, spec)
+            if cfg.cost.name == "state":  # the input term's widths against the input size
+                x = torch.zeros((2, 1, spec.dim), dtype=torch.float64)
+                trajectory_costs(cost, x, torch.zeros((1, 1, system.input_dim), dtype=x.dtype))
     except ValueError as e:
         msg = str(e)
         raise ConfigError(msg if msg.startswith("cost.") else f"cost.params: {msg}") from None

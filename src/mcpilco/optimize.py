@@ -53,13 +53,14 @@ import numpy as np
 import torch
 
 from mcpilco.config import OptimConfig
+from mcpilco.costs import trajectory_costs
 from mcpilco.distributions import InitialDistribution
 from mcpilco.models.dynamics import DynamicsModel
 from mcpilco.rollout import rollout
 
 log = logging.getLogger(__name__)
 
-CostFn = Callable[[torch.Tensor], torch.Tensor]
+CostFn = Callable[..., torch.Tensor]
 SuccessFn = Callable[[np.ndarray], bool]
 """``success(states [T+1, dx]) -> bool`` for one particle's predicted trajectory."""
 
@@ -176,9 +177,13 @@ def clip_gradient(params: Iterable[torch.Tensor], max_norm: float) -> bool:
     return True
 
 
-def expected_cost(states: torch.Tensor, cost_fn: CostFn) -> torch.Tensor:
-    """J = sum over t of the particle mean of c(x_t) for ``states [T+1, M, dx]``."""
-    return cost_fn(states).mean(dim=1).sum()
+def expected_cost(
+    states: torch.Tensor, cost_fn: CostFn, inputs: torch.Tensor | None = None
+) -> torch.Tensor:
+    """J = sum over t of the particle mean of c(x_t) for ``states [T+1, M, dx]`` (and
+    ``c(x_t, u_t)`` with ``inputs [T, M, du]`` for a cost that takes inputs, see
+    :func:`mcpilco.costs.trajectory_costs`)."""
+    return trajectory_costs(cost_fn, states, inputs).mean(dim=1).sum()
 
 
 def optimize_policy(
@@ -204,7 +209,8 @@ def optimize_policy(
         model: A fitted dynamics model.
         policy: Differentiable policy with ``reinitialize(generator)``.
         initial: p(x0) for the particles.
-        cost_fn: ``[T+1, M, dx] -> [T+1, M]``.
+        cost_fn: ``[T+1, M, dx] -> [T+1, M]`` (called through
+            :func:`mcpilco.costs.trajectory_costs`, with the inputs when it takes them).
         horizon: Steps per rollout.
         cfg: Optimisation settings.
         max_steps: Upper bound on the number of Adam steps.
@@ -212,8 +218,9 @@ def optimize_policy(
         callback: Called after every step with that step's trace entry.
         rollout_fn: The particle rollout, called like :func:`mcpilco.rollout.rollout`
             (``model, policy, x0, horizon, generator, dropout=``) and returning ``states
-            [T+1, M, dx]`` first; MC-PILCO4PMS passes one that simulates the measurement chain.
-            The default, :func:`~mcpilco.rollout.rollout`, runs with ``kernel=cfg.kernel``.
+            [T+1, M, dx]`` and ``inputs [T, M, du]`` (the cost sees both); MC-PILCO4PMS passes
+            one that simulates the measurement chain. The default,
+            :func:`~mcpilco.rollout.rollout`, runs with ``kernel=cfg.kernel``.
         checkpoint: Called with the loop's state (tensors and plain containers, for
             ``torch.save``) after a step when ``checkpoint_every_s`` seconds have passed since
             the start or the last call. The tensors are the loop's own (policy parameters,
@@ -271,8 +278,10 @@ def optimize_policy(
     while res.steps < max_steps:
         if particle_cost is None:
             x0 = initial.sample(cfg.particles, generator, dtype=dtype, device=device)
-            states, _ = rollout_fn(model, policy, x0, horizon, generator, dropout=sched.dropout)
-            J = expected_cost(states, cost_fn)
+            states, inputs = rollout_fn(
+                model, policy, x0, horizon, generator, dropout=sched.dropout
+            )
+            J = expected_cost(states, cost_fn, inputs)
         else:  # the same cost and gradient from several processes (mcpilco.parallel)
             J = particle_cost(generator, sched.dropout)
         ok = bool(torch.isfinite(J))

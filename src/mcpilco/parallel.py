@@ -42,6 +42,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from mcpilco.costs import trajectory_costs
 from mcpilco.distributions import InitialDistribution
 from mcpilco.measurement import MeasurementModel
 from mcpilco.models.dynamics import DynamicsModel
@@ -148,7 +149,8 @@ class ParticlePool:
         model: The fitted dynamics model (not changed while the pool lives).
         policy: The policy being optimised; its parameters are sent at every step.
         initial: p(x0) of the particles.
-        cost_fn: ``[T+1, M, dx] -> [T+1, M]``.
+        cost_fn: ``[T+1, M, dx] -> [T+1, M]`` (with the inputs when it takes them, see
+            :func:`mcpilco.costs.trajectory_costs`).
         horizon: Steps per rollout T.
         particles: Particles per step M.
         timeout_s: Seconds a step may wait for a worker before :class:`WorkerError`.
@@ -168,7 +170,7 @@ class ParticlePool:
         model: DynamicsModel,
         policy: torch.nn.Module,
         initial: InitialDistribution,
-        cost_fn: Callable[[Tensor], Tensor],
+        cost_fn: Callable[..., Tensor],
         horizon: int,
         particles: int,
         timeout_s: float = 3600.0,
@@ -240,7 +242,7 @@ class ParticlePool:
             assert self.keep is not None
             masks = (self.keep[:, a:b].contiguous().view(torch.bool), scale)
         if self.measurement is None:
-            states, _ = rollout(
+            states, inputs = rollout(
                 self.model, self.policy, x0, self.horizon, self._dummy, noise=(eps, masks),
                 kernel=self.kernel,
             )  # fmt: skip
@@ -249,11 +251,11 @@ class ParticlePool:
 
             assert self.meas is not None
             noise = (self.meas[:, a:b].contiguous(), (eps, masks))
-            states, _ = pms_rollout(
+            states, inputs = pms_rollout(
                 self.model, self.policy, x0, self.horizon, self._dummy, self.measurement,
                 noise=noise,
             )  # fmt: skip
-        return self.cost_fn(states).sum() / self.particles
+        return trajectory_costs(self.cost_fn, states, inputs).sum() / self.particles
 
     # -- worker side -----------------------------------------------------------------------
     def _serve(self, k: int, conn: Any, parent: int) -> None:

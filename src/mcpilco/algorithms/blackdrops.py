@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from mcpilco.algorithms.mcpilco import MCPILCO, phase_seed, torch_generator
-from mcpilco.costs import Cost
+from mcpilco.costs import Cost, trajectory_costs
 from mcpilco.models.dynamics import DynamicsModel
 from mcpilco.policies.rbf import RBFPolicy, default_centre_range
 
@@ -108,20 +108,23 @@ def population_cost(
         theta: ``[P, n]`` candidates.
         x0: ``[M, dx]`` initial particles (shared by all candidates).
         eps: ``[T, M, num_outputs]`` standard-normal model noise (shared).
-        cost_fn: ``[T+1, P, M, dx] -> [T+1, P, M]``.
+        cost_fn: ``[T+1, P, M, dx] -> [T+1, P, M]`` (with the inputs ``[T, P, M, du]`` when it
+            takes them, see :func:`mcpilco.costs.trajectory_costs`).
 
     Returns:
         ``[P]``: sum over time of the particle mean of the cost.
     """
     p, (m, dx) = theta.shape[0], x0.shape
     x = x0.expand(p, m, dx)
-    xs = [x]
+    xs, us = [x], []
     for t in range(eps.shape[0]):
         u = batched_policy(policy, theta, x)
         e = eps[t].expand(p, -1, -1).reshape(p * m, -1)
         x = model.step(x.reshape(p * m, dx), u.reshape(p * m, -1), e).reshape(p, m, dx)
         xs.append(x)
-    return cost_fn(torch.stack(xs)).mean(-1).sum(0)
+        us.append(u)
+    inputs = torch.stack(us) if us else None
+    return trajectory_costs(cost_fn, torch.stack(xs), inputs).mean(-1).sum(0)
 
 
 def parameter_scale(policy: RBFPolicy, centre_range: list[float] | None) -> torch.Tensor:

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from mcpilco.config import ConfigError, ExperimentConfig
-from mcpilco.costs import cost_from_config
+from mcpilco.costs import cost_from_config, trajectory_costs
 from mcpilco.distributions import InitialDistribution
 from mcpilco.faults import with_faults
 from mcpilco.gp.exact import GPNumericalError
@@ -170,12 +170,15 @@ class MCPILCO:
         configured length, so that bad parameters are refused before any work starts."""
         zeros = np.zeros((self.cfg.episode_steps + 1, self.spec.dim))
         x = torch.tensor(zeros, dtype=torch.float64)[:, None, :].requires_grad_(True)
+        u = torch.zeros(
+            (self.cfg.episode_steps, 1, self.system.input_dim), dtype=torch.float64
+        ).requires_grad_(True)
         try:
-            c = self.cost_fn(x)
+            c = trajectory_costs(self.cost_fn, x, u)
             ok = tuple(c.shape) == (zeros.shape[0], 1) and bool(torch.isfinite(c).all())
             if ok and c.requires_grad:
-                (g,) = torch.autograd.grad(c.sum(), x, allow_unused=True)
-                ok = g is None or bool(torch.isfinite(g).all())
+                grads = torch.autograd.grad(c.sum(), (x, u), allow_unused=True)
+                ok = all(g is None or bool(torch.isfinite(g).all()) for g in grads)
         except (TypeError, ValueError, RuntimeError, IndexError) as e:
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise ConfigError(f"cost.params: cost {self.cfg.cost.name!r} fails: {msg}") from None
@@ -383,7 +386,7 @@ class MCPILCO:
                 f"trial {trial}: measured state is not finite at time step {bad_step}; "
                 f"the trial's data are kept in {self.run_dir.path / rel}"
             )
-        cost, ok = self.score(true)
+        cost, ok = self.score(true, inputs)
         self._finish(
             {
                 "trial": trial,
@@ -394,11 +397,18 @@ class MCPILCO:
             }
         )
 
-    def score(self, true_states: np.ndarray) -> tuple[float, bool | None]:
+    def score(
+        self, true_states: np.ndarray, inputs: np.ndarray | None = None
+    ) -> tuple[float, bool | None]:
         """Real cumulative cost and success flag (None without a criterion) of a noiseless
-        trajectory ``[T+1, dx]``."""
+        trajectory ``[T+1, dx]`` and its applied inputs ``[T, du]`` (needed by a cost with an
+        input term)."""
         with torch.no_grad():
-            c = self.cost_fn(torch.as_tensor(true_states, dtype=torch.float64)[:, None, :])
+            c = trajectory_costs(
+                self.cost_fn,
+                torch.as_tensor(true_states, dtype=torch.float64)[:, None, :],
+                None if inputs is None else torch.as_tensor(inputs, dtype=torch.float64)[:, None],
+            )
         ok = bool(self.success(true_states, self.system.dt)) if self.success else None
         return float(c.sum()), ok
 
@@ -544,13 +554,13 @@ class MCPILCO:
         crit, dt = self.success, self.system.dt
         return lambda states: bool(crit(states, dt))
 
-    def _predicted(self, states: torch.Tensor) -> dict[str, float]:
+    def _predicted(self, states: torch.Tensor, inputs: torch.Tensor) -> dict[str, float]:
         """What the model predicts for the policy on the saved particles ``states [T+1, M, dx]``
-        (rolled out without dropout): ``predicted_cost``, their mean cumulative cost (the real
+        and ``inputs [T, M, du]`` (rolled out without dropout): ``predicted_cost``, their mean cumulative cost (the real
         cost's counterpart), and with a success criterion ``predicted_success``, the fraction
         of them that meets it."""
         with torch.no_grad():
-            out = {"predicted_cost": float(expected_cost(states, self.cost_fn))}
+            out = {"predicted_cost": float(expected_cost(states, self.cost_fn, inputs))}
         crit = self._particle_success()
         if crit is not None:
             x = states.detach().cpu().double().numpy()
@@ -618,7 +628,7 @@ class MCPILCO:
                 "grad_clips": res.grad_clips,
                 "restored_best": res.restored_best,
                 "beyond_bound": self.model.beyond_bounds(states, inputs),
-                **self._predicted(states),
+                **self._predicted(states, inputs),
                 **({"solved_checks": res.solved_checks} if oc.solved_stop > 0 else {}),
                 **resumed,
             }
