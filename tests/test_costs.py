@@ -255,7 +255,8 @@ def test_policy_optimiser_and_black_drops_pass_the_inputs_to_the_cost():
     states, inputs = rollout(model, pol, x0, 8, _gen(6))
     assert torch.equal(seen[0][-1], torch.zeros(6, 1))  # no input at the last state
     j = expected_cost(states, spy, inputs)
-    assert float(j.detach()) == pytest.approx(float((inputs**2).sum(-1).mean(1).sum()))
+    want = float((inputs.detach() ** 2).sum(-1).mean(1).sum())
+    assert float(j.detach()) == pytest.approx(want)
     # Black-DROPS' batched population rollout: [T+1, P, M, du]
     theta = torch.nn.utils.parameters_to_vector(pol.parameters()).detach()[None].repeat(2, 1)
     eps = torch.randn(8, 6, model.num_outputs, generator=_gen(7), dtype=torch.float64)

@@ -198,6 +198,30 @@ def swing_up(x, l_theta=2.0, spec=None):
 
 def upright(true_states, dt):
     return bool(abs(abs(true_states[-1, 0]) - 3.14159) < 0.1)
+
+class Linear(torch.nn.Module):
+    """u = u_max tanh(W x / u_max): a linear state feedback, squashed."""
+
+    def __init__(self, dx, du, u_max, generator, dtype, gain):
+        super().__init__()
+        self.register_buffer("u_max", torch.as_tensor(u_max, dtype=dtype))
+        self.weight = torch.nn.Parameter(torch.zeros(du, dx, dtype=dtype))
+        self.gain = gain
+        self.reinitialize(generator)
+
+    def reinitialize(self, generator):
+        with torch.no_grad():
+            w = torch.randn(self.weight.shape, generator=generator, dtype=torch.float64)
+            self.weight.copy_(self.gain * w)
+
+    def forward(self, x):
+        return self.u_max * torch.tanh(x @ self.weight.T / self.u_max)
+
+def make_policy(spec, input_dim, u_max, generator, dtype, gain=0.5):
+    return Linear(spec.dim, input_dim, u_max, generator, dtype, gain)
+
+def not_a_module(spec, input_dim, u_max, generator, dtype):
+    return lambda x: x
 '''
 
 
@@ -222,18 +246,48 @@ def test_reference_refused_when_not_importable():
         config.from_dict({"cost": {"name": "mine"}})
 
 
-def test_referenced_cost_run_resumes_evaluates_and_sweeps(tmp_path, user_module):
+def test_policy_reference_refusals_name_the_field(user_module):
+    with pytest.raises(ConfigError, match=r"^policy.name: cannot import module 'nosuch52'"):
+        config.from_dict({"policy": {"name": "nosuch52:make"}})
+    with pytest.raises(ConfigError, match=r"^policy.name: 'mlp' is not allowed.*'module:attr"):
+        config.from_dict({"policy": {"name": "mlp"}})
+    with pytest.raises(ConfigError, match=r"^policy.params: the built-in 'rbf' policy takes no"):
+        config.from_dict({"policy": {"params": {"gain": 1.0}}})
+    with pytest.raises(ConfigError, match=r"^policy.name: a policy by reference .* 'blackdrops'"):
+        config.from_dict({"algorithm": "blackdrops", "policy": {"name": "mycosts52:make_policy"}})
+    from mcpilco.layout import prepare
+
+    cfg = config.load("pendulum")
+    for policy, match in (
+        ({"name": "mycosts52:make_policy", "params": {"gian": 1.0}}, r"^policy.params: policy "
+         r"'mycosts52:make_policy' refuses its arguments: .*gian"),
+        ({"name": "mycosts52:not_a_module"}, r"^policy.name: 'mycosts52:not_a_module' returned "
+         r"function, not a torch.nn.Module"),
+        ({"name": "mycosts52:upright"}, r"^policy.params: policy 'mycosts52:upright' refuses"),
+    ):  # fmt: skip
+        bad = config.from_dict(config._merge(cfg.to_dict(), {"policy": policy}))
+        with pytest.raises(ConfigError, match=match):
+            prepare(bad)
+    assert prepare(cfg).policy.name == "rbf"
+
+
+def test_referenced_cost_and_policy_run_resumes_evaluates_and_sweeps(tmp_path, user_module):
     toml = tmp_path / "pend.toml"
     toml.write_text(
         'extends = "pendulum"\nsuccess = "mycosts52:upright"\n'
         '[cost]\nname = "mycosts52:swing_up"\nparams = { l_theta = 3.0 }\n'
+        '[policy]\nname = "mycosts52:make_policy"\nparams = { gain = 0.2 }\n'
     )
     run = tmp_path / "run"
     assert main(["run", "--config", str(toml), "--out", str(run), "-q", *TINY_SET]) == 0
     text = (run / "config.toml").read_text()
     assert 'name = "mycosts52:swing_up"' in text and 'success = "mycosts52:upright"' in text
+    assert 'name = "mycosts52:make_policy"' in text
+    state = torch.load(run / "trial_001" / "policy.pt")
+    assert set(state) == {"u_max", "weight"}  # the user's policy was optimised and saved
     assert main(["resume", str(run), "--trials", "2", "-q"]) == 0
     assert main(["eval", str(run), "--episodes", "1"]) == 0
+    assert main(["export", str(run), "--out", str(tmp_path / "exp")]) != 0  # no export()
     out = tmp_path / "sweep"
     sweep = ["sweep", "--config", str(toml), "--seeds", "1", "--out", str(out), "-q"]
     assert main([*sweep, *TINY_SET]) == 0

@@ -122,11 +122,18 @@ class ModelConfig:
 
 @dataclass
 class PolicyConfig:
-    """Squashed RBF network policy (``u_max`` comes from the system)."""
+    """Squashed RBF network policy (``u_max`` comes from the system).
 
+    ``name``: ``"rbf"`` (the RBF network, set by ``num_basis``, ``lengthscale_init`` and
+    ``centre_range``), or ``"module:attribute"``, a policy factory imported by path and called
+    with ``params`` (see :func:`mcpilco.policies.make_policy`).
+    """
+
+    name: str = "rbf"
     num_basis: int = 200
     lengthscale_init: list[float] = field(default_factory=list)
     centre_range: list[float] = field(default_factory=list)
+    params: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -280,9 +287,13 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.fit_optimizer": ("adam", "lbfgs"),
     "optim.kernel": ("auto", "numba", "torch"),
     "system.layout.set_state": ("auto", "qpos_qvel", "attribute", "reset"),
+    "policy.name": ("rbf",),
 }
 
-REFERENCE_FIELDS = ("system.name", "cost.name", "success")
+POLICY_REFERENCE_ALGORITHMS = ("mcpilco", "mcpilco4pms")
+"""Algorithms that take a policy by reference (the others need the RBF network's structure)."""
+
+REFERENCE_FIELDS = ("system.name", "cost.name", "success", "policy.name")
 """Fields that also take user code by import path, ``"module:attribute"``."""
 
 
@@ -540,6 +551,7 @@ def _check_ranges(cfg: ExperimentConfig) -> None:
         raise ConfigError("model.sod_fit: fitting on the subset of data needs model.sod = true")
     if cfg.algorithm == "pilco":
         _check_pilco(cfg)
+    _check_policy(cfg)
     if cfg.processes > 1:
         _check_processes(cfg)
     from mcpilco.measurement import check_config as check_measurement
@@ -550,6 +562,26 @@ def _check_ranges(cfg: ExperimentConfig) -> None:
     from mcpilco.layout import check_config as check_layout
 
     check_layout(cfg)
+
+
+def _check_policy(cfg: ExperimentConfig) -> None:
+    """``policy.params`` belong to a policy by reference, which the RBF-specific algorithms
+    cannot optimise."""
+    p = cfg.policy
+    if p.name == "rbf":
+        if p.params:
+            raise ConfigError(
+                f"policy.params: the built-in 'rbf' policy takes no params (got "
+                f"{', '.join(p.params)}); its settings are policy.num_basis, "
+                "policy.lengthscale_init and policy.centre_range"
+            )
+        return
+    if cfg.algorithm not in POLICY_REFERENCE_ALGORITHMS:
+        raise ConfigError(
+            f"policy.name: a policy by reference ({p.name!r}) needs algorithm "
+            f"{' or '.join(repr(a) for a in POLICY_REFERENCE_ALGORITHMS)}; "
+            f"{cfg.algorithm!r} works on the RBF network's structure"
+        )
 
 
 def _check_solved_stop(cfg: ExperimentConfig) -> None:

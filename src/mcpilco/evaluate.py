@@ -10,6 +10,7 @@ import numpy as np
 
 from mcpilco import config as config_mod
 from mcpilco.algorithms import MCPILCO, make_algorithm
+from mcpilco.policies import controller
 from mcpilco.runs import RunDir
 from mcpilco.systems import run_episode
 
@@ -58,7 +59,7 @@ def evaluate_run(
     costs, wins = [], []
     for done in range(1, episodes + 1):
         x0 = algo.initial.sample_np(rng)
-        traj = run_episode(algo.system, algo.policy.controller(), algo.cfg.episode_steps, rng, x0)
+        traj = run_episode(algo.system, controller(algo.policy), algo.cfg.episode_steps, rng, x0)
         cost, ok = algo.score(traj.true_states, traj.inputs)
         costs.append(cost)
         wins.append(bool(ok))
@@ -82,6 +83,11 @@ def export_run(run_dir: Path, out: Path | None = None, trial: int | None = None)
     out = Path(out) if out is not None else algo.run_dir.path / "export"
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise FileExistsError(f"{out}: already exists and is not empty; choose another --out")
+    if not callable(getattr(algo.policy, "export", None)):
+        raise ValueError(
+            f"{run_dir}: policy {algo.cfg.policy.name!r} has no export() method; only a policy "
+            "with one (the RBF network) can be exported for deployment"
+        )
     exported = algo.policy.export()
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)

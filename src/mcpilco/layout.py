@@ -132,6 +132,10 @@ def prepare(cfg: ExperimentConfig) -> ExperimentConfig:
     except ValueError as e:
         msg = str(e)
         raise ConfigError(msg if msg.startswith("cost.") else f"cost.params: {msg}") from None
+    if cfg.policy.name != "rbf":  # a policy by reference: its parameters and interface
+        from mcpilco.policies import make_policy
+
+        make_policy(cfg.policy, spec, system.input_dim, system.u_max, torch.Generator())
     try:
         success_fn(cfg.success, getattr(system, "params", None), cfg.success_params, spec)
     except ValueError as e:

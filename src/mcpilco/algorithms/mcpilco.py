@@ -26,6 +26,7 @@ from mcpilco.gp.features import model_feature_map
 from mcpilco.measurement import measured_system
 from mcpilco.models.dynamics import MODELS, DynamicsModel, make_kernel_factory
 from mcpilco.optimize import OptimResult, expected_cost, optimize_policy
+from mcpilco.policies import controller, make_policy
 from mcpilco.policies.exploration import make_exploration
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.recovery import ModelFitError, OptimisationError, RunFailure, counting, note
@@ -214,10 +215,16 @@ class MCPILCO:
         )
 
     def _new_policy(self, cls: Callable[..., Any] = RBFPolicy, **extra: Any) -> Any:
-        """The configured RBF policy (or ``cls``, a variant taking the same arguments plus
+        """The configured policy (:func:`mcpilco.policies.make_policy`: the RBF network or a
+        policy by reference; or ``cls``, an RBF variant taking the same arguments plus
         ``extra``), initialised from the run's ``init`` seed."""
         p = self.cfg.policy
         g = torch_generator(phase_seed(self.cfg.seed, 0, "init"), self.device)
+        if cls is RBFPolicy and not extra:
+            made = make_policy(
+                p, self.spec, self.system.input_dim, self.system.u_max, g, self.dtype
+            )
+            return made.to(self.device)
         policy = cls(
             self.spec,
             self.system.input_dim,
@@ -637,4 +644,4 @@ class MCPILCO:
 
     def _execute(self, trial: int) -> None:
         self.policy.eval()
-        self._episode(trial, "execute", lambda x, t: self.policy.act(x))
+        self._episode(trial, "execute", controller(self.policy))
