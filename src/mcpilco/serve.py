@@ -318,6 +318,11 @@ class _ServeMixin:
 
     # -- the loop -------------------------------------------------------------------------
     def run(self) -> list[dict[str, Any]]:
+        if not callable(getattr(self.policy, "export", None)):
+            raise ValueError(
+                f"policy.name: {self.cfg.policy.name!r} has no export() method; the rig gets "
+                "the exported policy (the RBF network's), so serve needs one"
+            )
         for folder in (self.inbox, self.outbox):
             # A link would lead the reads (or writes) out of the run directory.
             if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
