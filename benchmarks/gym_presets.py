@@ -1,15 +1,17 @@
 """The table of docs/gym_mujoco.md: Gymnasium environments learned from a config file alone.
 
-    python benchmarks/gym_presets.py [--seeds 5] [--presets gym-pendulum ...] [--runs DIR]
-                                     [--workers N] [--out FILE] [--quick]
+    python benchmarks/gym_presets.py [--seeds 5 | --seed-list S ...] [--presets gym-pendulum ...]
+                                     [--runs DIR] [--workers N] [--out FILE] [--quick]
 
 Sweeps each preset (``gym-pendulum``, ``gym-mountain-car``, ``gym-inverted-pendulum``,
 ``gym-reacher``) over the seeds, one sweep directory per preset under ``--runs`` (default
 ``/tmp/gym_presets``; interrupted sweeps resume), and writes ``--out`` (default
-``benchmarks/results/gym_presets.json``): per preset the success rate of the last trial over
-the seeds, the first successful trial of each seed (None: never) and each seed's wall time,
+``benchmarks/results/gym_presets.json``): per preset the seeds, the success rate of the last
+trial over them, the first successful trial of each seed (None: never) and each seed's wall time,
 plus a markdown table on stdout in the layout of the docs table. ``--quick`` shrinks every
-setting to check the script works (its numbers mean nothing).
+setting to check the script works (its numbers mean nothing). ``--seed-list`` runs the seeds
+given instead of ``0 .. N-1``: a sweep directory keeps every seed asked for, so calls with one
+more seed each take a sweep further one run at a time (the finished seeds are skipped).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ QUICK = {
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--seed-list", type=int, nargs="+", help="these seeds instead of --seeds")
     ap.add_argument("--presets", nargs="+", default=PRESETS, choices=PRESETS)
     ap.add_argument("--runs", type=Path, default=Path("/tmp/gym_presets"))
     ap.add_argument("--workers", type=int, default=1)
@@ -50,13 +53,15 @@ def main() -> None:
         over = None
         if args.quick:
             over = {**QUICK, "episode_steps": QUICK_STEPS.get(preset, 10)}
-        res = sweep.sweep(
-            preset, args.seeds, args.runs / preset, overrides=over, workers=args.workers
-        )
+        seeds = args.seed_list or args.seeds
+        res = sweep.sweep(preset, seeds, args.runs / preset, overrides=over, workers=args.workers)
         rows.append(
             {
                 "preset": preset,
                 "seeds": len(res),
+                "seed_values": [r.seed for r in res],
+                "success": [r.success for r in res],
+                "cost": [[round(c, 2) for c in r.cost] for r in res],
                 "finished": sum(r.status in ("done", "skipped") for r in res),
                 "success_rate": float(np.mean([r.succeeded for r in res])),
                 "first_success": [r.solved_by for r in res],
