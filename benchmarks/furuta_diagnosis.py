@@ -67,7 +67,7 @@ from mcpilco.algorithms.mcpilco import phase_seed, torch_generator
 from mcpilco.costs import make_cost
 from mcpilco.optimize import expected_cost, optimize_policy
 from mcpilco.rollout import rollout
-from mcpilco.runs import RunDir, atomic_write_bytes
+from mcpilco.runs import RunDir, atomic_write_bytes, data_file, model_file, policy_file
 from mcpilco.systems.base import ODESystem, rk4
 from mcpilco.systems.furuta import Furuta, furuta_success
 
@@ -197,12 +197,12 @@ def scratch(cfg, tmp: Path, name: str):
 
 
 def load_cfg(run: RunDir, over: dict | None = None):
-    base = config.load(run.path / "config.toml")
+    base = config.load(run.config_path)
     # keep the run's target and angles and change what is given (unless the cost is another one)
     if over and "cost" in over and "name" not in over["cost"]:
         params = {**base.cost.params, **over["cost"]["params"]}
         over = {**over, "cost": {"params": params}}
-    return config.load(run.path / "config.toml", over)
+    return config.load(run.config_path, over)
 
 
 def reoptimise(run: RunDir, trial: int, name: str, tmp: Path) -> dict:
@@ -210,7 +210,7 @@ def reoptimise(run: RunDir, trial: int, name: str, tmp: Path) -> dict:
     cfg = load_cfg(run, over)
     run_cfg = load_cfg(run)
     alg, rd = scratch(cfg, tmp, name)
-    alg.model.load_state_dict(run.read_torch(f"trial_{trial:03d}/model.pt"))
+    alg.model.load_state_dict(run.read_torch(model_file(trial)))
     imitation = None
     if name == "imitate-hand":
         rmse = imitate_hand(alg.policy, cfg)
@@ -220,7 +220,7 @@ def reoptimise(run: RunDir, trial: int, name: str, tmp: Path) -> dict:
         imitation = {"rmse": rmse, "real_cost": round(fit["cost"], 2), "success": fit["success"]}
         alg.policy.train()
     elif not fresh:
-        alg.policy.load_state_dict(run.read_torch(f"trial_{trial - 1:03d}/policy.pt"))
+        alg.policy.load_state_dict(run.read_torch(policy_file(trial - 1)))
     g = torch_generator(phase_seed(cfg.seed, trial, "policy"), alg.device)
     oc = cfg.optim
     t0 = time.perf_counter()
@@ -419,7 +419,7 @@ def on_plant(alg, rd: RunDir, trial: int, res, seconds: float, run_cfg, angle="a
     alg.policy.eval()
     alg._episode(trial, "execute", lambda x, t: alg.policy.act(x))
     row = rd.metrics()[-1]
-    true = rd.read_npz(f"trial_{trial:03d}/data.npz")["true_states"]
+    true = rd.read_npz(data_file(trial))["true_states"]
     run_cost = make_cost(run_cfg.cost.name, **run_cfg.cost.params)  # the run's own cost
     costs = [e["cost"] for e in res.trace]
     return {
@@ -476,12 +476,12 @@ def hand(run: RunDir, trial: int, tmp: Path, particles: int = 100) -> dict:
     cfg = load_cfg(run)
     models = {}
     alg, _ = scratch(cfg, tmp, "hand-se")
-    alg.model.load_state_dict(run.read_torch(f"trial_{trial:03d}/model.pt"))
+    alg.model.load_state_dict(run.read_torch(model_file(trial)))
     models["se (recorded)"] = alg
     sp_cfg = load_cfg(run, {"model": {"kernel": "se+features", "features": "furuta"}})
     sp, rd = scratch(sp_cfg, tmp, "hand-semiparametric")
     for k in range(trial):
-        rd.write_npz(f"trial_{k:03d}/data.npz", **run.read_npz(f"trial_{k:03d}/data.npz"))
+        rd.write_npz(data_file(k), **run.read_npz(data_file(k)))
     for k in range(1, trial + 1):
         sp._fit_model(k)
     models["se+features (refitted)"] = sp

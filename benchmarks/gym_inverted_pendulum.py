@@ -23,7 +23,7 @@ import torch
 from common import commit, machine
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
-from mcpilco.runs import RunDir, atomic_write_bytes
+from mcpilco.runs import RunDir, atomic_write_bytes, data_file
 
 HERE = Path(__file__).resolve().parent
 
@@ -51,7 +51,7 @@ def run_seed(seed: int, runs: Path, quick: bool) -> dict:
     metrics = make_algorithm(cfg, run).run()
     trials = []
     for k in range(cfg.exploration_trials + cfg.trials):
-        x = run.read_npz(f"trial_{k:03d}/data.npz")["true_states"]
+        x = run.read_npz(data_file(k))["true_states"]
         cost = next(
             m["cost"] for m in metrics if m["trial"] == k and m["phase"] in ("explore", "execute")
         )

@@ -34,7 +34,7 @@ from common import commit, machine
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.cli import _overrides
-from mcpilco.runs import RunDir, atomic_write_bytes
+from mcpilco.runs import RunDir, atomic_write_bytes, is_run
 
 HERE = Path(__file__).resolve().parent
 
@@ -216,9 +216,9 @@ def main() -> None:
         over["trials"] = args.trials
     over["seed"] = args.seed
     over = config._merge(over, _overrides(argparse.Namespace(set=args.set)))
-    if (runs / "config.toml").is_file():
+    if is_run(runs):
         run = RunDir.open(runs)
-        cfg = config.load(runs / "config.toml")
+        cfg = config.load(run.config_path)
     else:
         cfg = config.load(args.preset, over)
         run = RunDir.create(runs, config.to_toml(cfg))

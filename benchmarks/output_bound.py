@@ -21,7 +21,7 @@ import torch
 from common import commit
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
-from mcpilco.runs import RunDir
+from mcpilco.runs import CONFIG, MODEL, PARTICLES, TRIAL_PREFIX, RunDir
 
 HERE = Path(__file__).resolve().parent
 
@@ -29,14 +29,14 @@ HERE = Path(__file__).resolve().parent
 def excess(run_path: Path) -> list[float]:
     """Per trial of one run: the largest excess of its saved particles' GP outputs."""
     run = RunDir.open(run_path)
-    model = make_algorithm(config.load(run.path / "config.toml"), run).model
+    model = make_algorithm(config.load(run.config_path), run).model
     out = []
-    for td in sorted(run_path.glob("trial_*")):
-        if not (td / "model.pt").is_file() or not (td / "particles.npz").is_file():
+    for td in sorted(run_path.glob(f"{TRIAL_PREFIX}*")):
+        if not (td / MODEL).is_file() or not (td / PARTICLES).is_file():
             continue
-        y = torch.load(td / "model.pt", weights_only=False)["Y"].numpy()
+        y = torch.load(td / MODEL, weights_only=False)["Y"].numpy()
         lo, hi = y.min(0), y.max(0)
-        s = np.load(td / "particles.npz")["states"]  # [T+1, M, dx]
+        s = np.load(td / PARTICLES)["states"]  # [T+1, M, dx]
         if model.kind == "speed":
             d = s[1:, :, model._dq] - s[:-1, :, model._dq]
         else:
@@ -52,9 +52,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     per_sweep: dict[str, list[float]] = {}
-    for cfg_path in sorted(args.runs.glob("**/config.toml")):
+    for cfg_path in sorted(args.runs.glob(f"**/{CONFIG}")):
         run_path = cfg_path.parent
-        if not any(run_path.glob("trial_*/particles.npz")):
+        if not any(run_path.glob(f"{TRIAL_PREFIX}*/{PARTICLES}")):
             continue
         try:
             values = excess(run_path)

@@ -5,7 +5,7 @@
 
 For every seed of a finished sweep (default ``benchmarks/results/runs/cartpole``) it takes the
 first learning trial that succeeded, loads the model fitted for it (``trial_K/model.pt``) and
-the policy its optimisation started from (``trial_{K-1}/policy.pt``, or the run's initial
+the policy its optimisation started from (``trial_{K-1:03d}/policy.pt``, or the run's initial
 policy for the first learning trial), and re-runs that trial's policy optimisation with the
 run's config changed by ``--set`` (the same generator seeds as the run). The resulting policy
 is then executed on the simulated system with the recorded episode seed, so the replayed and
@@ -58,7 +58,7 @@ from common import commit, machine, read_results, write_labelled, write_results
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.cli import _overrides
-from mcpilco.runs import RunDir
+from mcpilco.runs import CONFIG, RunDir, model_file, particles_file, policy_file
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "results/phase_replay.json"
@@ -81,13 +81,13 @@ def replay(run_path: Path, overrides: dict[str, Any], scratch: Path) -> dict[str
     k = first_success(rows)
     if k is None:
         return None
-    cfg = config.load(run_path / "config.toml", overrides)
+    cfg = config.load(run_path / CONFIG, overrides)
     run = RunDir.create(scratch / run_path.name, config.to_toml(cfg))
     algo = make_algorithm(cfg, run)
     torch.set_num_threads(cfg.threads)
-    run.write_torch(f"trial_{k:03d}/model.pt", src.read_torch(f"trial_{k:03d}/model.pt"))
+    run.write_torch(model_file(k), src.read_torch(model_file(k)))
     if k > cfg.exploration_trials:
-        rel = f"trial_{k - 1:03d}/policy.pt"
+        rel = policy_file(k - 1)
         run.write_torch(rel, src.read_torch(rel))
     algo._load_model(k)
     t0 = time.perf_counter()
@@ -137,15 +137,15 @@ def screen_saved(sweep: Path, threshold: float) -> dict[str, Any]:
     from mcpilco.systems import success_fn
 
     trials = []
-    for run_path in sorted(p.parent for p in sweep.glob("seed_*/config.toml")):
-        cfg = config.load(run_path / "config.toml")
+    for run_path in sorted(p.parent for p in sweep.glob(f"seed_*/{CONFIG}")):
+        cfg = config.load(run_path / CONFIG)
         crit = success_fn(cfg.success)
         if crit is None:
             continue
         src = RunDir.open(run_path)
         real = {r["trial"]: r.get("success") for r in src.metrics() if r["phase"] == "execute"}
         for k in sorted(real):
-            rel = f"trial_{k:03d}/particles.npz"
+            rel = particles_file(k)
             if k < cfg.exploration_trials or not (run_path / rel).is_file():
                 continue
             states = src.read_npz(rel)["states"]
@@ -169,8 +169,8 @@ def screen_saved(sweep: Path, threshold: float) -> dict[str, Any]:
 def project(sweep: Path, stop_steps: int) -> dict[str, Any]:
     """See the module docstring (``--project``)."""
     per_run = []
-    for run_path in sorted(p.parent for p in sweep.glob("seed_*/config.toml")):
-        cfg = config.load(run_path / "config.toml")
+    for run_path in sorted(p.parent for p in sweep.glob(f"seed_*/{CONFIG}")):
+        cfg = config.load(run_path / CONFIG)
         rows = RunDir.open(run_path).metrics()
         k = first_success(rows)
         if k is None:
@@ -245,7 +245,7 @@ def main() -> None:
         return
     if not args.label:
         raise SystemExit("--label: name the screen (e.g. solved_stop=0.9)")
-    runs = sorted(p.parent for p in sweep.glob("seed_*/config.toml"))
+    runs = sorted(p.parent for p in sweep.glob(f"seed_*/{CONFIG}"))
     if args.seeds is not None:
         runs = [r for r in runs if int(r.name.split("_")[1]) in args.seeds]
     overrides = _overrides(argparse.Namespace(set=args.set))

@@ -29,7 +29,7 @@ from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.optimize import expected_cost
 from mcpilco.rollout import rollout
-from mcpilco.runs import RunDir, atomic_write_bytes
+from mcpilco.runs import CONFIG, RunDir, atomic_write_bytes, data_file, model_file
 
 HERE = Path(__file__).resolve().parent
 
@@ -42,19 +42,19 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     run = RunDir.open(args.run)
-    cfg = config.load(Path(args.run) / "config.toml")
+    cfg = config.load(Path(args.run) / CONFIG)
     algo = make_algorithm(cfg, run, None)
     rows = []
     for k in args.trials:
         data = algo.trajectories(k)
-        held = run.read_npz(f"trial_{k:03d}/data.npz")
+        held = run.read_npz(data_file(k))
         x = torch.as_tensor(held["states"][:-1], dtype=algo.dtype)
         u = torch.as_tensor(held["inputs"], dtype=algo.dtype)
         algo._load_policy(k)
         for flag in (False, True):
             model = algo._new_model()
             model.settings = dataclasses.replace(cfg.model, sod_fit=flag)
-            algo._load_state(f"trial_{k - 1:03d}/model.pt", model, "model")
+            algo._load_state(model_file(k - 1), model, "model")
             t0 = time.perf_counter()
             model.fit(data)
             seconds = time.perf_counter() - t0

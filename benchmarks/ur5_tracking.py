@@ -26,7 +26,7 @@ import torch
 from common import commit, machine
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
-from mcpilco.runs import RunDir, atomic_write_bytes
+from mcpilco.runs import RunDir, atomic_write_bytes, data_file
 from mcpilco.tracking import tracking_errors_deg
 
 HERE = Path(__file__).resolve().parent
@@ -77,7 +77,7 @@ def main() -> None:
     metrics = algo.run()
     trials = []
     for k in range(cfg.exploration_trials + cfg.trials):
-        d = run.read_npz(f"trial_{k:03d}/data.npz")
+        d = run.read_npz(data_file(k))
         err = tracking_errors_deg(d["true_states"], algo.reference, range(6))
         cost, _ = algo.score(d["true_states"])
         trials.append(

@@ -32,7 +32,7 @@ import torch
 
 from conftest import TINY
 from mcpilco import config, faults
-from mcpilco.runs import NOT_RECORDED, RunDir, is_temporary
+from mcpilco.runs import NOT_RECORDED, RunDir, is_temporary, trial_file
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
 
@@ -105,7 +105,7 @@ def finished_files(run: Path) -> dict[str, str]:
         return out
     for row in RunDir(run).metrics():
         for name in PHASE_FILES[row["phase"]]:
-            rel = f"trial_{row['trial']:03d}/{name}"
+            rel = trial_file(row["trial"], name)
             out[rel] = _sha(run / rel)
     return out
 

@@ -10,7 +10,7 @@ import torch
 from mcpilco import config
 from mcpilco.algorithms.mcpilco import MCPILCO, MeasurementError
 from mcpilco.cli import main, status_lines
-from mcpilco.runs import RunDir, RunExistsError, cpu_model
+from mcpilco.runs import RunDir, RunExistsError, cpu_model, policy_file
 
 SMALL = {
     "trials": 2,
@@ -41,7 +41,7 @@ def run_small(path, cfg, events=None):
 
 
 def _policy(run, trial):
-    return run.read_torch(f"trial_{trial:03d}/policy.pt")
+    return run.read_torch(policy_file(trial))
 
 
 def test_same_seed_gives_identical_policy(tmp_path):

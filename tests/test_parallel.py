@@ -21,7 +21,7 @@ from mcpilco.optimize import optimize_policy
 from mcpilco.parallel import ParticlePool, WorkerError, slices
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.rollout import FusedStep
-from mcpilco.runs import RunDir, read_jsonl
+from mcpilco.runs import RunDir, read_jsonl, trace_file
 
 HORIZON = 15
 
@@ -192,9 +192,7 @@ def test_whole_run_with_two_processes_equals_one(tmp_path, monkeypatch):
         cfg = config.load("pendulum", config._merge(TINY, {"processes": n, "optim": TRACE}))
         run = RunDir.create(tmp_path / f"p{n}", config.to_toml(cfg))
         make_algorithm(cfg, run).run()
-        rows[n] = [
-            read_jsonl(tmp_path / f"p{n}" / f"trial_{t:03d}" / "optim.jsonl") for t in (1, 2)
-        ]
+        rows[n] = [read_jsonl(run.path / trace_file(t)) for t in (1, 2)]
     assert len(calls) == sum(len(r) for r in rows[2])  # the second run was split
     for a, b in zip(rows[1], rows[2]):
         assert len(a) == len(b) > 0

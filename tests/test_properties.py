@@ -22,7 +22,7 @@ from mcpilco import config
 from mcpilco.cli import _load_config, build_parser, main
 from mcpilco.config import CHOICES, RANGES, ConfigError, ExperimentConfig
 from mcpilco.deploy import DeployedPolicy, load_policy
-from mcpilco.runs import RunDir
+from mcpilco.runs import RunDir, trial_file
 
 SETTINGS = settings(
     max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
@@ -291,7 +291,7 @@ def test_eval_and_resume_with_garbage_files(finished_run, tmp_path_factory, caps
     run = RunDir(run_path)
     if name == "data.npz":
         (run_path / "metrics.jsonl").write_text(json.dumps(run.metrics()[0]) + "\n")
-    rel = f"trial_{0 if name == 'data.npz' else 1:03d}/{name}"
+    rel = trial_file(0 if name == "data.npz" else 1, name)
     run.write_bytes(rel, blob)  # checksum recorded: only the content is wrong
     argv = ["eval", str(run_path), "--episodes", "1"] if name == "policy.pt" else ["resume"]
     if argv == ["resume"]:

@@ -20,7 +20,7 @@ from mcpilco.cli import main
 from mcpilco.gp.exact import GPNumericalError, robust_cholesky
 from mcpilco.gp.kernels import SEKernel
 from mcpilco.recovery import ModelFitError, OptimisationError, counting
-from mcpilco.runs import RunDir, WriteError, atomic_write_bytes
+from mcpilco.runs import RunDir, WriteError, atomic_write_bytes, policy_file
 
 
 def tiny(**over):
@@ -169,7 +169,7 @@ class HugeCost(MCPILCO):
 
 
 def _weights(run: RunDir, trial: int) -> torch.Tensor:
-    return run.read_torch(f"trial_{trial:03d}/policy.pt")["weights"]
+    return run.read_torch(policy_file(trial))["weights"]
 
 
 def test_exploding_gradient_clipped_and_counted(tmp_path):

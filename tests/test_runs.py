@@ -3,7 +3,38 @@ import json
 import numpy as np
 import pytest
 
-from mcpilco.runs import RunDir, RunExistsError, atomic_write_bytes
+from mcpilco import runs
+from mcpilco.runs import TRACE, RunDir, RunExistsError, atomic_write_bytes, particles_file
+
+
+def test_run_paths_spell_the_documented_layout(tmp_path):
+    """Every run path comes from mcpilco.runs; these are the names docs/runs.md documents."""
+    assert runs.trial_dir(7) == "trial_007" and runs.trial_dir(1234) == "trial_1234"
+    assert runs.trial_number("trial_007") == 7 and runs.trial_number("trial_1234") == 1234
+    assert runs.trial_number("trial_x") is None and runs.trial_number("figures") is None
+    want = {
+        runs.data_file: "data.npz",
+        runs.model_file: "model.pt",
+        runs.policy_file: "policy.pt",
+        runs.trace_file: "optim.jsonl",
+        runs.particles_file: "particles.npz",
+        runs.checkpoint_file: "optim_state.pt",
+    }
+    for fn, name in want.items():
+        assert fn(3) == f"trial_003/{name}" == runs.trial_file(3, name)
+    assert runs.inbox_file(2, ".csv") == "inbox/trial_002.csv"
+    assert runs.outbox_file(2) == "outbox/trial_002.json"
+    run = RunDir.create(tmp_path / "r", "a = 1\n")
+    assert runs.is_run(run.path) and not runs.is_run(tmp_path)
+    assert run.config_path == run.path / "config.toml"
+    assert run.metrics_path == run.path / "metrics.jsonl"
+    assert run.figures_dir == run.path / "figures"
+    assert run.trial_path(4) == run.path / "trial_004"
+    assert run.trial_path(4, "model.pt") == run.path / "trial_004" / "model.pt"
+    for k in (2, 0, 11):
+        run.write_npz(runs.data_file(k), x=np.zeros(1))
+    run.write_torch(runs.model_file(1), {})
+    assert run.trials_with(runs.DATA) == [0, 2, 11] and run.trials_with(runs.MODEL) == [1]
 
 
 def test_create_refuses_existing_run(tmp_path):
@@ -97,9 +128,8 @@ def test_lean_run_directory(tmp_path, save_trace):
     run = RunDir.create(tmp_path / "r", config.to_toml(cfg))
     MCPILCO(cfg, run).run()
     for k in (1, 2):
-        td = run.path / f"trial_{k:03d}"
-        assert (td / "optim.jsonl").is_file() == save_trace
-        p = run.read_npz(f"trial_{k:03d}/particles.npz")
+        assert run.trial_path(k, TRACE).is_file() == save_trace
+        p = run.read_npz(particles_file(k))
         assert p["states"].dtype == np.float32 and p["inputs"].dtype == np.float32
         assert p["states"].shape[1] == TINY["optim"]["particles_saved"]
     with np.load(run.path / "trial_001/data.npz") as z:

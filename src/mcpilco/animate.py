@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from mcpilco import config as config_mod
-from mcpilco.runs import RunDir
+from mcpilco.runs import DATA, RunDir, data_file, trial_dir
 from mcpilco.systems import SYSTEM_PARAMS
 
 
@@ -242,16 +242,16 @@ def animate_run(run_dir: Path, trial: int, out: Path | None = None) -> Path:
     from matplotlib.animation import PillowWriter
 
     run = RunDir.open(Path(run_dir))
-    cfg = config_mod.load(run.path / "config.toml")
-    rel = f"trial_{trial:03d}/data.npz"
+    cfg = config_mod.load(run.config_path)
+    rel = data_file(trial)
     if not (run.path / rel).is_file():
-        have = sorted(int(p.parent.name[6:]) for p in run.path.glob("trial_*/data.npz"))
+        have = run.trials_with(DATA)
         raise FileNotFoundError(
             f"{run.path}: trial {trial} has no data ({rel}); trials with data: "
             f"{', '.join(map(str, have)) or 'none'}"
         )
     data = run.read_npz(rel)
-    out = Path(out) if out else run.path / "figures" / f"trial_{trial:03d}.gif"
+    out = Path(out) if out else run.figures_dir / f"{trial_dir(trial)}.gif"
     out.parent.mkdir(parents=True, exist_ok=True)
     from mcpilco.render import RENDERED_SYSTEMS, render_run_trial
 

@@ -226,7 +226,7 @@ def _default_out(cfg: ExperimentConfig) -> Path:
 def cmd_run(args: argparse.Namespace) -> int:
     from mcpilco.algorithms import make_algorithm
     from mcpilco.layout import prepare
-    from mcpilco.runs import RunDir
+    from mcpilco.runs import CHECKSUMS, CONFIG, LOCK_NAME, RunDir
 
     cfg = _load_config(args)
     _check_device(cfg)
@@ -241,10 +241,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             algo.check_memory()
         except Exception:
             # The config was refused by a component: leave no run directory behind.
-            for name in ("config.toml", "checksums.json"):
+            for name in (CONFIG, CHECKSUMS):
                 (out / name).unlink(missing_ok=True)
             run.release()
-            (out / ".lock").unlink(missing_ok=True)
+            (out / LOCK_NAME).unlink(missing_ok=True)
             if created and not any(out.iterdir()):
                 out.rmdir()
             raise
@@ -258,10 +258,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_resume(args: argparse.Namespace) -> int:
     from mcpilco import sweep as sweep_mod
     from mcpilco.algorithms import make_algorithm
-    from mcpilco.runs import RunDir
+    from mcpilco.runs import RunDir, is_run
 
     path = Path(args.run_dir)
-    if (path / sweep_mod.SWEEP_TOML).is_file() and not (path / "config.toml").is_file():
+    if (path / sweep_mod.SWEEP_TOML).is_file() and not is_run(path):
         _check_device(config_mod.load(path / sweep_mod.SWEEP_TOML))
         progress = _SweepProgress(args.quiet)
         try:
@@ -277,7 +277,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
             "resumed by one process"
         )
     run = RunDir.open(path)
-    cfg = config_mod.load(run.path / "config.toml")
+    cfg = config_mod.load(run.config_path)
     _check_device(cfg)
     if args.trials is not None:
         cfg = sweep_mod.raise_trials(run, cfg, args.trials)
@@ -582,17 +582,17 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from mcpilco.runs import RunDir
+    from mcpilco.runs import RunDir, is_run
 
     out = Path(args.out)
-    if (out / "config.toml").is_file():
+    if is_run(out):
         if args.preset or args.config:
             raise ConfigError(
                 f"{out}: already holds a run; to continue it give only --out {out} "
                 "(no preset or --config)"
             )
         run = RunDir.open(out)  # the whole run verified
-        cfg = config_mod.load(run.path / "config.toml")
+        cfg = config_mod.load(run.config_path)
     else:
         if args.replace is not None:
             raise ConfigError(f"--replace {args.replace}: {out} holds no run yet")
@@ -608,6 +608,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace, out: Path, run: Any, cfg: ExperimentConfig) -> int:
+    from mcpilco.runs import inbox_file
     from mcpilco.serve import make_served
 
     def events(kind: str, info: dict[str, Any]) -> None:
@@ -616,7 +617,7 @@ def _serve(args: argparse.Namespace, out: Path, run: Any, cfg: ExperimentConfig)
         if kind == "rejected":
             print(f"refused: {info['reason']}", file=sys.stderr)
         elif kind == "phase_start" and info["phase"] in ("explore", "execute"):
-            print(f"trial {info['trial']}: waiting for {out}/inbox/trial_{info['trial']:03d}.csv")
+            print(f"trial {info['trial']}: waiting for {out / inbox_file(info['trial'], '.csv')}")
         elif kind == "phase_end":
             print("  " + _phase_line(info))
 

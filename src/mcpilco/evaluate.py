@@ -11,7 +11,7 @@ import numpy as np
 from mcpilco import config as config_mod
 from mcpilco.algorithms import MCPILCO, make_algorithm
 from mcpilco.policies import controller
-from mcpilco.runs import RunDir
+from mcpilco.runs import EXPORT, RunDir
 from mcpilco.systems import run_episode
 
 
@@ -29,7 +29,7 @@ def _last_policy_trial(run: RunDir, trial: int | None) -> int:
 def load_run(run_dir: Path, trial: int | None = None) -> tuple[MCPILCO, int]:
     """The experiment of ``run_dir`` with the policy of ``trial`` (default: the last) loaded."""
     run = RunDir.open(run_dir)
-    cfg = config_mod.load(run.path / "config.toml")
+    cfg = config_mod.load(run.config_path)
     algo = make_algorithm(cfg, run)
     k = _last_policy_trial(run, trial)
     algo._load_policy(k)  # verifies the checksum and the parameter shapes
@@ -80,7 +80,7 @@ def export_run(run_dir: Path, out: Path | None = None, trial: int | None = None)
     from mcpilco.deploy import write_exports
 
     algo, _k = load_run(run_dir, trial)
-    out = Path(out) if out is not None else algo.run_dir.path / "export"
+    out = Path(out) if out is not None else algo.run_dir.path / EXPORT
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise FileExistsError(f"{out}: already exists and is not empty; choose another --out")
     if not callable(getattr(algo.policy, "export", None)):

@@ -7,7 +7,15 @@ from pathlib import Path
 
 import numpy as np
 
-from mcpilco.runs import RunDir, atomic_write_bytes
+from mcpilco.runs import (
+    TRACE,
+    RunDir,
+    atomic_write_bytes,
+    data_file,
+    particles_file,
+    read_jsonl,
+    trial_dir,
+)
 
 
 def _plt():
@@ -31,7 +39,7 @@ def _spec_names(run: RunDir) -> list[str]:
 
     from mcpilco.systems import build_system
 
-    s = tomllib.loads((run.path / "config.toml").read_text())["system"]
+    s = tomllib.loads(run.config_path.read_text())["system"]
     return list(
         build_system(
             s["name"], s["dt"], s["u_max"], s["noise_std"], s["params"], s.get("layout")
@@ -44,7 +52,7 @@ def save_run_figures(run_dir: Path) -> list[Path]:
     ``figures/particles_trial_KKK.png`` per optimised trial. Returns the paths written."""
     plt = _plt()
     run = RunDir.open(run_dir)
-    figdir = run.path / "figures"
+    figdir = run.figures_dir
     figdir.mkdir(exist_ok=True)
     metrics = run.metrics()
     written: list[Path] = []
@@ -67,13 +75,11 @@ def save_run_figures(run_dir: Path) -> list[Path]:
         plt.close(fig)
 
     policy_trials = sorted(r["trial"] for r in metrics if r["phase"] == "policy")
-    traced = [k for k in policy_trials if (run.path / f"trial_{k:03d}/optim.jsonl").is_file()]
+    traced = [k for k in policy_trials if run.trial_path(k, TRACE).is_file()]
     if traced:  # traces are written with optim.save_trace only
-        from mcpilco.runs import read_jsonl
-
         fig, ax = plt.subplots(figsize=(6, 3.2))
         for k in traced:
-            trace = read_jsonl(run.path / f"trial_{k:03d}/optim.jsonl")
+            trace = read_jsonl(run.trial_path(k, TRACE))
             ax.plot([e["cost"] for e in trace], label=f"trial {k}", lw=1)
         ax.set_xlabel("optimisation step")
         ax.set_ylabel("predicted cost J")
@@ -86,10 +92,10 @@ def save_run_figures(run_dir: Path) -> list[Path]:
     names = _spec_names(run) if policy_trials else []
     executed = {r["trial"] for r in metrics if r["phase"] == "execute"}
     for k in policy_trials:
-        part = run.read_npz(f"trial_{k:03d}/particles.npz")["states"]  # [T+1, P, dx]
+        part = run.read_npz(particles_file(k))["states"]  # [T+1, P, dx]
         real_states = None
         if k in executed:
-            real_states = run.read_npz(f"trial_{k:03d}/data.npz")["true_states"]
+            real_states = run.read_npz(data_file(k))["true_states"]
         dx = part.shape[-1]
         fig, axes = plt.subplots(dx, 1, figsize=(6, 1.8 * dx), sharex=True)
         axes = np.atleast_1d(axes)
@@ -102,7 +108,7 @@ def save_run_figures(run_dir: Path) -> list[Path]:
         axes[0].set_title(f"trial {k}: predicted particles (blue) and real trajectory (red)")
         axes[-1].set_xlabel("time step")
         fig.tight_layout()
-        written.append(figdir / f"particles_trial_{k:03d}.png")
+        written.append(figdir / f"particles_{trial_dir(k)}.png")
         _save(fig, written[-1], dpi=90)
         plt.close(fig)
     return written

@@ -40,7 +40,15 @@ from pathlib import Path
 from typing import Any
 
 from mcpilco import config
-from mcpilco.runs import RunDir, atomic_write_bytes, read_jsonl
+from mcpilco.runs import (
+    CONFIG,
+    ERROR_TXT,
+    METRICS,
+    RunDir,
+    atomic_write_bytes,
+    is_run,
+    read_jsonl,
+)
 
 RECORD_VERSION = 1
 REAL_PHASES = ("explore", "execute")
@@ -116,15 +124,15 @@ def config_hash(text: str) -> str:
 def load_run(path: Path) -> RunRecord:
     """Read one run folder (its metrics, config and error note; nothing else is opened)."""
     path = Path(path)
-    rows = read_jsonl(path / "metrics.jsonl")
+    rows = read_jsonl(path / METRICS)
     cost, success = _real(rows)
-    err = path / "error.txt"
+    err = path / ERROR_TXT
     error = err.read_text().strip().splitlines()[-1] if err.is_file() else None
-    if (path / "config.toml").is_file():
+    if is_run(path):
         RunDir(path).verify_config()  # an edited config.toml is named, not used
     planned = seed = chash = None
     try:
-        text = (path / "config.toml").read_text()
+        text = (path / CONFIG).read_text()
         raw = tomllib.loads(text)
         defaults = config.ExperimentConfig()
         planned = int(raw.get("exploration_trials", defaults.exploration_trials)) + int(
@@ -141,9 +149,9 @@ def load_run(path: Path) -> RunRecord:
 def run_folders(path: Path) -> list[Path]:
     """The run folders of ``path``: itself when it is a run, else its sub-folders that are."""
     path = Path(path)
-    if (path / "config.toml").is_file():
+    if is_run(path):
         return [path]
-    return [p.parent for p in sorted(path.glob("*/config.toml"))]
+    return [p.parent for p in sorted(path.glob(f"*/{CONFIG}"))]
 
 
 def load_sweep(path: Path, label: str | None = None, finished_only: bool = False) -> Sweep:
@@ -210,7 +218,7 @@ def record_lines(
     cfg = None
     if first is not None:
         try:
-            cfg = tomllib.loads((first.path / "config.toml").read_text())
+            cfg = tomllib.loads((first.path / CONFIG).read_text())
         except (OSError, ValueError):
             cfg = None
     lines: list[dict[str, Any]] = [

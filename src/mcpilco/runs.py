@@ -8,7 +8,6 @@ Layout::
         data.npz           measured and noiseless states, inputs, times
         model.pt           GP hyper-parameters, data and kept points (trials >= 1)
         policy.pt          policy parameters used to collect this trial's data
-        policy.npz         the same policy in the numpy deployment form
         optim.jsonl        optimisation trace (step, cost, lr, dropout, signal); only with
                            optim.save_trace = true
         optim_state.pt     while the policy phase runs: its checkpoint (see mcpilco.optimize),
@@ -16,6 +15,8 @@ Layout::
         particles.npz      a subsample of predicted particle trajectories (float32)
       metrics.jsonl        one line per finished phase
       checksums.json       SHA-256 of every file written, recorded when written
+      figures/             written by 'mcpilco plot' and 'mcpilco animate' (not recorded)
+      inbox/, outbox/      a served run's exchange with the rig (mcpilco.serve)
       .lock                held (flock) by the process writing the run; no content to trust
       .progress.json       where the writer is inside its current phase (step, cost), rewritten
                            every few seconds, removed when the run finishes; not part of the
@@ -26,6 +27,11 @@ place, so a file is either absent or complete. A phase counts as finished only w
 in ``metrics.jsonl``, which is written last. One process at a time writes a run: the writer
 holds an exclusive ``flock`` on ``RUN_DIR/.lock`` (released by the kernel when the process ends,
 however it ends), and a second writer is refused with the first one's process id.
+
+Every path of this layout is spelled here only: the names below (:data:`CONFIG`,
+:data:`DATA`, ...), :func:`trial_dir` and :func:`trial_file` for the paths relative to the run
+directory that :class:`RunDir` reads and writes (``run.read_npz(data_file(k))``), and the
+:class:`RunDir` properties for the absolute ones (``run.config_path``, ``run.figures_dir``).
 """
 
 from __future__ import annotations
@@ -60,10 +66,86 @@ LOCK_NAME = ".lock"
 PROGRESS_NAME = ".progress.json"
 NOT_RECORDED = (LOCK_NAME, PROGRESS_NAME)
 """Files of a run directory that are not part of its record (no checksum, never read back)."""
+CONFIG = "config.toml"  # the full resolved config; its presence makes a folder a run
+METRICS = "metrics.jsonl"  # one line per finished phase
+CHECKSUMS = "checksums.json"  # SHA-256 of every recorded file
+FIGURES = "figures"  # the plots and animations of the run
+DATA = "data.npz"  # in trial_KKK/: the trial's measured and noiseless states, inputs, times
+MODEL = "model.pt"  # ... the GP model fitted on trials 0 .. KKK-1
+POLICY = "policy.pt"  # ... the policy that collected the trial's data
+TRACE = "optim.jsonl"  # ... the policy optimisation's trace (optim.save_trace)
+PARTICLES = "particles.npz"  # ... a subsample of the predicted particles
 CHECKPOINT = "optim_state.pt"
 """A policy optimisation's checkpoint, ``trial_KKK/optim_state.pt`` while the phase runs."""
 INBOX = "inbox"  # a served run (mcpilco.serve): the rig's data files
 OUTBOX = "outbox"  # ... and the requests and policies for the rig
+ERROR_TXT = "error.txt"  # a sweep's record of why the run failed (mcpilco.sweep)
+EXPORT = "export"  # the default folder of 'mcpilco export' (mcpilco.evaluate)
+TRIAL_PREFIX = "trial_"
+
+
+def trial_dir(trial: int) -> str:
+    """The folder of ``trial`` relative to the run directory (``trial_007``); also the stem of
+    the served run's inbox and outbox files and of the trial's animation."""
+    return f"{TRIAL_PREFIX}{trial:03d}"
+
+
+def trial_number(name: str) -> int | None:
+    """The trial of a :func:`trial_dir` name (``"trial_007"`` -> 7), None for another name."""
+    digits = name[len(TRIAL_PREFIX) :]
+    return int(digits) if name.startswith(TRIAL_PREFIX) and digits.isdigit() else None
+
+
+def trial_file(trial: int, name: str) -> str:
+    """The run file ``name`` of ``trial`` relative to the run directory
+    (``trial_file(7, DATA) == "trial_007/data.npz"``)."""
+    return f"{trial_dir(trial)}/{name}"
+
+
+def data_file(trial: int) -> str:
+    """``trial_KKK/data.npz``: the trial's measured data."""
+    return trial_file(trial, DATA)
+
+
+def model_file(trial: int) -> str:
+    """``trial_KKK/model.pt``: the model fitted before trial KKK."""
+    return trial_file(trial, MODEL)
+
+
+def policy_file(trial: int) -> str:
+    """``trial_KKK/policy.pt``: the policy optimised for trial KKK."""
+    return trial_file(trial, POLICY)
+
+
+def trace_file(trial: int) -> str:
+    """``trial_KKK/optim.jsonl``: the trace of trial KKK's policy optimisation."""
+    return trial_file(trial, TRACE)
+
+
+def particles_file(trial: int) -> str:
+    """``trial_KKK/particles.npz``: the predicted particles of trial KKK's policy."""
+    return trial_file(trial, PARTICLES)
+
+
+def checkpoint_file(trial: int) -> str:
+    """``trial_KKK/optim_state.pt``: the checkpoint of trial KKK's policy optimisation."""
+    return trial_file(trial, CHECKPOINT)
+
+
+def inbox_file(trial: int, ext: str) -> str:
+    """``inbox/trial_KKK.EXT``: the rig's data of trial KKK in a served run (``ext`` with its
+    dot: ``".csv"``)."""
+    return f"{INBOX}/{trial_dir(trial)}{ext}"
+
+
+def outbox_file(trial: int, ext: str = ".json") -> str:
+    """``outbox/trial_KKK.EXT``: a served run's request for trial KKK."""
+    return f"{OUTBOX}/{trial_dir(trial)}{ext}"
+
+
+def is_run(path: Path) -> bool:
+    """Whether the folder ``path`` holds a run (its :data:`CONFIG`)."""
+    return (Path(path) / CONFIG).is_file()
 
 
 class RunExistsError(FileExistsError):
@@ -248,23 +330,24 @@ def _phase_of(rel: str) -> tuple[int, tuple[str, ...]] | None:
     a file outside the trial folders or a checkpoint (never relied on: a damaged one is
     ignored)."""
     parts = rel.split("/")
-    if len(parts) != 2 or not parts[0].startswith("trial_") or not parts[0][6:].isdigit():
+    trial = trial_number(parts[0]) if len(parts) == 2 else None
+    if trial is None:
         return None
-    trial, name = int(parts[0][6:]), parts[1]
+    name = parts[1]
     if name == CHECKPOINT:
         return None
-    if name == "data.npz":
+    if name == DATA:
         return trial, ("explore", "execute")
-    if name == "model.pt":
+    if name == MODEL:
         return trial, ("model",)
     return trial, ("policy",)
 
 
 PHASE_FILES = {
-    "explore": ("data.npz",),
-    "execute": ("data.npz",),
-    "model": ("model.pt",),
-    "policy": ("policy.pt", "optim.jsonl", "particles.npz"),
+    "explore": (DATA,),
+    "execute": (DATA,),
+    "model": (MODEL,),
+    "policy": (POLICY, TRACE, PARTICLES),
 }
 """The files each finished phase must have left in its ``trial_KKK/`` folder."""
 
@@ -282,6 +365,24 @@ class RunDir:
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
+
+    # -- paths ----------------------------------------------------------------------------
+    @property
+    def config_path(self) -> Path:
+        return self.path / CONFIG
+
+    @property
+    def figures_dir(self) -> Path:
+        return self.path / FIGURES
+
+    def trial_path(self, trial: int, name: str | None = None) -> Path:
+        """The folder of ``trial`` or, with ``name``, its file (absolute)."""
+        return self.path / (trial_dir(trial) if name is None else trial_file(trial, name))
+
+    def trials_with(self, name: str) -> list[int]:
+        """The trials whose folder holds the file ``name``, in order."""
+        found = (trial_number(p.parent.name) for p in self.path.glob(f"{TRIAL_PREFIX}*/{name}"))
+        return sorted(k for k in found if k is not None)
 
     # -- creation -------------------------------------------------------------------------
     @classmethod
@@ -332,7 +433,7 @@ class RunDir:
             for p in path.iterdir():
                 if is_temporary(p) and p.is_file():
                     p.unlink()
-            run.write_bytes("config.toml", config_toml.encode())
+            run.write_bytes(CONFIG, config_toml.encode())
         except BaseException:
             run.release()
             raise
@@ -350,7 +451,7 @@ class RunDir:
             ValueError: a file the run relies on does not match its checksum.
         """
         path = Path(path)
-        if not (path / "config.toml").is_file():
+        if not is_run(path):
             raise FileNotFoundError(f"{path}: not a run directory (no config.toml)")
         run = cls(path)
         if verify:
@@ -486,9 +587,9 @@ class RunDir:
         """Record the checksum of ``config.toml`` when :meth:`create` was interrupted between
         writing it (atomically, so it is complete) and recording it; only while no phase has
         finished. Returns whether it recorded one."""
-        if "config.toml" in self.checksums() or self.metrics_path.exists():
+        if CONFIG in self.checksums() or self.metrics_path.exists():
             return False
-        self._record_checksum("config.toml", (self.path / "config.toml").read_bytes())
+        self._record_checksum(CONFIG, (self.path / CONFIG).read_bytes())
         return True
 
     def remove_temporaries(self) -> list[Path]:
@@ -503,7 +604,7 @@ class RunDir:
     # -- checksums ------------------------------------------------------------------------
     @property
     def _checksum_path(self) -> Path:
-        return self.path / "checksums.json"
+        return self.path / CHECKSUMS
 
     def checksums(self) -> dict[str, str]:
         if not self._checksum_path.exists():
@@ -564,13 +665,13 @@ class RunDir:
         """
         sums = self.checksums()
         finished = self.finished()
-        if finished or "config.toml" in sums:
-            self.verify("config.toml")
-        checked = {"config.toml"}
+        if finished or CONFIG in sums:
+            self.verify(CONFIG)
+        checked = {CONFIG}
         for trial, phase in sorted(finished):  # also those whose checksum entry is gone
             for name in PHASE_FILES.get(phase, ())[:1]:
-                checked.add(f"trial_{trial:03d}/{name}")
-                self.verify(f"trial_{trial:03d}/{name}")
+                checked.add(trial_file(trial, name))
+                self.verify(trial_file(trial, name))
         for rel in sorted(sums):
             if rel.endswith(PENDING) or rel in checked:  # each file is hashed once
                 continue
@@ -585,8 +686,8 @@ class RunDir:
 
     def verify_config(self) -> None:
         """The check of :meth:`verify_run` for ``config.toml`` alone (``status``, ``report``)."""
-        if "config.toml" in self.checksums() or self.metrics_path.exists():
-            self.verify("config.toml")
+        if CONFIG in self.checksums() or self.metrics_path.exists():
+            self.verify(CONFIG)
 
     def rewrite_bytes(self, rel: str, data: bytes) -> Path:
         """Replace a recorded file whose phases have finished (``config.toml`` raised by
@@ -614,12 +715,12 @@ class RunDir:
             raise ValueError(f"{self.path}: trial {trial} has no finished {phase} phase")
         atomic_write_bytes(self.metrics_path, dumps_jsonl(keep).encode())
         for name in PHASE_FILES.get(phase, ()):
-            self.remove(f"trial_{trial:03d}/{name}")
+            self.remove(trial_file(trial, name))
 
     # -- metrics and phases ---------------------------------------------------------------
     @property
     def metrics_path(self) -> Path:
-        return self.path / "metrics.jsonl"
+        return self.path / METRICS
 
     def metrics(self) -> list[dict[str, Any]]:
         """The finished-phase lines; each must hold an integer ``trial`` and a ``phase`` name."""

@@ -52,7 +52,15 @@ from mcpilco.algorithms.mcpilco import phase_seed
 from mcpilco.config import ExperimentConfig
 from mcpilco.measurement import MeasuredSystem, offline_process
 from mcpilco.policies.exploration import make_exploration
-from mcpilco.runs import INBOX, OUTBOX, RunDir, atomic_write_bytes
+from mcpilco.runs import (
+    INBOX,
+    OUTBOX,
+    RunDir,
+    atomic_write_bytes,
+    data_file,
+    inbox_file,
+    outbox_file,
+)
 from mcpilco.systems.base import INPUT_TOLERANCE, STATE_LIMIT
 
 log = logging.getLogger(__name__)
@@ -366,7 +374,7 @@ class _ServeMixin:
             self.run_dir.forget_phase(*last)
             aside = None
             for ext in (".csv", ".npz"):
-                src = self.inbox / f"trial_{trial:03d}{ext}"
+                src = self.run_dir.path / inbox_file(trial, ext)
                 if os.path.lexists(src):
                     aside = src.with_name(src.name + ".replaced")
                     k = 1
@@ -385,11 +393,11 @@ class _ServeMixin:
             "steps": self.cfg.episode_steps,
             "dt": self.system.dt,
             "columns": self.columns(),
-            "data_file": f"{INBOX}/trial_{trial:03d}.csv",
+            "data_file": inbox_file(trial, ".csv"),
             "estimator": est,
             **extra,
         }
-        _write_json(self.outbox / f"trial_{trial:03d}.json", req)
+        _write_json(self.run_dir.path / outbox_file(trial), req)
         log.info("trial %d: request written, waiting for %s", trial, req["data_file"])
 
     def _explore(self, trial: int) -> None:
@@ -423,7 +431,7 @@ class _ServeMixin:
         waited = 0.0
         while True:
             for ext in (".csv", ".npz"):
-                path = self.inbox / f"trial_{trial:03d}{ext}"
+                path = self.run_dir.path / inbox_file(trial, ext)
                 if os.path.lexists(path):
                     try:
                         self.ingest(trial, phase, path, t0)
@@ -483,7 +491,7 @@ class _ServeMixin:
         else:
             states = meas
         self.run_dir.write_npz(
-            f"trial_{trial:03d}/data.npz",
+            data_file(trial),
             states=states,
             true_states=np.full_like(states, np.nan),
             inputs=inputs,

@@ -22,8 +22,19 @@ from pathlib import Path
 from typing import Any
 
 from mcpilco import config as config_mod
-from mcpilco.runs import CHECKPOINT, INBOX, LOCK_NAME, OUTBOX, RunDir
-from mcpilco.sweep import ERROR_TXT, expected_phases, result_from_metrics
+from mcpilco.runs import (
+    CHECKPOINT,
+    CONFIG,
+    ERROR_TXT,
+    INBOX,
+    LOCK_NAME,
+    RunDir,
+    inbox_file,
+    is_run,
+    outbox_file,
+    trial_dir,
+)
+from mcpilco.sweep import expected_phases, result_from_metrics
 
 PROC_LOCKS = Path("/proc/locks")
 PHASE_ORDER = {"explore": 0, "model": 1, "policy": 2, "execute": 3}
@@ -118,7 +129,7 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
     """
     run = RunDir.open(path, verify=False)  # status only reads: a run being written is fine
     run.verify_config()
-    cfg = config_mod.load(run.path / "config.toml")
+    cfg = config_mod.load(run.config_path)
     rows = run.metrics()
     todo = sorted(
         expected_phases(cfg) - {(int(m["trial"]), str(m["phase"])) for m in rows},
@@ -141,11 +152,12 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
         state = "stopped" if known else "unfinished"
     waiting_for = refused = None
     if todo and todo[0][1] in ("explore", "execute"):
-        name = f"trial_{todo[0][0]:03d}"
-        if (run.path / OUTBOX / f"{name}.json").is_file():  # requested from the rig
-            waiting_for = f"{INBOX}/{name}.csv"
+        k = todo[0][0]
+        if (run.path / outbox_file(k)).is_file():  # requested from the rig
+            waiting_for = inbox_file(k, ".csv")
             why = sorted(
-                (run.path / INBOX).glob(f"{name}.*.rejected.txt"), key=lambda p: p.stat().st_mtime
+                (run.path / INBOX).glob(f"{trial_dir(k)}.*.rejected.txt"),
+                key=lambda p: p.stat().st_mtime,
             )
             if why:
                 refused = _last_line(why[-1])
@@ -158,7 +170,7 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
         if todo[0][1] == "policy" and cfg.algorithm in ADAM_ALGORITHMS:
             first = todo[0][0] == cfg.exploration_trials
             max_steps = cfg.optim.max_steps_first if first else cfg.optim.max_steps
-            checkpointed = (run.path / f"trial_{todo[0][0]:03d}" / CHECKPOINT).is_file()
+            checkpointed = run.trial_path(todo[0][0], CHECKPOINT).is_file()
     res = result_from_metrics(cfg.seed, rows, state)  # real cost, success, first success, time
     return RunStatus(
         path=run.path,
@@ -194,9 +206,9 @@ def statuses(path: Path, locks: Path = PROC_LOCKS) -> list[RunStatus]:
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"{path}: no such run or sweep directory")
-    if (path / "config.toml").is_file():
+    if is_run(path):
         return [run_status(path, locks)]
-    runs = sorted(p.parent for pat in ("*/config.toml", "*/*/config.toml") for p in path.glob(pat))
+    runs = sorted(p.parent for pat in (f"*/{CONFIG}", f"*/*/{CONFIG}") for p in path.glob(pat))
     if runs:
         return [run_status(p, locks) for p in runs]
     raise ValueError(

@@ -38,7 +38,17 @@ import numpy as np
 
 from mcpilco import config as config_mod
 from mcpilco.config import ConfigError, ExperimentConfig
-from mcpilco.runs import RunDir, RunInUseError, atomic_write_bytes, dumps_jsonl, read_jsonl
+from mcpilco.runs import (
+    CONFIG,
+    ERROR_TXT,
+    METRICS,
+    RunDir,
+    RunInUseError,
+    atomic_write_bytes,
+    dumps_jsonl,
+    is_run,
+    read_jsonl,
+)
 
 try:
     import fcntl
@@ -52,7 +62,6 @@ Events = Callable[[str, dict[str, Any]], None]
 SWEEP_TOML = "sweep.toml"
 SWEEP_JSONL = "sweep.jsonl"
 SEEDS_JSON = "seeds.json"
-ERROR_TXT = "error.txt"
 RAY_CONNECT_TIMEOUT_S = 3.0
 
 
@@ -129,9 +138,7 @@ def check_sweep_dir(out: Path, cfg: ExperimentConfig) -> None:
     sources = []
     if (out / SWEEP_TOML).is_file():
         sources.append(out / SWEEP_TOML)
-    sources += sorted(
-        p / "config.toml" for p in out.glob("seed_*") if (p / "config.toml").is_file()
-    )
+    sources += sorted(p / CONFIG for p in out.glob("seed_*") if is_run(p))
     for src in sources:
         try:
             have = _without_seed(config_mod.load(src))
@@ -173,7 +180,7 @@ def result_from_metrics(
 
 
 def is_finished(path: Path, cfg: ExperimentConfig) -> bool:
-    if not (Path(path) / "config.toml").is_file():
+    if not is_run(path):
         return False
     try:
         return expected_phases(cfg) <= RunDir.open(path).finished()
@@ -198,19 +205,19 @@ def run_seed(out: str, seed: int, base: dict[str, Any]) -> dict[str, Any]:
         torch.set_num_threads(cfg.threads)
         if err_path.exists():
             err_path.unlink()
-        if (path / "config.toml").is_file():
+        if is_run(path):
             run = RunDir.open(path)
         else:
             run = RunDir.create(path, config_mod.to_toml(cfg))
         metrics = make_algorithm(cfg, run).run()
         res = result_from_metrics(seed, metrics, "done")
     except RunInUseError as e:  # not a failure of the seed: its writer goes on
-        metrics = read_jsonl(path / "metrics.jsonl")  # [] when there is none
+        metrics = read_jsonl(path / METRICS)  # [] when there is none
         res = result_from_metrics(seed, metrics, "busy", str(e))
     except Exception as e:
         path.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(err_path, traceback.format_exc().encode())
-        metrics = read_jsonl(path / "metrics.jsonl")  # [] when there is none
+        metrics = read_jsonl(path / METRICS)  # [] when there is none
         res = result_from_metrics(seed, metrics, "failed", f"{type(e).__name__}: {e}")
         res.seconds = time.perf_counter() - t0
     return res.to_dict()
@@ -461,7 +468,7 @@ def _check_trials(where: Path, cfg: ExperimentConfig, trials: int) -> None:
 
 def _write_trials(run: RunDir, cfg: ExperimentConfig, trials: int) -> ExperimentConfig:
     cfg = dataclasses.replace(cfg, trials=trials)
-    run.rewrite_bytes("config.toml", config_mod.to_toml(cfg).encode())
+    run.rewrite_bytes(CONFIG, config_mod.to_toml(cfg).encode())
     return cfg
 
 
@@ -496,15 +503,11 @@ def resume_sweep(
     if trials is not None:
         cfg = config_mod.load(out / SWEEP_TOML)
         _check_trials(out / SWEEP_TOML, cfg, trials)
-        runs = [
-            RunDir.open(seed_dir(out, s))
-            for s in seeds
-            if (seed_dir(out, s) / "config.toml").is_file()
-        ]
+        runs = [RunDir.open(seed_dir(out, s)) for s in seeds if is_run(seed_dir(out, s))]
         with contextlib.ExitStack() as locks:
             for r in runs:  # all or nothing: a seed that another process runs refuses the call
                 locks.enter_context(r.lock())
-            cfgs = [config_mod.load(r.path / "config.toml") for r in runs]
+            cfgs = [config_mod.load(r.config_path) for r in runs]
             for r, c in zip(runs, cfgs):
                 _check_trials(r.path, c, trials)
             for r, c in zip(runs, cfgs):

@@ -31,7 +31,17 @@ from mcpilco.policies.exploration import make_exploration
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.recovery import ModelFitError, OptimisationError, RunFailure, counting, note
 from mcpilco.rollout import rollout
-from mcpilco.runs import CHECKPOINT, RunDir, code_version, host_description
+from mcpilco.runs import (
+    RunDir,
+    checkpoint_file,
+    code_version,
+    data_file,
+    host_description,
+    model_file,
+    particles_file,
+    policy_file,
+    trace_file,
+)
 from mcpilco.systems import success_fn, system_from_config
 from mcpilco.systems.base import System, Trajectory
 
@@ -315,7 +325,7 @@ class MCPILCO:
                 self._fit_model(trial)
             self._current = (trial, "policy")
             if (trial, "policy") in done:
-                self.run_dir.remove(f"trial_{trial:03d}/{CHECKPOINT}")  # left by a crash
+                self.run_dir.remove(checkpoint_file(trial))  # left by a crash
                 self._load_policy(trial)
             else:
                 self._optimise(trial)
@@ -331,12 +341,11 @@ class MCPILCO:
         """The files of a finished policy phase but its metrics line: the saved particles
         (``particles.npz``, float32: what the plots and reports need), the trace (only with
         ``optim.save_trace``) and ``policy.pt``."""
-        td = f"trial_{trial:03d}"
         arrays = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in particles.items()}
-        self.run_dir.write_npz(f"{td}/particles.npz", **arrays)
+        self.run_dir.write_npz(particles_file(trial), **arrays)
         if self.cfg.optim.save_trace:
-            self.run_dir.write_jsonl(f"{td}/optim.jsonl", trace)
-        self.run_dir.write_torch(f"{td}/policy.pt", self.policy.state_dict())
+            self.run_dir.write_jsonl(trace_file(trial), trace)
+        self.run_dir.write_torch(policy_file(trial), self.policy.state_dict())
 
     def _start(self, trial: int, phase: str) -> float:
         self.events("phase_start", {"trial": trial, "phase": phase})
@@ -352,7 +361,7 @@ class MCPILCO:
         """Measured (states, inputs) of trials ``0 .. upto-1``."""
         out = []
         for k in range(upto):
-            rel = f"trial_{k:03d}/data.npz"
+            rel = data_file(k)
             d = self.run_dir.read_npz(rel)
             check_trial_data(self.run_dir.path / rel, d, self.spec.dim, self.system.input_dim)
             out.append((d["states"], d["inputs"]))
@@ -383,7 +392,7 @@ class MCPILCO:
         traj = Trajectory(
             states=states, true_states=true, inputs=inputs, times=np.arange(steps + 1) * sys.dt
         )
-        rel = f"trial_{trial:03d}/data.npz"
+        rel = data_file(trial)
         self.run_dir.write_npz(rel, **traj.to_dict())
         if bad_step is None:
             bad = np.argwhere(~np.isfinite(states))
@@ -433,7 +442,7 @@ class MCPILCO:
         data = self.trajectories(trial)
         with counting() as recovered:
             trace = self._fit_or_restart(trial, data)
-        self.run_dir.write_torch(f"trial_{trial:03d}/model.pt", self.model.state_dict())
+        self.run_dir.write_torch(model_file(trial), self.model.state_dict())
         self._finish(
             {
                 "trial": trial,
@@ -500,10 +509,10 @@ class MCPILCO:
         return state
 
     def _load_model(self, trial: int) -> None:
-        self._load_state(f"trial_{trial:03d}/model.pt", self.model, "model")
+        self._load_state(model_file(trial), self.model, "model")
 
     def _load_policy(self, trial: int) -> None:
-        self._load_state(f"trial_{trial:03d}/policy.pt", self.policy, "policy")
+        self._load_state(policy_file(trial), self.policy, "policy")
 
     def particle_rollout(
         self,
@@ -581,8 +590,8 @@ class MCPILCO:
             self._load_policy(trial - 1)
         g = torch_generator(phase_seed(self.cfg.seed, trial, "policy"), self.device)
         oc = self.cfg.optim
-        td = f"trial_{trial:03d}"
-        resume = self._checkpoint(f"{td}/{CHECKPOINT}")
+        ckpt = checkpoint_file(trial)
+        resume = self._checkpoint(ckpt)
         if resume is not None:
             self.events("optim_resume", {"trial": trial, "step": len(resume["trace"])})
         pool = self._particle_pool()
@@ -598,7 +607,7 @@ class MCPILCO:
                 g,
                 callback=lambda e: self.events("optim_step", {"trial": trial, **e}),
                 rollout_fn=self.particle_rollout,
-                checkpoint=lambda state: self._save_checkpoint(trial, f"{td}/{CHECKPOINT}", state),
+                checkpoint=lambda state: self._save_checkpoint(trial, ckpt, state),
                 checkpoint_every_s=CHECKPOINT_EVERY_S,
                 resume=resume,
                 particle_cost=None if pool is None else pool.cost,
@@ -640,7 +649,7 @@ class MCPILCO:
                 **resumed,
             }
         )
-        self.run_dir.remove(f"{td}/{CHECKPOINT}")
+        self.run_dir.remove(ckpt)
 
     def _execute(self, trial: int) -> None:
         self.policy.eval()
