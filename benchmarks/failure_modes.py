@@ -45,7 +45,7 @@ from common import commit, write_results
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.costs import cost_from_config
-from mcpilco.runs import RunDir
+from mcpilco.runs import RunDir, data_file, particles_file, trial_file
 from mcpilco.systems import success_fn, system_from_config
 from mcpilco.systems.cartpole import angular_distance
 
@@ -77,7 +77,7 @@ def oracle_success(run_path: Path, trial: int, policy_trial: int, scratch: Path)
     run = RunDir.create(scratch / f"{run_path.name}_{trial}", config.to_toml(cfg))
     algo = make_algorithm(cfg, run)
     for k, name in ((trial, "model.pt"), (policy_trial, "policy.pt")):
-        run.write_torch(f"trial_{k:03d}/{name}", src.read_torch(f"trial_{k:03d}/{name}"))
+        run.write_torch(trial_file(k, name), src.read_torch(trial_file(k, name)))
     algo._load_model(trial)
     algo._load_policy(policy_trial)
     algo.policy.eval()
@@ -103,8 +103,8 @@ def run_trials(run_path: Path, scratch: Path) -> list[dict[str, Any]]:
     for k in range(cfg.exploration_trials, cfg.exploration_trials + cfg.trials):
         if (k, "execute") not in rows:
             break
-        parts = run.read_npz(f"trial_{k:03d}/particles.npz")["states"].astype(np.float64)
-        true = run.read_npz(f"trial_{k:03d}/data.npz")["true_states"]
+        parts = run.read_npz(particles_file(k))["states"].astype(np.float64)
+        true = run.read_npz(data_file(k))["true_states"]
         with torch.no_grad():
             pred_cost = float(cost_fn(torch.as_tensor(parts)).mean(1).sum())
         frac = sum(bool(crit(parts[:, i], cfg.system.dt)) for i in range(parts.shape[1]))

@@ -18,6 +18,7 @@ from mcpilco import config
 from mcpilco.cli import main
 from mcpilco.config import ConfigError
 from mcpilco.costs import cost_from_config, make_cost
+from mcpilco.runs import data_file
 from mcpilco.spec import StateSpec
 from mcpilco.systems import state_success, success_fn
 from mcpilco.systems.gym import ObservationLayout
@@ -174,7 +175,7 @@ def test_declared_input_term_enters_the_real_cost(tmp_path, capsys):
     rows = [r for r in (run / "metrics.jsonl").read_text().splitlines() if '"cost"' in r]
     real = {(m["trial"], m["phase"]): m["cost"] for m in map(json.loads, rows)}
     for k, phase in ((0, "explore"), (1, "execute")):
-        d = np.load(run / f"trial_{k:03d}" / "data.npz")
+        d = np.load(run / data_file(k))
         a = np.angle(np.exp(1j * (d["true_states"][:, 0] - math.pi)))  # on the circle
         want = (1 - np.exp(-((a / 2.0) ** 2))).sum() + 0.5 * ((d["inputs"] / 1.5) ** 2).sum()
         assert real[(k, phase)] == pytest.approx(want, rel=1e-9)

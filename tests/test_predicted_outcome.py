@@ -7,7 +7,7 @@ from conftest import TINY
 from mcpilco import config
 from mcpilco.algorithms import MCPILCO
 from mcpilco.costs import cost_from_config
-from mcpilco.runs import RunDir
+from mcpilco.runs import RunDir, particles_file
 from mcpilco.systems import success_fn, system_from_config
 
 
@@ -33,7 +33,7 @@ def test_policy_rows_carry_the_saved_particles_prediction(tmp_path):
     crit = success_fn(cfg.success, None, cfg.success_params, spec)
     run, rows = _policy_rows(cfg, tmp_path / "run")
     for r in rows:
-        x = run.read_npz(f"trial_{r['trial']:03d}/particles.npz")["states"].astype(np.float64)
+        x = run.read_npz(particles_file(r["trial"]))["states"].astype(np.float64)
         # the particles are stored as float32; the row was computed before that
         assert np.isclose(r["predicted_cost"], float(cost_fn(torch.as_tensor(x)).mean(1).sum()))
         frac = np.mean([crit(x[:, i], cfg.system.dt) for i in range(x.shape[1])])

@@ -572,9 +572,9 @@ class MCPILCO:
 
     def _predicted(self, states: torch.Tensor, inputs: torch.Tensor) -> dict[str, float]:
         """What the model predicts for the policy on the saved particles ``states [T+1, M, dx]``
-        and ``inputs [T, M, du]`` (rolled out without dropout): ``predicted_cost``, their mean cumulative cost (the real
-        cost's counterpart), and with a success criterion ``predicted_success``, the fraction
-        of them that meets it."""
+        and ``inputs [T, M, du]`` (rolled out without dropout): ``predicted_cost``, their mean
+        cumulative cost (the real cost's counterpart), and with a success criterion
+        ``predicted_success``, the fraction of them that meets it."""
         with torch.no_grad():
             out = {"predicted_cost": float(expected_cost(states, self.cost_fn, inputs))}
         crit = self._particle_success()
