@@ -399,6 +399,15 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return _sweep_summary(out, results, args.quiet)
 
 
+SUCCESS_MARK = {True: "S", False: ".", None: "-"}
+"""A trial's success in ``mcpilco status``: succeeded, failed, not judged (no criterion)."""
+
+
+def _rate(v: float | None) -> str:
+    """A success rate of a sweep summary; ``n/a`` where no seed was judged."""
+    return "n/a" if v is None else f"{v:.2f}"
+
+
 def _sweep_summary(out: Path, results: list[Any], quiet: bool) -> int:
     """Print a finished sweep's success rates and its failed seeds; the exit code."""
     from mcpilco import sweep as sweep_mod
@@ -409,8 +418,8 @@ def _sweep_summary(out: Path, results: list[Any], quiet: bool) -> int:
         print(f"sweep directory: {out}")
         print(f"seeds succeeded: {s.get('successes', 0)} of {len(results)}")
         if s["success_rate_per_trial"]:
-            rates = " ".join(f"{v:.2f}" for v in s["success_rate_per_trial"])
-            solved = " ".join(f"{v:.2f}" for v in s["solved_by_trial_rate"])
+            rates = " ".join(_rate(v) for v in s["success_rate_per_trial"])
+            solved = " ".join(_rate(v) for v in s["solved_by_trial_rate"])
             print(f"success rate per trial: {rates}")
             print(f"solved by trial k:      {solved}")
     for r in failed:
@@ -548,7 +557,7 @@ def status_lines(dirs: list[Path], now: float | None = None) -> list[str]:
                     label,
                     state,
                     f"{len(st.cost)}/{st.planned}",
-                    "".join("S" if s else "." for s in st.success) or "-",
+                    "".join(SUCCESS_MARK[s] for s in st.success) or "-",
                     f"{st.cost[-1]:.2f}" if st.cost else "-",
                     "-" if st.solved_by is None else str(st.solved_by),
                     nxt,

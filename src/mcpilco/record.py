@@ -48,21 +48,22 @@ from mcpilco.runs import (
     atomic_write_bytes,
     is_run,
     read_jsonl,
+    real_trials,
 )
 
 RECORD_VERSION = 1
-REAL_PHASES = ("explore", "execute")
 
 
 @dataclasses.dataclass
 class RunRecord:
-    """One run of a sweep: real cost and success per finished trial (index = trial), and the
-    metrics rows it was built from (``rows``: the run's ``metrics.jsonl``)."""
+    """One run of a sweep: real cost and success per finished trial (index = trial; success
+    None: not judged, see :class:`mcpilco.runs.RealTrials`), and the metrics rows it was built
+    from (``rows``: the run's ``metrics.jsonl``)."""
 
     name: str
     path: Path
     cost: list[float]
-    success: list[bool]
+    success: list[bool | None]
     error: str | None = None
     planned: int | None = None  # real trials of its config (exploration included)
     rows: list[dict[str, Any]] = dataclasses.field(default_factory=list)
@@ -104,16 +105,10 @@ class Sweep:
         return max((len(r.cost) for r in self.runs), default=0)
 
 
-def _real(rows: Sequence[dict[str, Any]]) -> tuple[list[float], list[bool]]:
-    """Real cost and success per trial, the unbroken prefix 0 .. k of the real phases."""
-    real = sorted((m for m in rows if m["phase"] in REAL_PHASES), key=lambda m: m["trial"])
-    cost, success = [], []
-    for k, m in enumerate(real):
-        if int(m["trial"]) != k:
-            break
-        cost.append(float(m["cost"]))
-        success.append(bool(m.get("success")))
-    return cost, success
+def _real(rows: Sequence[dict[str, Any]]) -> tuple[list[float], list[bool | None]]:
+    """Real cost and success per trial (:func:`mcpilco.runs.real_trials`)."""
+    real = real_trials(rows)
+    return real.cost, real.success
 
 
 def config_hash(text: str) -> str:

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from mcpilco.record import RunRecord, Sweep, load_sweep, read_record
-from mcpilco.runs import atomic_write_files
+from mcpilco.runs import atomic_write_files, solved_by_trial
 
 __all__ = ["RunRecord", "Sweep", "load_sweep", "load_sweeps", "table_rows", "write_report"]
 
@@ -60,28 +60,25 @@ def bootstrap_ci(
 
 def table_rows(sweeps: Sequence[Sweep]) -> list[dict[str, float | int | str]]:
     """One row per sweep and trial: runs, success rate, the fraction of runs solved by then (a
-    success at this trial or an earlier one) and median cost, each with its CI."""
-    rows: list[dict[str, float | int | str]] = []
+    success at this trial or an earlier one) and median cost, each with its CI. The rates are
+    over the runs judged at that trial; with none judged (no success criterion) they are None,
+    shown as ``n/a``."""
+    rows: list[dict[str, Any]] = []
     for sw in sweeps:
         for k in range(sw.trials):
             have = [r for r in sw.runs if len(r.cost) > k]
-            succ = np.array([r.success[k] for r in have], dtype=float)
-            solved = np.array([any(r.success[: k + 1]) for r in have], dtype=float)
+            judged = [r for r in have if r.success[k] is not None]
+            succ = np.array([r.success[k] for r in judged], dtype=float)
+            solved = np.array([solved_by_trial(r.success, k) for r in judged], dtype=float)
             cost = np.array([r.cost[k] for r in have], dtype=float)
-            s_lo, s_hi = bootstrap_ci(succ, np.mean, np.random.default_rng(BOOTSTRAP_SEED))
-            v_lo, v_hi = bootstrap_ci(solved, np.mean, np.random.default_rng(BOOTSTRAP_SEED))
             c_lo, c_hi = bootstrap_ci(cost, np.median, np.random.default_rng(BOOTSTRAP_SEED))
             rows.append(
                 {
                     "sweep": sw.label,
                     "trial": k,
                     "runs": len(have),
-                    "success_rate": float(succ.mean()),
-                    "success_lo": s_lo,
-                    "success_hi": s_hi,
-                    "solved_rate": float(solved.mean()),
-                    "solved_lo": v_lo,
-                    "solved_hi": v_hi,
+                    **_rate_cells("success", succ),
+                    **_rate_cells("solved", solved),
                     "median_cost": float(np.median(cost)),
                     "cost_lo": c_lo,
                     "cost_hi": c_hi,
@@ -90,11 +87,22 @@ def table_rows(sweeps: Sequence[Sweep]) -> list[dict[str, float | int | str]]:
     return rows
 
 
+def _rate_cells(name: str, values: np.ndarray) -> dict[str, float | None]:
+    """``NAME_rate``, ``NAME_lo``, ``NAME_hi`` of 0/1 ``values``; None without values."""
+    if values.size == 0:
+        return {f"{name}_rate": None, f"{name}_lo": None, f"{name}_hi": None}
+    lo, hi = bootstrap_ci(values, np.mean, np.random.default_rng(BOOTSTRAP_SEED))
+    return {f"{name}_rate": float(values.mean()), f"{name}_lo": lo, f"{name}_hi": hi}
+
+
 def first_successes(sweeps: Sequence[Sweep]) -> list[str]:
     """Per sweep one line: the first successful trial of every run (``-``: none so far) and their
-    median over the runs that have one."""
+    median over the runs that have one; a sweep with no trial judged says so."""
     lines = []
     for sw in sweeps:
+        if sw.runs and all(s is None for r in sw.runs for s in r.success):
+            lines.append(f"{sw.label}: success not judged (no success criterion)")
+            continue
         first = [r.first_success for r in sw.runs]
         got = [k for k in first if k is not None]
         med = f"median {np.median(got):g} over the {len(got)} solved" if got else "none solved"
@@ -201,14 +209,20 @@ def to_csv(rows: Sequence[dict]) -> str:
     return buf.getvalue()
 
 
+def _with_ci(r: dict, value: str, lo: str, hi: str) -> str:
+    if r[value] is None:
+        return "n/a (not judged)"
+    return f"{r[value]:.2f} [{r[lo]:.2f}, {r[hi]:.2f}]"
+
+
 def _md_cells(r: dict) -> list[str]:
     return [
         str(r["sweep"]),
         str(r["trial"]),
         str(r["runs"]),
-        f"{r['success_rate']:.2f} [{r['success_lo']:.2f}, {r['success_hi']:.2f}]",
-        f"{r['solved_rate']:.2f} [{r['solved_lo']:.2f}, {r['solved_hi']:.2f}]",
-        f"{r['median_cost']:.2f} [{r['cost_lo']:.2f}, {r['cost_hi']:.2f}]",
+        _with_ci(r, "success_rate", "success_lo", "success_hi"),
+        _with_ci(r, "solved_rate", "solved_lo", "solved_hi"),
+        _with_ci(r, "median_cost", "cost_lo", "cost_hi"),
     ]
 
 
@@ -282,21 +296,24 @@ def success_figure(rows: Sequence[dict], sweeps: Sequence[Sweep]) -> bytes:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    def col(rs: list[dict], key: str) -> np.ndarray:  # a rate not judged is not drawn
+        return np.array([np.nan if r[key] is None else r[key] for r in rs], dtype=float)
+
     fig, ax = plt.subplots(figsize=(6, 4))
     for sw in sweeps:
         rs = [r for r in rows if r["sweep"] == sw.label]
         k = [r["trial"] for r in rs]
-        (line,) = ax.plot(k, [r["success_rate"] for r in rs], marker="o", label=sw.label)
+        (line,) = ax.plot(k, col(rs, "success_rate"), marker="o", label=sw.label)
         ax.fill_between(
             k,
-            [r["success_lo"] for r in rs],
-            [r["success_hi"] for r in rs],
+            col(rs, "success_lo"),
+            col(rs, "success_hi"),
             color=line.get_color(),
             alpha=0.15,
         )
         ax.plot(
             k,
-            [r["solved_rate"] for r in rs],
+            col(rs, "solved_rate"),
             ls="--",
             color=line.get_color(),
             label=f"{sw.label}: solved by trial",
@@ -320,9 +337,10 @@ def run_figure(run: RunRecord) -> bytes:
     fig, ax = plt.subplots(figsize=(3, 2))
     k = np.arange(len(run.cost))
     ax.plot(k, run.cost, color="0.4")
-    ok = np.array(run.success, dtype=bool)
+    ok = np.array([s is True for s in run.success], dtype=bool)
+    bad = np.array([s is False for s in run.success], dtype=bool)  # None: not judged, no mark
     ax.scatter(k[ok], np.array(run.cost)[ok], color="tab:green", zorder=3, label="success")
-    ax.scatter(k[~ok], np.array(run.cost)[~ok], color="tab:red", zorder=3, label="no success")
+    ax.scatter(k[bad], np.array(run.cost)[bad], color="tab:red", zorder=3, label="no success")
     ax.set_title(run.name, fontsize=9)
     ax.set_xlabel("trial", fontsize=8)
     ax.tick_params(labelsize=7)

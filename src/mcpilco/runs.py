@@ -37,6 +37,7 @@ directory that :class:`RunDir` reads and writes (``run.read_npz(data_file(k))``)
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import hashlib
 import io
@@ -47,7 +48,7 @@ import os
 import platform
 import tempfile
 import warnings
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +83,8 @@ OUTBOX = "outbox"  # ... and the requests and policies for the rig
 ERROR_TXT = "error.txt"  # a sweep's record of why the run failed (mcpilco.sweep)
 EXPORT = "export"  # the default folder of 'mcpilco export' (mcpilco.evaluate)
 TRIAL_PREFIX = "trial_"
+REAL_PHASES = ("explore", "execute")
+"""The phases that run the system: their ``cost`` and ``success`` are the real ones."""
 
 
 def trial_dir(trial: int) -> str:
@@ -337,7 +340,7 @@ def _phase_of(rel: str) -> tuple[int, tuple[str, ...]] | None:
     if name == CHECKPOINT:
         return None
     if name == DATA:
-        return trial, ("explore", "execute")
+        return trial, REAL_PHASES
     if name == MODEL:
         return trial, ("model",)
     return trial, ("policy",)
@@ -746,6 +749,54 @@ class RunDir:
 
     def finished(self) -> set[tuple[int, str]]:
         return {(int(r["trial"]), str(r["phase"])) for r in self.metrics()}
+
+
+@dataclasses.dataclass(frozen=True)
+class RealTrials:
+    """What the finished-phase rows of a run say of its real trials ``0, 1, ...`` (trial 0 is
+    the exploration), read by :func:`real_trials` for every reader (``report``, ``sweep``,
+    ``status``, records).
+
+    ``cost[k]`` is trial k's real cumulative cost. ``success[k]`` is True or False as the run's
+    success criterion judged trial k's real trajectory, and None where the run has no criterion
+    (``success = "none"``): *not judged*, neither a success nor a failure; it is shown as such
+    (``-``, ``n/a``) and left out of success rates, never counted as a failure.
+    """
+
+    cost: list[float]
+    success: list[bool | None]
+
+    @property
+    def first_success(self) -> int | None:
+        """The first trial that succeeded (None: none so far, or none judged)."""
+        return next((k for k, ok in enumerate(self.success) if ok), None)
+
+
+def real_trials(rows: Iterable[dict[str, Any]]) -> RealTrials:
+    """The real trials of finished-phase rows (``metrics.jsonl``, or a record's ``trials``):
+    the unbroken run of trials ``0 .. k`` with a finished real phase (a later trial after a
+    gap is not one of them)."""
+    real = sorted((m for m in rows if m["phase"] in REAL_PHASES), key=lambda m: int(m["trial"]))
+    cost: list[float] = []
+    success: list[bool | None] = []
+    for k, m in enumerate(real):
+        if int(m["trial"]) != k:
+            break
+        cost.append(float(m["cost"]))
+        ok = m.get("success")
+        success.append(None if ok is None else bool(ok))
+    return RealTrials(cost, success)
+
+
+def success_rate(success: Iterable[bool | None]) -> float | None:
+    """The fraction of the judged entries that are True; None when none is judged."""
+    judged = [bool(ok) for ok in success if ok is not None]
+    return sum(judged) / len(judged) if judged else None
+
+
+def solved_by_trial(success: Sequence[bool | None], k: int) -> bool | None:
+    """Whether one of the trials ``0 .. k`` succeeded; None when trial ``k`` was not judged."""
+    return None if success[k] is None else any(success[: k + 1])
 
 
 @functools.cache

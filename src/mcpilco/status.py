@@ -51,7 +51,8 @@ def _last_line(path: Path) -> str:
 class RunStatus:
     """One run as its directory stands.
 
-    ``cost`` and ``success`` have one entry per finished real trial (trial 0 is the exploration);
+    ``cost`` and ``success`` have one entry per finished real trial (trial 0 is the exploration;
+    success None: not judged, see :class:`mcpilco.runs.RealTrials`);
     ``planned`` is the number of real trials the config asks for; ``next_phase`` is the
     ``(trial, phase)`` to run next (None when done); ``seconds`` sums the finished phases;
     ``updated`` is when the last phase finished (epoch seconds); ``writer`` is the process id
@@ -72,7 +73,7 @@ class RunStatus:
     state: str
     planned: int
     cost: list[float]
-    success: list[bool]
+    success: list[bool | None]
     solved_by: int | None
     next_phase: tuple[int, str] | None
     seconds: float
@@ -179,7 +180,7 @@ def run_status(path: Path, locks: Path = PROC_LOCKS) -> RunStatus:
         state=state,
         planned=cfg.exploration_trials + cfg.trials,
         cost=res.cost,
-        success=[bool(ok) for ok in res.success],
+        success=res.success,
         solved_by=res.solved_by,
         next_phase=todo[0] if todo else None,
         seconds=res.seconds,

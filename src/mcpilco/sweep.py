@@ -48,6 +48,9 @@ from mcpilco.runs import (
     dumps_jsonl,
     is_run,
     read_jsonl,
+    real_trials,
+    solved_by_trial,
+    success_rate,
 )
 
 try:
@@ -73,8 +76,9 @@ class SeedResult:
     traceback is in ``seed_SSS/error.txt``), ``skipped`` (already finished before this call) or
     ``busy`` (another process, such as a second sweep on the same directory, is writing the
     seed's run: it was left to that process, nothing was written, ``error`` says which pid).
-    ``success`` and ``cost`` have one entry per trial (trial 0 is the exploration);
-    ``solved_by`` is the first trial whose real trajectory succeeded (None: never).
+    ``success`` and ``cost`` have one entry per trial (trial 0 is the exploration; success None:
+    not judged, see :class:`mcpilco.runs.RealTrials`); ``solved_by`` is the first trial whose
+    real trajectory succeeded (None: never).
     """
 
     seed: int
@@ -163,17 +167,13 @@ def expected_phases(cfg: ExperimentConfig) -> set[tuple[int, str]]:
 def result_from_metrics(
     seed: int, metrics: list[dict[str, Any]], status: str, error: str | None = None
 ) -> SeedResult:
-    real = sorted(
-        (m for m in metrics if m["phase"] in ("explore", "execute")), key=lambda m: m["trial"]
-    )
-    success = [m.get("success") for m in real]
-    solved = next((int(m["trial"]) for m in real if m.get("success")), None)
+    real = real_trials(metrics)
     return SeedResult(
         seed=seed,
         status=status,
-        success=success,
-        cost=[float(m["cost"]) for m in real],
-        solved_by=solved,
+        success=real.success,
+        cost=real.cost,
+        solved_by=real.first_success,
         seconds=float(sum(m["seconds"] for m in metrics)),
         error=error,
     )
@@ -330,15 +330,17 @@ def summarise(results: Sequence[SeedResult]) -> dict[str, Any]:
     if not ok:
         return {"seeds": 0, "failed": failed, "busy": busy, "success_rate_per_trial": []}
     n = min(len(r.success) for r in ok)
-    succ = np.array([[bool(s) for s in r.success[:n]] for r in ok])
     cost = np.array([r.cost[:n] for r in ok])
+    # Per trial over the seeds judged at that trial (None: none judged, no success criterion).
     return {
         "seeds": len(ok),
         "failed": failed,
         "busy": busy,
         "successes": sum(r.succeeded for r in ok),
-        "success_rate_per_trial": succ.mean(axis=0).tolist(),
-        "solved_by_trial_rate": (np.cumsum(succ, axis=1) > 0).mean(axis=0).tolist(),
+        "success_rate_per_trial": [success_rate(r.success[k] for r in ok) for k in range(n)],
+        "solved_by_trial_rate": [
+            success_rate(solved_by_trial(r.success, k) for r in ok) for k in range(n)
+        ],
         "median_cost_per_trial": np.median(cost, axis=0).tolist(),
     }
 
