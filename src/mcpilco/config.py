@@ -166,7 +166,8 @@ class OptimConfig:
     ``success`` criterion; see :mod:`mcpilco.optimize`).
     ``kernel``: how the particle rollouts run: ``"auto"`` (default) as one compiled numba
     kernel where the model and policy qualify (:mod:`mcpilco.rollout_kernel`; same numbers as
-    the torch path up to rounding, several times faster) and in torch elsewhere, ``"numba"``
+    the torch path up to rounding; 1.3-1.55x faster per float64 step on the reference
+    cart-pole, see docs/performance.md) and in torch elsewhere, ``"numba"``
     the same but refused when numba cannot be imported, ``"torch"`` always in torch.
     """
 
