@@ -38,7 +38,7 @@ import numpy as np
 from common import commit, hosts, machine, seed_sweeps
 from mcpilco import report
 from mcpilco.cli import _overrides
-from mcpilco.config import _merge
+from mcpilco.config import merge
 from mcpilco.runs import atomic_write_bytes
 from mcpilco.sweep import sweep
 
@@ -149,7 +149,7 @@ def main() -> None:
     runs = Path(args.runs or out / "runs")
     overrides = _overrides(argparse.Namespace(set=args.set))
     if args.quick:
-        overrides = _merge(QUICK, overrides)
+        overrides = merge(QUICK, overrides)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
 
     def events(kind: str, info: dict) -> None:

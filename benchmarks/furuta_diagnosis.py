@@ -93,7 +93,7 @@ FURUTA_COST = {"cost": {"name": "furuta", "params": {}}}  # raw angles, as the c
 
 def _up(over: dict) -> dict:
     """``over`` with the start upright."""
-    return config._merge(UPRIGHT, over)
+    return config.merge(UPRIGHT, over)
 
 
 VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start from a fresh policy)
@@ -163,11 +163,11 @@ VARIANTS: dict[str, tuple[dict, bool]] = {  # name: (config overrides, start fro
     "start-upright-dt-0.025": (_up({"system": {"dt": 0.025}, "episode_steps": 80}), False),
     "rotpen": (ROTPEN, False),
     "furuta-cost": (FURUTA_COST, False),
-    "rotpen-furuta-cost": (config._merge(ROTPEN, FURUTA_COST), False),
+    "rotpen-furuta-cost": (config.merge(ROTPEN, FURUTA_COST), False),
     "rotpen-start-upright": (_up(ROTPEN), False),
     "rotpen-furuta-cost-cartpole-optim": (  # the cart-pole preset's particles and policy
-        config._merge(
-            config._merge(ROTPEN, FURUTA_COST),
+        config.merge(
+            config.merge(ROTPEN, FURUTA_COST),
             {
                 "optim": {"particles": 400, "max_steps": 2000},
                 "policy": {"num_basis": 200, "lengthscale_init": [], "centre_range": []},

@@ -211,11 +211,11 @@ def main() -> None:
         print(f"wrote {png}")
         return
 
-    over = config._merge(QUICK, {}) if args.quick else {}
+    over = config.merge(QUICK, {}) if args.quick else {}
     if not args.quick:
         over["trials"] = args.trials
     over["seed"] = args.seed
-    over = config._merge(over, _overrides(argparse.Namespace(set=args.set)))
+    over = config.merge(over, _overrides(argparse.Namespace(set=args.set)))
     if is_run(runs):
         run = RunDir.open(runs)
         cfg = config.load(run.config_path)

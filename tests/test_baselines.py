@@ -33,10 +33,10 @@ TINY = {
 
 
 def tiny(algorithm, **over):
-    base = config._merge(TINY, {"algorithm": algorithm})
+    base = config.merge(TINY, {"algorithm": algorithm})
     if algorithm == "pilco":
-        base = config._merge(base, {"model": {"kind": "delta", "kernel": "se"}})
-    return config.load("pendulum", config._merge(base, over))
+        base = config.merge(base, {"model": {"kind": "delta", "kernel": "se"}})
+    return config.load("pendulum", config.merge(base, over))
 
 
 def run(path, cfg, events=None):
@@ -68,7 +68,7 @@ def test_registered():
 )
 def test_pilco_refuses_other_kernels_and_speed_integration(over, words):
     with pytest.raises(config.ConfigError) as e:
-        config.load("cartpole", config._merge({"algorithm": "pilco"}, over))
+        config.load("cartpole", config.merge({"algorithm": "pilco"}, over))
     msg = str(e.value)
     for w in [*words, "supports only squared-exponential", "model.kind = 'delta'"]:
         assert w in msg, msg

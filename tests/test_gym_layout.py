@@ -97,7 +97,7 @@ def _gym(extra: dict) -> dict:
         "cost": {"name": "state", "params": {"widths": {"theta": 1.0}}},
         "success": "none",
     }
-    return config._merge(base, extra)
+    return config.merge(base, extra)
 
 
 def test_config_refusals_name_the_field():
@@ -266,7 +266,7 @@ def test_policy_reference_refusals_name_the_field(user_module):
          r"function, not a torch.nn.Module"),
         ({"name": "mycosts52:upright"}, r"^policy.params: policy 'mycosts52:upright' refuses"),
     ):  # fmt: skip
-        bad = config.from_dict(config._merge(cfg.to_dict(), {"policy": policy}))
+        bad = config.from_dict(config.merge(cfg.to_dict(), {"policy": policy}))
         with pytest.raises(ConfigError, match=match):
             prepare(bad)
     assert prepare(cfg).policy.name == "rbf"

@@ -31,7 +31,7 @@ SMALL = {
 
 
 def small(preset="pendulum", **over):
-    return config.load(preset, config._merge(SMALL, over))
+    return config.load(preset, config.merge(SMALL, over))
 
 
 def run_small(path, cfg, events=None):

@@ -189,7 +189,7 @@ def test_whole_run_with_two_processes_equals_one(tmp_path, monkeypatch):
     monkeypatch.setattr(ParticlePool, "cost", lambda self, *a: calls.append(1) or cost(self, *a))
     rows = {}
     for n in (1, 2):
-        cfg = config.load("pendulum", config._merge(TINY, {"processes": n, "optim": TRACE}))
+        cfg = config.load("pendulum", config.merge(TINY, {"processes": n, "optim": TRACE}))
         run = RunDir.create(tmp_path / f"p{n}", config.to_toml(cfg))
         make_algorithm(cfg, run).run()
         rows[n] = [read_jsonl(run.path / trace_file(t)) for t in (1, 2)]
@@ -212,7 +212,7 @@ def test_whole_run_with_two_processes_equals_one(tmp_path, monkeypatch):
 def test_configs_that_cannot_be_split_are_refused(over, match):
     preset, over = (over, {}) if isinstance(over, str) else ("pendulum", over)
     with pytest.raises(ConfigError, match=match):
-        config.load(preset, config._merge({"processes": 2}, over))
+        config.load(preset, config.merge({"processes": 2}, over))
     assert config.load(preset, {"processes": 1}).processes == 1
 
 
@@ -226,7 +226,7 @@ def test_pms_run_with_two_processes_equals_one(tmp_path, monkeypatch):
     rows = {}
     for n in (1, 2):
         over = {"processes": n, "optim": TRACE}
-        cfg = config.load("cartpole-pms", config._merge(TINY_PMS, over))
+        cfg = config.load("cartpole-pms", config.merge(TINY_PMS, over))
         run = RunDir.create(tmp_path / f"p{n}", config.to_toml(cfg))
         make_algorithm(cfg, run).run()
         rows[n] = read_jsonl(tmp_path / f"p{n}" / "trial_001" / "optim.jsonl")
@@ -240,7 +240,7 @@ def test_split_seeds_of_a_sweep(tmp_path):
     # forks its workers itself
     from mcpilco.sweep import sweep
 
-    over = config._merge(TINY, {"processes": 2, "trials": 1})
+    over = config.merge(TINY, {"processes": 2, "trials": 1})
     res = sweep("pendulum", 2, tmp_path / "sw", over, workers=2)
     assert [r.status for r in res] == ["done", "done"], [r.error for r in res]
 

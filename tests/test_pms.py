@@ -5,14 +5,14 @@ import torch
 from conftest import TINY_PMS
 from mcpilco import config
 from mcpilco.algorithms import ALGORITHMS, make_algorithm
-from mcpilco.algorithms.pms import MCPILCO4PMS, pms_rollout
+from mcpilco.algorithms.pms import MCPILCO4PMS
 from mcpilco.measurement import MeasuredSystem, offline_process
-from mcpilco.rollout import FusedStep
+from mcpilco.rollout import FusedStep, pms_rollout
 from mcpilco.runs import RunDir
 
 
 def tiny(preset="cartpole-pms", **over):
-    return config.load(preset, config._merge(TINY_PMS, over))
+    return config.load(preset, config.merge(TINY_PMS, over))
 
 
 def run_tiny(path, cfg):

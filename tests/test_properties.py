@@ -96,7 +96,7 @@ def check_refusal(e: ConfigError, data) -> None:
 
 
 def check_accepted(cfg: ExperimentConfig) -> None:
-    flat = config._flatten(cfg.to_dict())
+    flat = config.flatten(cfg.to_dict())
     for path, allowed in CHOICES.items():
         assert flat[path] in allowed
     for path, (lo, hi, incl) in RANGES.items():

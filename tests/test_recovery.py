@@ -17,14 +17,15 @@ from conftest import TINY
 from mcpilco import config, faults
 from mcpilco.algorithms import ALGORITHMS, MCPILCO
 from mcpilco.cli import main
+from mcpilco.errors import ModelFitError, OptimisationError
 from mcpilco.gp.exact import GPNumericalError, robust_cholesky
 from mcpilco.gp.kernels import SEKernel
-from mcpilco.recovery import ModelFitError, OptimisationError, counting
+from mcpilco.recovery import counting
 from mcpilco.runs import RunDir, WriteError, atomic_write_bytes, policy_file
 
 
 def tiny(**over):
-    return config.load("pendulum", config._merge(TINY, over))
+    return config.load("pendulum", config.merge(TINY, over))
 
 
 def run_algo(path: Path, cfg, cls=MCPILCO):

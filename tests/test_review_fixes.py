@@ -40,7 +40,7 @@ TINY = {
 
 
 def tiny(preset: str, **over):
-    return config.load(preset, config._merge(TINY, over))
+    return config.load(preset, config.merge(TINY, over))
 
 
 def _policy(seed: int = 0) -> RBFPolicy:

@@ -124,7 +124,7 @@ def test_lean_run_directory(tmp_path, save_trace):
     from mcpilco import config
     from mcpilco.algorithms.mcpilco import MCPILCO
 
-    cfg = config.load("pendulum", config._merge(TINY, {"optim": {"save_trace": save_trace}}))
+    cfg = config.load("pendulum", config.merge(TINY, {"optim": {"save_trace": save_trace}}))
     run = RunDir.create(tmp_path / "r", config.to_toml(cfg))
     MCPILCO(cfg, run).run()
     for k in (1, 2):

@@ -86,7 +86,7 @@ def start_rig(tmp_path: Path, run_dir: Path, mode: str) -> subprocess.Popen:
 
 
 def tiny_cfg(**over):
-    return config.load("cartpole-pms", config._merge(TINY_PMS, over))
+    return config.load("cartpole-pms", config.merge(TINY_PMS, over))
 
 
 def test_serve_loop_with_a_simulated_rig_in_another_process(tmp_path):

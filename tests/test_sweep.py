@@ -115,7 +115,7 @@ def test_seed_written_by_another_process_is_left_to_it(tmp_path, capsys):
 def test_sweep_of_another_config_is_refused(tmp_path):
     out = tmp_path / "sw"
     sweep_mod.sweep("pendulum", 1, out, TINY)
-    other = config._merge(TINY, {"optim": {"particles": 12}})
+    other = config.merge(TINY, {"optim": {"particles": 12}})
     with pytest.raises(ConfigError) as e:
         sweep_mod.sweep("pendulum", 2, out, other)
     msg = str(e.value)
@@ -130,7 +130,7 @@ def test_sweep_of_another_config_is_refused(tmp_path):
 def test_cli_sweep(tmp_path, capsys):
     out = tmp_path / "sw"
     argv = ["sweep", "pendulum", "--seeds", "2", "--workers", "2", "--out", str(out)]
-    for k, v in config._flatten(TINY).items():
+    for k, v in config.flatten(TINY).items():
         argv += ["--set", f"{k}={v}"]
     assert main(argv) == 0
     text = capsys.readouterr().out

@@ -275,7 +275,8 @@ def animate_run(run_dir: Path, trial: int, out: Path | None = None) -> Path:
     import shutil
     import tempfile
 
-    from mcpilco.runs import TEMP_SUFFIX, WriteError
+    from mcpilco.errors import WriteError
+    from mcpilco.runs import TEMP_SUFFIX
 
     tmpdir = None
     try:

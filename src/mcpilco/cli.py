@@ -12,8 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from mcpilco import config as config_mod
-from mcpilco.config import ConfigError, ExperimentConfig
-from mcpilco.recovery import RunFailure
+from mcpilco.config import ExperimentConfig
+from mcpilco.errors import ConfigError, RunFailure
 
 log = logging.getLogger("mcpilco")
 

@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from mcpilco.config import ConfigError, ExperimentConfig
+from mcpilco.errors import ConfigError
+from mcpilco.settings import ExperimentConfig
 
 log = logging.getLogger(__name__)
 

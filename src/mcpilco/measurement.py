@@ -465,7 +465,7 @@ def measured_system(system: Any, cfg: Any) -> Any:
 def check_config(cfg: Any) -> None:
     """Validate ``cfg.measurement`` of an :class:`~mcpilco.config.ExperimentConfig` against
     its system, raising :class:`~mcpilco.config.ConfigError` naming the field."""
-    from mcpilco.config import ConfigError
+    from mcpilco.errors import ConfigError
 
     m = cfg.measurement
     if not m.measured:

@@ -52,11 +52,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from mcpilco.config import OptimConfig
 from mcpilco.costs import trajectory_costs
 from mcpilco.distributions import InitialDistribution
 from mcpilco.models.dynamics import DynamicsModel
 from mcpilco.rollout import rollout
+from mcpilco.settings import OptimConfig
 
 log = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ main process (``PR_SET_PDEATHSIG`` on Linux, and a check of the parent's pid eve
 
 The rollout split is :func:`mcpilco.rollout.rollout` (algorithms ``mcpilco`` and
 ``mcpilco-tracking``) or, given a measurement model, MC-PILCO4PMS's
-:func:`mcpilco.algorithms.pms.pms_rollout` (``mcpilco4pms``), on the CPU (``processes`` in the
+:func:`mcpilco.rollout.pms_rollout` (``mcpilco4pms``), on the CPU (``processes`` in the
 config, ``--processes`` on the command line; :mod:`mcpilco.config` refuses the others).
 """
 
@@ -44,20 +44,15 @@ from torch import Tensor
 
 from mcpilco.costs import trajectory_costs
 from mcpilco.distributions import InitialDistribution
+from mcpilco.errors import WorkerError
 from mcpilco.measurement import MeasurementModel
 from mcpilco.models.dynamics import DynamicsModel
-from mcpilco.recovery import RunFailure
-from mcpilco.rollout import draw_noise, rollout
+from mcpilco.rollout import draw_noise, pms_noise, pms_rollout, rollout
 
 log = logging.getLogger(__name__)
 
 PR_SET_PDEATHSIG = 1
 """``prctl`` option: the signal a process receives when its parent thread ends (Linux)."""
-
-
-class WorkerError(RunFailure):
-    """A worker process of a :class:`ParticlePool` died, failed or did not answer in time (the
-    run keeps its finished phases and its last checkpoint: ``mcpilco resume`` goes on)."""
 
 
 def slices(particles: int, processes: int) -> list[tuple[int, int]]:
@@ -155,7 +150,7 @@ class ParticlePool:
         particles: Particles per step M.
         timeout_s: Seconds a step may wait for a worker before :class:`WorkerError`.
         measurement: Roll out with the online measurement chain of MC-PILCO4PMS
-            (:func:`mcpilco.algorithms.pms.pms_rollout` with this measurement model) instead
+            (:func:`mcpilco.rollout.pms_rollout` with this measurement model) instead
             of :func:`mcpilco.rollout.rollout`.
         kernel: ``kernel`` of :func:`mcpilco.rollout.rollout` (``optim.kernel``).
 
@@ -247,8 +242,6 @@ class ParticlePool:
                 kernel=self.kernel,
             )  # fmt: skip
         else:
-            from mcpilco.algorithms.pms import pms_rollout
-
             assert self.meas is not None
             noise = (self.meas[:, a:b].contiguous(), (eps, masks))
             states, inputs = pms_rollout(
@@ -305,8 +298,6 @@ class ParticlePool:
         params = list(self.policy.parameters())
         x0 = self.initial.sample(m, generator, dtype=self.dtype)
         if self.measurement is not None:  # pms_rollout draws the measurement noise first
-            from mcpilco.algorithms.pms import pms_noise
-
             meas, (eps, masks) = pms_noise(
                 self.model, self.policy, self.measurement, m, self.horizon, generator, dropout,
                 True, x0,

@@ -23,19 +23,6 @@ from contextvars import ContextVar
 _active: ContextVar[tuple[Counter[str], ...]] = ContextVar("mcpilco_recoveries", default=())
 
 
-class RunFailure(RuntimeError):
-    """A phase of a run failed in a way no recovery could fix; the run directory keeps every
-    finished phase, and the message says what failed."""
-
-
-class ModelFitError(RunFailure):
-    """GP hyper-parameter fitting failed even after restarting from the initial values."""
-
-
-class OptimisationError(RunFailure):
-    """Policy optimisation never produced a finite cost, even after re-initialisations."""
-
-
 def note(name: str, n: int = 1) -> None:
     """Add ``n`` to the recovery counter ``name`` of every active :func:`counting` block."""
     for c in _active.get():

@@ -17,7 +17,7 @@ import importlib
 import re
 from typing import Any
 
-from mcpilco.config import ConfigError
+from mcpilco.errors import ConfigError
 
 _REFERENCE = re.compile(r"[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*")
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
@@ -13,6 +13,9 @@ from mcpilco.gp.fused import predict_backward, predict_forward
 from mcpilco.models.dynamics import DeltaStateModel, DynamicsModel, SpeedIntegrationModel
 from mcpilco.policies.rbf import RBFConstants, RBFPolicy, rbf_backward, rbf_constants, rbf_forward
 from mcpilco.rollout_kernel import RolloutKernel, check_kernel
+
+if TYPE_CHECKING:
+    from mcpilco.measurement import MeasurementModel
 
 
 def dropout_keep(
@@ -66,7 +69,7 @@ class FusedStep:
     tensor operations instead of about 20 graph nodes and 250 operations, and the features are
     computed once for policy and model; what the policy needs of its parameters is made once per
     rollout (:meth:`constants`). The policy may see another state than the model (``xp``: the
-    online estimate of MC-PILCO4PMS, see :func:`mcpilco.algorithms.pms.pms_rollout`); then the
+    online estimate of MC-PILCO4PMS, see :func:`mcpilco.rollout.pms_rollout`); then the
     gradient reaches both. Build with :meth:`build`, which returns ``None`` when the pair does
     not qualify (then the rollout calls policy and model as usual).
     ``tests/test_rollout.py`` and ``tests/test_pms.py`` check states and gradients against that
@@ -264,7 +267,7 @@ def rollout(
         observe: What the policy sees instead of the state: ``observe(t, x_t)`` is called with
             the particles of every step ``t = 0 .. T`` in order and returns the policy's input
             ``[M, dx]`` (e.g. the online estimate of MC-PILCO4PMS,
-            :func:`mcpilco.algorithms.pms.pms_rollout`); gradients flow through it.
+            :func:`mcpilco.rollout.pms_rollout`); gradients flow through it.
         noise: The random numbers of :func:`draw_noise` for these particles (``generator``,
             ``dropout`` and ``sample`` are then not used): :mod:`mcpilco.parallel` draws them
             for the whole batch and rolls out slices of it.
@@ -306,3 +309,97 @@ def rollout(
         xs.append(x)
         us.append(u)
     return torch.stack(xs), torch.stack(us)
+
+
+def pms_noise(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    measurement: MeasurementModel,
+    particles: int,
+    steps: int,
+    generator: torch.Generator,
+    dropout: float,
+    sample: bool,
+    like: torch.Tensor,
+) -> tuple[torch.Tensor, Noise]:
+    """Every random number of :func:`pms_rollout` in its order: the measurement noise
+    ``[T+1, M, n_measured]`` (scaled; zeros without ``sample``), then those of
+    :func:`mcpilco.rollout.draw_noise`."""
+    opts = {"dtype": like.dtype, "device": like.device}
+    nm = len(measurement.measured)
+    noise = torch.randn((steps + 1, particles, nm), generator=generator, **opts)
+    noise = noise * torch.as_tensor(measurement.noise_std, **opts)
+    if not sample:
+        noise = torch.zeros_like(noise)
+    rest = draw_noise(model, policy, particles, steps, generator, dropout, sample, like)
+    return noise, rest
+
+
+def pms_rollout(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    x0: torch.Tensor,
+    steps: int,
+    generator: torch.Generator,
+    measurement: MeasurementModel,
+    dropout: float = 0.0,
+    sample: bool = True,
+    return_estimates: bool = False,
+    fused: bool = True,
+    noise: tuple[torch.Tensor, Noise] | None = None,
+) -> tuple[torch.Tensor, ...]:
+    """Propagate M particles with the online measurement chain in the loop.
+
+    This is :func:`mcpilco.rollout.rollout` with the policy seeing the estimate (``observe``).
+    Random numbers are drawn up front from ``generator``, in this order: the measurement noise
+    ``[T+1, M, n_measured]`` (standard normal, scaled by ``measurement.noise_std``), the model
+    noise ``[T, M, num_outputs]``, then the dropout masks. ``sample=False`` propagates
+    the predictive mean and measures without noise.
+
+    Args:
+        model: A fitted dynamics model.
+        policy: As for :func:`mcpilco.rollout.rollout`.
+        x0: ``[M, dx]`` initial particles (true states).
+        steps: Horizon T.
+        generator: Source of every random number.
+        measurement: Which components are measured, their noise, the online filter.
+        dropout: Probability of dropping each basis activation.
+        sample: ``False``: no model noise and no measurement noise.
+        return_estimates: Also return the estimates the policy saw.
+        fused: Take policy and model of each time step as one
+            :class:`~mcpilco.rollout.FusedStep` node (policy on the estimate) where they
+            qualify; same numbers as ``False``, which calls them separately.
+        noise: The random numbers of :func:`pms_noise` for these particles (``generator``,
+            ``dropout`` and ``sample`` are then not used; see :mod:`mcpilco.parallel`).
+
+    Returns:
+        ``states [T+1, M, dx]`` (true particle states, for the cost), ``inputs [T, M, du]``
+        and, with ``return_estimates``, ``estimates [T+1, M, dx]``.
+    """
+    if noise is None:
+        noise = pms_noise(
+            model, policy, measurement, x0.shape[0], steps, generator, dropout, sample, x0
+        )
+    meas_noise, model_noise = noise
+    meas = torch.tensor(measurement.measured, device=x0.device)
+    est = measurement.estimator()
+    xhs: list[torch.Tensor] = []
+
+    def observe(t: int, x: torch.Tensor) -> torch.Tensor:
+        z = x.index_select(-1, meas) + meas_noise[t]
+        xhs.append(est.reset(z) if t == 0 else est.update(z))
+        return xhs[-1]
+
+    out = rollout(
+        model,
+        policy,
+        x0,
+        steps,
+        generator,
+        dropout,
+        sample,
+        fused=fused,
+        observe=observe,
+        noise=model_noise,
+    )
+    return (*out, torch.stack(xhs)) if return_estimates else out

@@ -55,6 +55,7 @@ from typing import Any
 import numpy as np
 
 from mcpilco import faults
+from mcpilco.errors import RunExistsError, RunInUseError, WriteError
 
 log = logging.getLogger(__name__)
 
@@ -149,22 +150,6 @@ def outbox_file(trial: int, ext: str = ".json") -> str:
 def is_run(path: Path) -> bool:
     """Whether the folder ``path`` holds a run (its :data:`CONFIG`)."""
     return (Path(path) / CONFIG).is_file()
-
-
-class RunExistsError(FileExistsError):
-    """The run directory already holds a run."""
-
-
-class RunInUseError(FileExistsError):
-    """Another process is writing the run directory."""
-
-
-class WriteError(OSError):
-    """A file could not be written (disk full, read-only directory, ...); nothing was written
-    half: the file at the target path, if any, still holds its previous content."""
-
-    def __str__(self) -> str:
-        return str(self.args[1]) if len(self.args) > 1 else super().__str__()
 
 
 TEMP_SUFFIX = ".tmp"

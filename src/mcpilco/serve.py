@@ -49,7 +49,7 @@ import numpy as np
 
 from mcpilco.algorithms import ALGORITHMS, Events
 from mcpilco.algorithms.mcpilco import phase_seed
-from mcpilco.config import ExperimentConfig
+from mcpilco.errors import DataError
 from mcpilco.measurement import MeasuredSystem, offline_process
 from mcpilco.policies.exploration import make_exploration
 from mcpilco.runs import (
@@ -61,6 +61,7 @@ from mcpilco.runs import (
     inbox_file,
     outbox_file,
 )
+from mcpilco.settings import ExperimentConfig
 from mcpilco.systems.base import INPUT_TOLERANCE, STATE_LIMIT
 
 log = logging.getLogger(__name__)
@@ -70,15 +71,6 @@ DONE = "done.json"
 MAX_FILE_BYTES = 256 * 2**20
 """The largest data file read from the inbox (bytes, and also the largest total an ``.npz``
 may unpack to)."""
-
-
-class DataError(ValueError):
-    """A data file from the rig is refused; the message names the file, the row and why."""
-
-    def __init__(self, path: Path, row: int | None, reason: str) -> None:
-        where = f"{path}" if row is None else f"{path}: row {row}"
-        super().__init__(f"{where}: {reason}")
-        self.path, self.row, self.reason = Path(path), row, reason
 
 
 def input_names(input_dim: int) -> list[str]:

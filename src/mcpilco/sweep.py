@@ -37,7 +37,8 @@ from typing import Any
 import numpy as np
 
 from mcpilco import config as config_mod
-from mcpilco.config import ConfigError, ExperimentConfig
+from mcpilco.config import ExperimentConfig
+from mcpilco.errors import ConfigError
 from mcpilco.runs import (
     CONFIG,
     ERROR_TXT,
@@ -115,7 +116,7 @@ def base_toml(cfg: ExperimentConfig) -> str:
 
 
 def _describe_diff(have: dict[str, Any], want: dict[str, Any]) -> tuple[str, str]:
-    a, b = config_mod._flatten(have), config_mod._flatten(want)
+    a, b = config_mod.flatten(have), config_mod.flatten(want)
     keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
     shown = keys[:6]
     more = f" (+{len(keys) - len(shown)} more)" if len(keys) > len(shown) else ""

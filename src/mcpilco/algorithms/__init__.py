@@ -13,8 +13,8 @@ from mcpilco.algorithms.mcpilco import MCPILCO, Events, MeasurementError, phase_
 from mcpilco.algorithms.pilco import PILCO
 from mcpilco.algorithms.pms import MCPILCO4PMS
 from mcpilco.algorithms.tracking import TrackingMCPILCO
-from mcpilco.config import ExperimentConfig
 from mcpilco.runs import RunDir
+from mcpilco.settings import ExperimentConfig
 
 ALGORITHMS: dict[str, type[MCPILCO]] = {"mcpilco": MCPILCO}
 """Name (the config's ``algorithm``) -> class with the :class:`MCPILCO` interface."""

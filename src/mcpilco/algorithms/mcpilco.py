@@ -17,11 +17,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from mcpilco.config import ConfigError, ExperimentConfig
 from mcpilco.costs import cost_from_config, trajectory_costs
 from mcpilco.distributions import InitialDistribution
+from mcpilco.errors import (
+    ConfigError,
+    GPNumericalError,
+    MeasurementError,
+    ModelFitError,
+    OptimisationError,
+    RunFailure,
+)
 from mcpilco.faults import with_faults
-from mcpilco.gp.exact import GPNumericalError
 from mcpilco.gp.features import model_feature_map
 from mcpilco.measurement import measured_system
 from mcpilco.models.dynamics import MODELS, DynamicsModel, make_kernel_factory
@@ -29,7 +35,7 @@ from mcpilco.optimize import OptimResult, expected_cost, optimize_policy
 from mcpilco.policies import controller, make_policy
 from mcpilco.policies.exploration import make_exploration
 from mcpilco.policies.rbf import RBFPolicy
-from mcpilco.recovery import ModelFitError, OptimisationError, RunFailure, counting, note
+from mcpilco.recovery import counting, note
 from mcpilco.rollout import rollout
 from mcpilco.runs import (
     RunDir,
@@ -42,6 +48,7 @@ from mcpilco.runs import (
     policy_file,
     trace_file,
 )
+from mcpilco.settings import ExperimentConfig
 from mcpilco.systems import success_fn, system_from_config
 from mcpilco.systems.base import System, Trajectory
 
@@ -61,10 +68,6 @@ def available_memory() -> int | None:
     except (OSError, ValueError, IndexError):
         pass
     return None
-
-
-class MeasurementError(ValueError):
-    """Measured data of a trial hold NaN or Inf; the data stay on disk."""
 
 
 def check_trial_data(path: Any, data: dict[str, np.ndarray], dx: int, du: int) -> None:

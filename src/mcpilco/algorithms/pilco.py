@@ -22,8 +22,8 @@ import torch
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
 from mcpilco.algorithms.mcpilco import MCPILCO, phase_seed, torch_generator
+from mcpilco.errors import OptimisationError
 from mcpilco.moments import gaussian_cost, initial_moments, rollout_moments
-from mcpilco.recovery import OptimisationError
 
 log = logging.getLogger(__name__)
 

@@ -20,8 +20,9 @@ import logging
 import numpy as np
 
 from mcpilco.algorithms.mcpilco import MCPILCO, Events
-from mcpilco.config import ConfigError, ExperimentConfig
+from mcpilco.errors import ConfigError
 from mcpilco.runs import RunDir
+from mcpilco.settings import ExperimentConfig
 from mcpilco.systems import system_from_config
 from mcpilco.tracking import TrackingPolicy
 

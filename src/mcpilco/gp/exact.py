@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mcpilco.errors import GPNumericalError
 from mcpilco.recovery import note as note_recovery
 
 from .fused import FusedPredictor
@@ -40,18 +41,6 @@ JITTER_LEVELS: tuple[float, ...] = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
 
 #: Floor of the predictive variance, in standardised units (variance / target variance).
 VAR_FLOOR = 1e-10
-
-
-class GPNumericalError(RuntimeError):
-    """A covariance matrix could not be factorised even with the largest jitter.
-
-    Attributes:
-        output: Index of the (first) GP / output column whose matrix failed.
-    """
-
-    def __init__(self, message: str, output: int | None = None) -> None:
-        super().__init__(message)
-        self.output = output
 
 
 def robust_cholesky(a: Tensor, what: str = "covariance") -> Tensor:

@@ -21,10 +21,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from mcpilco.config import ModelConfig
 from mcpilco.gp.exact import ExactGP, Posterior
 from mcpilco.gp.kernels import Kernel, LinearFeatureKernel, PolynomialKernel, SEKernel
 from mcpilco.gp.sod import select_subset
+from mcpilco.settings import ModelConfig
 from mcpilco.spec import StateSpec, take
 
 log = logging.getLogger(__name__)

@@ -40,7 +40,7 @@ def make_policy(
         ConfigError: naming ``policy.name`` or ``policy.params`` when the factory cannot be
             imported, refuses the parameters or returns something without that interface.
     """
-    from mcpilco.config import ConfigError
+    from mcpilco.errors import ConfigError
     from mcpilco.references import resolve
 
     if cfg.name == "rbf":

@@ -106,7 +106,7 @@ EXPLORATION_PARAMS: dict[str, dict[str, type]] = {
 def check_exploration_params(name: str, params: dict) -> None:
     """Raise :class:`~mcpilco.config.ConfigError` naming ``exploration_params.KEY`` for a key
     the exploration ``name`` does not take or a value of the wrong type."""
-    from mcpilco.config import ConfigError
+    from mcpilco.errors import ConfigError
 
     allowed = EXPLORATION_PARAMS.get(name, {})
     for k, v in params.items():
