@@ -1,6 +1,5 @@
-"""The typed experiment settings: one dataclass per component, their parsing and the checks
-that need no component (the bottom layer: it imports nothing of the package but
-:mod:`mcpilco.errors`).
+"""The typed experiment settings, their parsing and the checks that need no component (the
+bottom layer: it imports nothing of the package but :mod:`mcpilco.errors`).
 
 One dataclass per component, nested into :class:`ExperimentConfig`. Every field has a default, so
 a preset only states what differs; ``extends = "NAME"`` at the top of a preset starts from another
