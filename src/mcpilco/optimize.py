@@ -415,8 +415,15 @@ def predicted_success(
             states, _ = rollout_fn(model, policy, x0, horizon, g, dropout=0.0)
     finally:
         policy.train(training)
-    s = states.detach().cpu().numpy()
-    return sum(bool(success(s[:, i])) for i in range(s.shape[1])) / max(s.shape[1], 1)
+    return success_fraction(states.detach().cpu().numpy(), success)
+
+
+def success_fraction(states: np.ndarray, success: SuccessFn) -> float:
+    """Fraction of the particles of ``states [T+1, M, dx]`` whose trajectory ``success``
+    accepts (0 for no particles)."""
+    return sum(bool(success(states[:, i])) for i in range(states.shape[1])) / max(
+        states.shape[1], 1
+    )
 
 
 class BestWindow:

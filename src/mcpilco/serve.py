@@ -446,20 +446,6 @@ class _ServeMixin:
         log.error("refused %s", err)
         self.events("rejected", {"trial": trial, "file": str(path), "reason": str(err)})
 
-    def score_cost(self, states: np.ndarray, inputs: np.ndarray | None = None) -> float:
-        """Cumulative cost of a recorded trajectory ``[T+1, dx]`` with its inputs ``[T, du]``."""
-        import torch
-
-        from mcpilco.costs import trajectory_costs
-
-        with torch.no_grad():
-            c = trajectory_costs(
-                self.cost_fn,
-                torch.as_tensor(states, dtype=torch.float64)[:, None, :],
-                None if inputs is None else torch.as_tensor(inputs, dtype=torch.float64)[:, None],
-            )
-        return float(c.sum())
-
     def ingest(self, trial: int, phase: str, path: Path, t0: float | None = None) -> None:
         """Validate one data file and store it as the trial's ``data.npz`` (then finish the
         phase). Raises :class:`DataError` before anything is written when it is refused."""
@@ -493,7 +479,7 @@ class _ServeMixin:
             cost, ok = self.score(states, inputs)
         except ValueError as e:  # e.g. a shortened trial too short for the success criterion
             log.warning("%s: no success flag: %s", path, e)
-            cost, ok = self.score_cost(states, inputs), None
+            cost, ok = self.real_cost(states, inputs), None
         self._finish(
             {
                 "trial": trial,

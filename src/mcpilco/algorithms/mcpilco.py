@@ -31,7 +31,7 @@ from mcpilco.faults import with_faults
 from mcpilco.gp.features import model_feature_map
 from mcpilco.measurement import measured_system
 from mcpilco.models.dynamics import MODELS, DynamicsModel, make_kernel_factory
-from mcpilco.optimize import OptimResult, expected_cost, optimize_policy
+from mcpilco.optimize import OptimResult, expected_cost, optimize_policy, success_fraction
 from mcpilco.policies import controller, make_policy
 from mcpilco.policies.exploration import make_exploration
 from mcpilco.policies.rbf import RBFPolicy
@@ -231,24 +231,11 @@ class MCPILCO:
         """The configured policy (:func:`mcpilco.policies.make_policy`: the RBF network or a
         policy by reference; or ``cls``, an RBF variant taking the same arguments plus
         ``extra``), initialised from the run's ``init`` seed."""
-        p = self.cfg.policy
         g = torch_generator(phase_seed(self.cfg.seed, 0, "init"), self.device)
-        if cls is RBFPolicy and not extra:
-            made = make_policy(
-                p, self.spec, self.system.input_dim, self.system.u_max, g, self.dtype
-            )
-            return made.to(self.device)
-        policy = cls(
-            self.spec,
-            self.system.input_dim,
-            u_max=self.system.u_max,
-            **extra,
-            num_basis=p.num_basis,
-            lengthscale_init=p.lengthscale_init or 1.0,
-            centre_range=p.centre_range or None,
-            generator=g,
-            dtype=self.dtype,
-        )
+        policy = make_policy(
+            self.cfg.policy, self.spec, self.system.input_dim, self.system.u_max, g, self.dtype,
+            rbf=cls, **extra,
+        )  # fmt: skip
         return policy.to(self.device)
 
     # -- trials ---------------------------------------------------------------------------
@@ -419,17 +406,22 @@ class MCPILCO:
     def score(
         self, true_states: np.ndarray, inputs: np.ndarray | None = None
     ) -> tuple[float, bool | None]:
-        """Real cumulative cost and success flag (None without a criterion) of a noiseless
-        trajectory ``[T+1, dx]`` and its applied inputs ``[T, du]`` (needed by a cost with an
-        input term)."""
+        """Real cumulative cost (:meth:`real_cost`) and success flag (None without a criterion)
+        of a noiseless trajectory ``[T+1, dx]`` and its applied inputs ``[T, du]``."""
+        cost = self.real_cost(true_states, inputs)
+        ok = bool(self.success(true_states, self.system.dt)) if self.success else None
+        return cost, ok
+
+    def real_cost(self, states: np.ndarray, inputs: np.ndarray | None = None) -> float:
+        """Cumulative cost of a trajectory ``[T+1, dx]`` with its applied inputs ``[T, du]``
+        (needed by a cost with an input term)."""
         with torch.no_grad():
             c = trajectory_costs(
                 self.cost_fn,
-                torch.as_tensor(true_states, dtype=torch.float64)[:, None, :],
+                torch.as_tensor(states, dtype=torch.float64)[:, None, :],
                 None if inputs is None else torch.as_tensor(inputs, dtype=torch.float64)[:, None],
             )
-        ok = bool(self.success(true_states, self.system.dt)) if self.success else None
-        return float(c.sum()), ok
+        return float(c.sum())
 
     def _explore(self, trial: int) -> None:
         rng = np.random.default_rng(phase_seed(self.cfg.seed, trial, "init"))
@@ -583,7 +575,7 @@ class MCPILCO:
         crit = self._particle_success()
         if crit is not None:
             x = states.detach().cpu().double().numpy()
-            out["predicted_success"] = sum(crit(x[:, i]) for i in range(x.shape[1])) / x.shape[1]
+            out["predicted_success"] = success_fraction(x, crit)
         return out
 
     def _optimise(self, trial: int) -> None:

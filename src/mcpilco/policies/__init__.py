@@ -22,8 +22,11 @@ def make_policy(
     u_max: float | np.ndarray,
     generator: torch.Generator,
     dtype: torch.dtype = torch.float64,
+    rbf: Callable[..., torch.nn.Module] = RBFPolicy,
+    **extra: Any,
 ) -> torch.nn.Module:
-    """The policy a config's ``[policy]`` names: the RBF network (``name = "rbf"``), or the
+    """The policy a config's ``[policy]`` names: the RBF network (``name = "rbf"``: ``rbf``, by
+    default :class:`RBFPolicy`, or a variant taking the same arguments plus ``extra``), or the
     object returned by the factory ``name = "module:attribute"`` refers to, called as
     ``factory(spec, input_dim, u_max=u_max, generator=generator, dtype=dtype, **params)``
     (``u_max``: float64 ``[du]``, the system's input bound).
@@ -44,10 +47,11 @@ def make_policy(
     from mcpilco.references import resolve
 
     if cfg.name == "rbf":
-        return RBFPolicy(
+        return rbf(
             spec,
             input_dim,
             u_max=u_max,
+            **extra,
             num_basis=cfg.num_basis,
             lengthscale_init=cfg.lengthscale_init or 1.0,
             centre_range=cfg.centre_range or None,
