@@ -169,6 +169,177 @@ def _features(x, lin, ang, f):  # pragma: no cover - compiled
 
 
 @_jit
+def _policy_forward(f, inv, czt, czn, z, p, has_mask, mask, t, cst):  # pragma: no cover
+    """The RBF policy's activations ``p [M, nb]`` = exp(z c'^T - |z|^2/2 - |c'|^2/2) * keep of
+    the features ``f [M, F]`` at step ``t`` (``z`` = f * inv: scratch)."""
+    floor, half, zero = cst[0], cst[1], cst[3]
+    m_num, nf, nb = f.shape[0], f.shape[1], czt.shape[1]
+    for i in range(m_num):
+        for j in range(nf):
+            z[i, j] = f[i, j] * inv[j]
+    np.dot(z, czt, p)
+    for i in range(m_num):
+        zz = zero
+        for j in range(nf):
+            zz += z[i, j] * z[i, j]
+        zz *= half
+        for k in range(nb):
+            e = p[i, k] + czn[k] - zz
+            if e < floor:
+                e = floor
+            e = _exp(np.float64(e))
+            if has_mask and mask[t, i, k] == 0:
+                e = 0.0
+            p[i, k] = e
+
+
+@_jit
+def _gp_queries(f, act, umax, su, u_t, q):  # pragma: no cover - compiled
+    """The bounded inputs ``u_t [M, du]`` = u_max tanh(act / u_max) (``su``: the tanh) and the
+    GP queries ``q [M, F + du]`` = [f, u]."""
+    nf, du = f.shape[1], act.shape[1]
+    for i in range(f.shape[0]):
+        for j in range(nf):
+            q[i, j] = f[i, j]
+        for k in range(du):
+            sv = np.tanh(act[i, k] / umax[k])
+            su[i, k] = sv
+            u = umax[k] * sv
+            u_t[i, k] = u
+            q[i, nf + k] = u
+
+
+@_jit
+def _monomials(q, idx, kp, n, one):  # pragma: no cover - compiled
+    """The monomials of ``[q, 1]`` (``idx [S, degree]``: their factors) into ``kp[:, n:]``."""
+    dq, deg = q.shape[1], idx.shape[1]
+    for i in range(q.shape[0]):
+        for s in range(idx.shape[0]):
+            v = one
+            for c in range(deg):
+                j = idx[s, c]
+                v = v * (q[i, j] if j < dq else one)
+            kp[i, n + s] = v
+
+
+@_jit
+def _se_products(q, il, ct, cbase, w12, c1, aq, ka, kp, r, sb, cst):  # pragma: no cover - compiled
+    """One output's SE terms: ``kp[:, :N]`` = K_se / s2 of the queries ``q`` (lengthscales
+    ``1 / il``), ``r`` = kp [W1; W2] = [K_se A, K alpha, A Psi^T, K_se (alpha [c, 1])] and
+    ``sb`` = (K_se * A) [c, 1] (``aq``, ``ka``: scratch)."""
+    floor, half, zero = cst[0], cst[1], cst[3]
+    m_num, dq, n = q.shape[0], q.shape[1], ct.shape[1]
+    for i in range(m_num):
+        for j in range(dq):
+            aq[i, j] = q[i, j] * il[j]
+    np.dot(aq, ct, ka)  # a . c
+    for i in range(m_num):
+        aa = zero
+        for j in range(dq):
+            aa += aq[i, j] * aq[i, j]
+        aa *= half
+        for c in range(n):
+            e = ka[i, c] + cbase[c] - aa
+            if e < floor:
+                e = floor
+            elif e > zero:
+                e = zero
+            kp[i, c] = _exp(np.float64(e))
+    np.dot(kp, w12, r)
+    for i in range(m_num):
+        for c in range(n):
+            ka[i, c] = kp[i, c] * r[i, c]
+    np.dot(ka, c1, sb)
+
+
+@_jit
+def _mean_quad(
+    i, b, ts, se, poly, n, ns, kp, r, sb, gb, palpha, g_s, q_s, s_s, cst
+):  # fmt: skip  # pragma: no cover - compiled
+    """Particle ``i``'s standardised posterior mean and quadratic variance term ``k^T K^-1 k``
+    of output ``b``, saving what the backward needs (at ``ts``)."""
+    zero = cst[3]
+    if not se:
+        mean = zero
+        quad = zero
+        for s in range(ns):
+            v = kp[i, s]
+            mean += v * palpha[b, s]
+            g = gb[i, s]
+            g_s[ts, b, i, s] = g
+            quad += g * v
+        return mean, quad
+    dq = sb.shape[1] - 1
+    w = r.shape[1]
+    mean = r[i, n]
+    quad = sb[i, dq]
+    for j in range(dq + 1):
+        q_s[ts, b, i, j] = r[i, w - dq - 1 + j]
+        s_s[ts, b, i, j] = sb[i, j]
+    if poly:
+        acc = zero
+        for s in range(ns):
+            g = r[i, n + 1 + s]
+            g_s[ts, b, i, s] = g
+            acc += g * kp[i, n + s]
+        quad = quad + acc
+    return mean, quad
+
+
+@_jit
+def _gp_output(
+    t, ts, b, se, poly, n, ns, kp, r, sb, gb, dpoly, palpha, s2, ymean, ystd, yvar, nvar,
+    vfloor, sample, eps, bounded, lo, hi, cst, q_s, s_s, g_s, keep_s, sd_s, ins_s, d,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Output ``b`` of every particle at step ``t`` into ``d[:, b]``: the posterior mean plus,
+    when ``sample``, its standard deviation times ``eps``, clipped to ``[lo, hi]`` when
+    ``bounded`` (saving the variance's keep mask, the deviation and the clip mask at ``ts``)."""
+    for i in range(kp.shape[0]):
+        mean, quad = _mean_quad(
+            i, b, ts, se, poly, n, ns, kp, r, sb, gb, palpha, g_s, q_s, s_s, cst
+        )
+        if se:
+            diag = dpoly[i] + s2[b] if poly else s2[b]
+        else:
+            diag = dpoly[i]
+        var = diag - quad + nvar[b]
+        keep_s[ts, b, i] = var > vfloor
+        if var < vfloor:
+            var = vfloor
+        mean = ymean[b] + mean * ystd[b]
+        var = var * yvar[b]
+        if sample:
+            sd = np.sqrt(var)
+            sd_s[ts, i, b] = sd
+            out = mean + sd * eps[t, i, b]
+        else:
+            out = mean
+        if bounded:
+            oc = out
+            if oc < lo[b]:
+                oc = lo[b]
+            if oc > hi[b]:
+                oc = hi[b]
+            ins_s[ts, i, b] = oc == out
+            out = oc
+        d[i, b] = out
+
+
+@_jit
+def _integrate(x, d, a_mat, b_mat, x_next, zero):  # pragma: no cover - compiled
+    """``x_next`` = x A^T + d B^T."""
+    dx, nout = x.shape[1], d.shape[1]
+    for i in range(x.shape[0]):
+        for j in range(dx):
+            acc = zero
+            for c in range(dx):
+                acc += x[i, c] * a_mat[j, c]
+            for c in range(nout):
+                acc += d[i, c] * b_mat[j, c]
+            x_next[i, j] = acc
+
+
+@_jit
 def _forward(
     x0, a_mat, b_mat, lin, ang, inv, czt, czn, w_eff, umax,
     se, poly, il, ct, cbase, w12, c1, idx, coef, palpha, pkp, s2,
@@ -176,20 +347,18 @@ def _forward(
     states, inputs, pp, su_s, q_s, s_s, g_s, keep_s, sd_s, ins_s, qq_s,
 ):  # fmt: skip  # pragma: no cover - compiled
     t_steps, m_num, dx = inputs.shape[0], x0.shape[0], x0.shape[1]
-    du, nf, nb = inputs.shape[2], czt.shape[0], czt.shape[1]
+    du, nf = inputs.shape[2], czt.shape[0]
     dq, nout = nf + du, ymean.shape[0]
     n = ct.shape[2] if se else 0
     ns = idx.shape[0] if poly else 0
-    deg = idx.shape[1]
-    w = w12.shape[2]
-    floor, half, one, zero = cst[0], cst[1], cst[2], cst[3]
+    one, zero = cst[2], cst[3]
     dt = x0.dtype
     f = np.empty((m_num, nf), dt)
     z = np.empty((m_num, nf), dt)
     act = np.empty((m_num, du), dt)
     kp = np.empty((m_num, n + ns), dt)  # [K_se / s2, phi]
     ka = np.empty((m_num, n), dt)
-    r = np.empty((m_num, w), dt)
+    r = np.empty((m_num, w12.shape[2]), dt)
     sb = np.empty((m_num, dq + 1), dt)
     gb = np.empty((m_num, ns), dt)
     aq = np.empty((m_num, dq), dt)
@@ -200,46 +369,14 @@ def _forward(
             states[0, i, j] = x0[i, j]
     for t in range(t_steps):
         ts = t if save else 0
-        x = states[t]
-        _features(x, lin, ang, f)
-        # policy: P = exp(z c'^T - |z|^2/2 - |c'|^2/2) * keep, u = u_max tanh(P W' / u_max)
-        for i in range(m_num):
-            for j in range(nf):
-                z[i, j] = f[i, j] * inv[j]
+        _features(states[t], lin, ang, f)
         p = pp[ts]
-        np.dot(z, czt, p)
-        for i in range(m_num):
-            zz = zero
-            for j in range(nf):
-                zz += z[i, j] * z[i, j]
-            zz *= half
-            for k in range(nb):
-                e = p[i, k] + czn[k] - zz
-                if e < floor:
-                    e = floor
-                e = _exp(np.float64(e))
-                if has_mask and mask[t, i, k] == 0:
-                    e = 0.0
-                p[i, k] = e
+        _policy_forward(f, inv, czt, czn, z, p, has_mask, mask, t, cst)
         np.dot(p, w_eff, act)
-        q = qq_s[ts]  # GP queries [f, u]
-        for i in range(m_num):
-            for j in range(nf):
-                q[i, j] = f[i, j]
-            for k in range(du):
-                sv = np.tanh(act[i, k] / umax[k])
-                su_s[ts, i, k] = sv
-                u = umax[k] * sv
-                inputs[t, i, k] = u
-                q[i, nf + k] = u
-        if poly:  # monomials of [q, 1] into kp[:, n:]
-            for i in range(m_num):
-                for s in range(ns):
-                    v = one
-                    for c in range(deg):
-                        j = idx[s, c]
-                        v = v * (q[i, j] if j < dq else one)
-                    kp[i, n + s] = v
+        q = qq_s[ts]
+        _gp_queries(f, act, umax, su_s[ts], inputs[t], q)
+        if poly:
+            _monomials(q, idx, kp, n, one)
         for b in range(nout):
             if poly:
                 for i in range(m_num):
@@ -249,85 +386,129 @@ def _forward(
                         acc += v * v * coef[b, s]
                     dpoly[i] = acc
             if se:
-                for i in range(m_num):
-                    for j in range(dq):
-                        aq[i, j] = q[i, j] * il[b, j]
-                np.dot(aq, ct[b], ka)  # a . c
-                for i in range(m_num):
-                    aa = zero
-                    for j in range(dq):
-                        aa += aq[i, j] * aq[i, j]
-                    aa *= half
-                    for c in range(n):
-                        e = ka[i, c] + cbase[b, c] - aa
-                        if e < floor:
-                            e = floor
-                        elif e > zero:
-                            e = zero
-                        kp[i, c] = _exp(np.float64(e))
-                np.dot(kp, w12[b], r)  # [K_se A, K alpha, A Psi^T, K_se (alpha [c, 1])]
-                for i in range(m_num):
-                    for c in range(n):
-                        ka[i, c] = kp[i, c] * r[i, c]
-                np.dot(ka, c1[b], sb)  # (K_se * A) [c, 1]
+                _se_products(q, il[b], ct[b], cbase[b], w12[b], c1[b], aq, ka, kp, r, sb, cst)
             else:
                 np.dot(kp, pkp[b], gb)  # phi Psi Kinv Psi^T
-            for i in range(m_num):
-                if se:
-                    mean = r[i, n]
-                    quad = sb[i, dq]
-                    for j in range(dq + 1):
-                        q_s[ts, b, i, j] = r[i, w - dq - 1 + j]
-                        s_s[ts, b, i, j] = sb[i, j]
-                    if poly:
-                        acc = zero
-                        for s in range(ns):
-                            g = r[i, n + 1 + s]
-                            g_s[ts, b, i, s] = g
-                            acc += g * kp[i, n + s]
-                        quad = quad + acc
-                        diag = dpoly[i] + s2[b]
-                    else:
-                        diag = s2[b]
-                else:
-                    mean = zero
-                    quad = zero
-                    for s in range(ns):
-                        v = kp[i, s]
-                        mean += v * palpha[b, s]
-                        g = gb[i, s]
-                        g_s[ts, b, i, s] = g
-                        quad += g * v
-                    diag = dpoly[i]
-                var = diag - quad + nvar[b]
-                keep_s[ts, b, i] = var > vfloor
-                if var < vfloor:
-                    var = vfloor
-                mean = ymean[b] + mean * ystd[b]
-                var = var * yvar[b]
-                if sample:
-                    sd = np.sqrt(var)
-                    sd_s[ts, i, b] = sd
-                    out = mean + sd * eps[t, i, b]
-                else:
-                    out = mean
-                if bounded:
-                    oc = out
-                    if oc < lo[b]:
-                        oc = lo[b]
-                    if oc > hi[b]:
-                        oc = hi[b]
-                    ins_s[ts, i, b] = oc == out
-                    out = oc
-                d[i, b] = out
-        for i in range(m_num):  # x_next = x A^T + d B^T
-            for j in range(dx):
-                acc = zero
-                for c in range(dx):
-                    acc += x[i, c] * a_mat[j, c]
-                for c in range(nout):
-                    acc += d[i, c] * b_mat[j, c]
-                states[t + 1, i, j] = acc
+            _gp_output(
+                t, ts, b, se, poly, n, ns, kp, r, sb, gb, dpoly, palpha, s2, ymean, ystd, yvar,
+                nvar, vfloor, sample, eps, bounded, lo, hi, cst, q_s, s_s, g_s, keep_s, sd_s,
+                ins_s, d,
+            )  # fmt: skip
+        _integrate(states[t], d, a_mat, b_mat, states[t + 1], zero)
+
+
+@_jit
+def _output_grads(
+    i, t, g_states, carry, a_mat, b_mat, ystd, yvar, sample, eps, bounded, cst,
+    keep_s, sd_s, ins_s, gx, gd, gm, gv,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Particle ``i``'s gradients at step ``t`` on its state (``gx``), on the model outputs
+    (``gd``) and on each output's standardised mean (``gm``) and variance (``gv``)."""
+    half, zero = cst[1], cst[3]
+    dx, nout = a_mat.shape[0], ystd.shape[0]
+    for b in range(nout):
+        acc = zero
+        for c in range(dx):
+            acc += (g_states[t + 1, i, c] + carry[i, c]) * b_mat[c, b]
+        if bounded and not ins_s[t, i, b]:
+            acc = zero
+        gd[i, b] = acc
+    for j in range(dx):
+        acc = zero
+        for c in range(dx):
+            acc += (g_states[t + 1, i, c] + carry[i, c]) * a_mat[c, j]
+        gx[i, j] = acc
+    for b in range(nout):
+        gm[b] = gd[i, b] * ystd[b]
+        if sample and keep_s[t, b, i]:
+            gv[b] = gd[i, b] * eps[t, i, b] * (half / sd_s[t, i, b]) * yvar[b]
+        else:
+            gv[b] = zero
+
+
+@_jit
+def _se_query_grads(i, t, q, il, q_s, s_s, gm, gv, gq, two):  # pragma: no cover - compiled
+    """Add the SE terms' gradient on particle ``i``'s GP query to ``gq[i]``."""
+    dq = q.shape[1]
+    for b in range(gm.shape[0]):
+        q1, s1, g2 = q_s[t, b, i, dq], s_s[t, b, i, dq], -two * gv[b]
+        for j in range(dq):
+            aj = q[i, j] * il[b, j]
+            gaj = gm[b] * (q_s[t, b, i, j] - aj * q1) + g2 * (s_s[t, b, i, j] - aj * s1)
+            gq[i, j] += gaj * il[b, j]
+
+
+@_jit
+def _poly_query_grads(
+    i, t, q, idx, coef, palpha, g_s, gm, gv, xt, phi, gq, cst
+):  # fmt: skip  # pragma: no cover - compiled
+    """Add the polynomial terms' gradient on particle ``i``'s GP query to ``gq[i]`` (``xt``,
+    ``phi``: scratch for ``[q, 1]`` and its monomials)."""
+    one, zero, two = cst[2], cst[3], cst[4]
+    dq, ns, deg = q.shape[1], idx.shape[0], idx.shape[1]
+    for j in range(dq):
+        xt[j] = q[i, j]
+    xt[dq] = one
+    for s in range(ns):
+        v = one
+        for c in range(deg):
+            v = v * xt[idx[s, c]]
+        phi[s] = v
+    for s in range(ns):
+        g1 = zero
+        g2 = zero
+        g3 = zero
+        for b in range(gm.shape[0]):
+            g1 += gm[b] * palpha[b, s]
+            g2 += -two * gv[b] * g_s[t, b, i, s]
+            g3 += gv[b] * coef[b, s]
+        gphi = g1 + g2 + two * phi[s] * g3
+        for c in range(deg):
+            h = gphi
+            for c2 in range(deg):
+                if c2 != c:
+                    h = h * xt[idx[s, c2]]
+            j = idx[s, c]
+            if j < dq:
+                gq[i, j] += h
+
+
+@_jit
+def _policy_backward(p, ga, w_eff, g_w, rows, cols, zero):  # pragma: no cover - compiled
+    """The policy's backward at one step: ``p`` (its activations P) becomes g_E = P * (g_a
+    W'^T); adds P^T g_a to ``g_w``, g_E's column sums to ``cols``; ``rows``: its row sums."""
+    nb, du = w_eff.shape[0], w_eff.shape[1]
+    for i in range(p.shape[0]):
+        acc_r = zero
+        for c in range(nb):
+            pic = p[i, c]
+            h = zero
+            for k in range(du):
+                g_w[c, k] += pic * ga[i, k]
+                h += ga[i, k] * w_eff[c, k]
+            ge = pic * h
+            p[i, c] = ge
+            acc_r += ge
+            cols[c] += ge
+        rows[i] = acc_r
+
+
+@_jit
+def _feature_backward(q, inv, lin, ang, gzc, rows, z_t, g_inv, gq, gx):  # pragma: no cover
+    """From the policy's gradient ``gzc`` = g_E c' on its scaled features, through the
+    features to the state: adds to ``g_inv`` and ``gx``, keeps z = f * inv in ``z_t``."""
+    nf, nl, na = inv.shape[0], lin.shape[0], ang.shape[0]
+    for i in range(q.shape[0]):
+        for j in range(nf):
+            zj = q[i, j] * inv[j]
+            z_t[i, j] = zj
+            gz = gzc[i, j] - zj * rows[i]
+            g_inv[j] += gz * q[i, j]
+            gq[i, j] += gz * inv[j]  # now the gradient on the features
+        for j in range(nl):
+            gx[i, lin[j]] += gq[i, j]
+        for j in range(na):
+            gx[i, ang[j]] += gq[i, nl + j] * q[i, nl + na + j] - gq[i, nl + na + j] * q[i, nl + j]
 
 
 @_jit
@@ -340,10 +521,8 @@ def _backward(
     t_steps, m_num, dx = g_inputs.shape[0], g_states.shape[1], g_states.shape[2]
     du, nb, nf = g_inputs.shape[2], cz.shape[0], cz.shape[1]
     dq, nout = nf + du, ystd.shape[0]
-    nl, na = lin.shape[0], ang.shape[0]
     ns = idx.shape[0] if poly else 0
-    deg = idx.shape[1]
-    half, one, zero, two = cst[1], cst[2], cst[3], cst[4]
+    one, zero, two = cst[2], cst[3], cst[4]
     dt = g_states.dtype
     carry = np.zeros((m_num, dx), dt)
     gx = np.empty((m_num, dx), dt)
@@ -364,89 +543,22 @@ def _backward(
         for i in range(m_num):
             for j in range(dq):
                 gq[i, j] = zero
-            for b in range(nout):
-                acc = zero
-                for c in range(dx):
-                    acc += (g_states[t + 1, i, c] + carry[i, c]) * b_mat[c, b]
-                if bounded and not ins_s[t, i, b]:
-                    acc = zero
-                gd[i, b] = acc
-            for j in range(dx):
-                acc = zero
-                for c in range(dx):
-                    acc += (g_states[t + 1, i, c] + carry[i, c]) * a_mat[c, j]
-                gx[i, j] = acc
-            for b in range(nout):
-                gm[b] = gd[i, b] * ystd[b]
-                if sample and keep_s[t, b, i]:
-                    gv[b] = gd[i, b] * eps[t, i, b] * (half / sd_s[t, i, b]) * yvar[b]
-                else:
-                    gv[b] = zero
+            _output_grads(
+                i, t, g_states, carry, a_mat, b_mat, ystd, yvar, sample, eps, bounded, cst,
+                keep_s, sd_s, ins_s, gx, gd, gm, gv,
+            )  # fmt: skip
             if se:
-                for b in range(nout):
-                    q1, s1, g2 = q_s[t, b, i, dq], s_s[t, b, i, dq], -two * gv[b]
-                    for j in range(dq):
-                        aj = q[i, j] * il[b, j]
-                        gaj = gm[b] * (q_s[t, b, i, j] - aj * q1) + g2 * (s_s[t, b, i, j] - aj * s1)
-                        gq[i, j] += gaj * il[b, j]
+                _se_query_grads(i, t, q, il, q_s, s_s, gm, gv, gq, two)
             if poly:
-                for j in range(dq):
-                    xt[j] = q[i, j]
-                xt[dq] = one
-                for s in range(ns):
-                    v = one
-                    for c in range(deg):
-                        v = v * xt[idx[s, c]]
-                    phi[s] = v
-                for s in range(ns):
-                    g1 = zero
-                    g2 = zero
-                    g3 = zero
-                    for b in range(nout):
-                        g1 += gm[b] * palpha[b, s]
-                        g2 += -two * gv[b] * g_s[t, b, i, s]
-                        g3 += gv[b] * coef[b, s]
-                    gphi = g1 + g2 + two * phi[s] * g3
-                    for c in range(deg):
-                        h = gphi
-                        for c2 in range(deg):
-                            if c2 != c:
-                                h = h * xt[idx[s, c2]]
-                        j = idx[s, c]
-                        if j < dq:
-                            gq[i, j] += h
+                _poly_query_grads(i, t, q, idx, coef, palpha, g_s, gm, gv, xt, phi, gq, cst)
             for k in range(du):
                 sv = su_s[t, i, k]
                 ga[i, k] = (gq[i, nf + k] + g_inputs[t, i, k]) * (one - sv * sv)
-        # the policy: g_E = P * (g_a W'^T) in place of P; g_W' = P^T g_a
         p = pp[t]
-        for i in range(m_num):
-            acc_r = zero
-            for c in range(nb):
-                pic = p[i, c]
-                h = zero
-                for k in range(du):
-                    g_w[c, k] += pic * ga[i, k]
-                    h += ga[i, k] * w_eff[c, k]
-                ge = pic * h
-                p[i, c] = ge
-                acc_r += ge
-                cols[c] += ge
-            rows[i] = acc_r
+        _policy_backward(p, ga, w_eff, g_w, rows, cols, zero)
         gzc = np.dot(p, cz)  # g_E c'
+        _feature_backward(q, inv, lin, ang, gzc, rows, zall[t], g_inv, gq, gx)
         for i in range(m_num):
-            for j in range(nf):
-                zj = q[i, j] * inv[j]
-                zall[t, i, j] = zj
-                gz = gzc[i, j] - zj * rows[i]
-                g_inv[j] += gz * q[i, j]
-                gq[i, j] += gz * inv[j]  # now the gradient on the features
-            for j in range(nl):
-                gx[i, lin[j]] += gq[i, j]
-            for j in range(na):
-                gx[i, ang[j]] += (
-                    gq[i, nl + j] * q[i, nl + na + j] - gq[i, nl + na + j] * q[i, nl + j]
-                )
             for j in range(dx):
                 carry[i, j] = gx[i, j]
     for i in range(m_num):
