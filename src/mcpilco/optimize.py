@@ -204,106 +204,67 @@ def optimize_policy(
     particle_cost: Callable[[torch.Generator, float], torch.Tensor] | None = None,
     success: SuccessFn | None = None,
 ) -> OptimResult:
-    """Optimise ``policy`` in place on the model's particle rollouts.
+    """Optimise ``policy`` in place on the model's particle rollouts (see the module docstring
+    for the schedule, the stops, the non-finite handling and the checkpoints).
 
     Args:
-        model: A fitted dynamics model.
-        policy: Differentiable policy with ``reinitialize(generator)``.
-        initial: p(x0) for the particles.
+        model, policy, initial: A fitted dynamics model, a differentiable policy with
+            ``reinitialize(generator)`` and p(x0) for the particles.
         cost_fn: ``[T+1, M, dx] -> [T+1, M]`` (called through
             :func:`mcpilco.costs.trajectory_costs`, with the inputs when it takes them).
-        horizon: Steps per rollout.
-        cfg: Optimisation settings.
-        max_steps: Upper bound on the number of Adam steps.
-        generator: Randomness of particles, model samples and dropout masks.
-        callback: Called after every step with that step's trace entry.
-        rollout_fn: The particle rollout, called like :func:`mcpilco.rollout.rollout`
-            (``model, policy, x0, horizon, generator, dropout=``) and returning ``states
-            [T+1, M, dx]`` and ``inputs [T, M, du]`` (the cost sees both); MC-PILCO4PMS passes
-            one that simulates the measurement chain. The default,
-            :func:`~mcpilco.rollout.rollout`, runs with ``kernel=cfg.kernel``.
-        checkpoint: Called with the loop's state (tensors and plain containers, for
-            ``torch.save``) after a step when ``checkpoint_every_s`` seconds have passed since
-            the start or the last call. The tensors are the loop's own (policy parameters,
-            Adam's moments), which the next step changes: serialise the state before returning.
-        checkpoint_every_s: Seconds between checkpoints.
-        resume: A state given to ``checkpoint`` by an earlier call with the same arguments:
-            continue from it (the policy's parameters and the generator are set from it).
-        particle_cost: Replaces the sampling and rollout of each step: called with
-            ``generator`` and the step's dropout, it draws what they would draw and returns
-            the cost ``J`` (0-dim, differentiable in the policy's parameters), e.g.
-            :meth:`mcpilco.parallel.ParticlePool.cost`, which splits the particles over
-            processes.
-        success: The success criterion of one particle's predicted trajectory, needed (and
-            used only) when ``cfg.solved_stop > 0``.
-
-    Raises:
-        ValueError: ``cfg.solved_stop > 0`` without a ``success`` criterion.
+        horizon, cfg, max_steps: Steps per rollout, settings, bound on the Adam steps.
+        generator, callback: Randomness of particles, model samples and dropout masks; called
+            after every step with that step's trace entry.
+        rollout_fn: Called like :func:`mcpilco.rollout.rollout` (``model, policy, x0, horizon,
+            generator, dropout=``), returning ``states [T+1, M, dx]`` and ``inputs [T, M, du]``
+            (MC-PILCO4PMS passes one that simulates the measurement chain); the default runs
+            with ``kernel=cfg.kernel``.
+        checkpoint, checkpoint_every_s: Called with the loop's state at most every that many
+            seconds (for ``torch.save``; its tensors are the loop's own: serialise at once).
+        resume: A state given to ``checkpoint`` by an earlier call with the same arguments.
+        particle_cost: Replaces each step's sampling and rollout: ``(generator, dropout) ->
+            J`` drawing what they would draw (e.g. :meth:`mcpilco.parallel.ParticlePool.cost`).
+        success: One predicted trajectory's success criterion, which ``cfg.solved_stop > 0``
+            needs (a ValueError without it).
     """
     t0 = time.perf_counter()
     if rollout_fn is rollout:
         rollout_fn = functools.partial(rollout, kernel=cfg.kernel)
-    p0 = next(policy.parameters())
     search = _AdamSearch(policy, cfg, generator)
-
-    def predicted(seed: int) -> float:  # the solved check on the particles of ``seed``
-        return predicted_success(
-            model, policy, initial, horizon, cfg.particles_saved, seed, rollout_fn, success
-        )
-
-    res = search.res
     if cfg.solved_stop > 0:
-        if success is None:
-            raise ValueError(
-                "optim.solved_stop: stopping when the model predicts success needs a success "
-                "criterion (the config's 'success' is 'none')"
+        search.watch_success(
+            None if success is None else functools.partial(
+                predicted_success, model, policy, initial, horizon, cfg.particles_saved,
+                rollout_fn=rollout_fn, success=success,
             )
-        # Drawn only when the check is on, so that the paper's schedule sees the same numbers.
-        search.solved_seed = int(
-            torch.randint(0, 2**62, (1,), generator=generator, device=p0.device)
-        )
+        )  # fmt: skip
     if resume is not None:
         t0 -= search.load(resume)
-    saved = time.perf_counter()
-    policy.train()
-    while res.steps < max_steps:
-        if particle_cost is None:
-            x0 = initial.sample(cfg.particles, generator, dtype=p0.dtype, device=p0.device)
-            states, inputs = rollout_fn(
-                model, policy, x0, horizon, generator, dropout=search.sched.dropout
-            )
-            J = expected_cost(states, cost_fn, inputs)
-        else:  # the same cost and gradient from several processes (mcpilco.parallel)
-            J = particle_cost(generator, search.sched.dropout)
-        if not search.backward(J):
-            if search.non_finite():
-                break
-            continue
-        if search.step(J, callback):
-            break
-        check = search.solved_seed is not None and res.steps >= cfg.min_steps
-        if check and res.steps % search.sched.window == 0:
-            frac = predicted(search.solved_seed)
-            res.solved_checks.append([res.steps, frac])
-            log.debug("step %d: %.3f of the particles predicted to succeed", res.steps, frac)
-            if frac >= cfg.solved_stop and cfg.solved_confirm:
-                # the same particles at every check make the first pass an optimistic one
-                fresh = predicted((search.solved_seed + len(res.solved_checks)) % 2**62)
-                res.solved_checks[-1].append(fresh)
-                frac = min(frac, fresh)
-            if frac >= cfg.solved_stop:
-                res.stop_reason = "solved"
-                break
-        search.follow_schedule()
-        if checkpoint is not None and time.perf_counter() - saved >= checkpoint_every_s:
-            checkpoint(search.state(time.perf_counter() - t0))
-            saved = time.perf_counter()
-    else:
-        res.stop_reason = "max_steps"
-    search.restore_best()
-    policy.eval()
+    if particle_cost is None:
+        particle_cost = functools.partial(
+            _rollout_cost, model, policy, initial, cost_fn, horizon, cfg.particles, rollout_fn
+        )
+    res = search.run(particle_cost, max_steps, callback, checkpoint, checkpoint_every_s, t0)
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def _rollout_cost(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    initial: InitialDistribution,
+    cost_fn: CostFn,
+    horizon: int,
+    particles: int,
+    rollout_fn: Callable[..., tuple[torch.Tensor, torch.Tensor]],
+    generator: torch.Generator,
+    dropout: float,
+) -> torch.Tensor:
+    """The Monte Carlo cost ``J`` of one step: fresh particles rolled out through the model."""
+    p0 = next(policy.parameters())
+    x0 = initial.sample(particles, generator, dtype=p0.dtype, device=p0.device)
+    states, inputs = rollout_fn(model, policy, x0, horizon, generator, dropout=dropout)
+    return expected_cost(states, cost_fn, inputs)
 
 
 class _AdamSearch:
@@ -320,6 +281,78 @@ class _AdamSearch:
         self.best = BestWindow(self.sched.window) if cfg.restore_best > 0 else None
         self.best_state: dict[str, torch.Tensor] | None = None  # the policy at its end
         self.solved_seed: int | None = None
+        self.predicted: Callable[[int], float] | None = None  # the solved check's fraction
+
+    def run(
+        self,
+        particle_cost: Callable[[torch.Generator, float], torch.Tensor],
+        max_steps: int,
+        callback: Callable[[dict[str, Any]], None] | None,
+        checkpoint: Callable[[dict[str, Any]], None] | None,
+        checkpoint_every_s: float,
+        t0: float,
+    ) -> OptimResult:
+        """Adam steps on ``particle_cost`` until a stop or ``max_steps``; the best window's
+        policy brought back where ``optim.restore_best`` asks (``t0``: the clock's start)."""
+        res = self.res
+        saved = time.perf_counter()
+        self.policy.train()
+        while res.steps < max_steps:
+            J = particle_cost(self.generator, self.sched.dropout)
+            if not self.backward(J):
+                if self.non_finite():
+                    break
+                continue
+            if self.step(J, callback) or self.solved():
+                break
+            self.follow_schedule()
+            if checkpoint is not None and time.perf_counter() - saved >= checkpoint_every_s:
+                checkpoint(self.state(time.perf_counter() - t0))
+                saved = time.perf_counter()
+        else:
+            res.stop_reason = "max_steps"
+        self.restore_best()
+        self.policy.eval()
+        return res
+
+    def watch_success(self, predicted: Callable[[int], float] | None) -> None:
+        """Turn on the check of ``optim.solved_stop``: ``predicted(seed)`` is the fraction of
+        the particles of ``seed`` the model predicts to succeed (None: no success criterion,
+        a ValueError)."""
+        if predicted is None:
+            raise ValueError(
+                "optim.solved_stop: stopping when the model predicts success needs a success "
+                "criterion (the config's 'success' is 'none')"
+            )
+        self.predicted = predicted
+        # Drawn only when the check is on, so that the paper's schedule sees the same numbers.
+        p0 = next(self.policy.parameters())
+        self.solved_seed = int(
+            torch.randint(0, 2**62, (1,), generator=self.generator, device=p0.device)
+        )
+
+    def solved(self) -> bool:
+        """The check of ``optim.solved_stop`` where one is due (from ``min_steps`` on, every
+        window): whether the model predicts success, confirmed on fresh particles with
+        ``optim.solved_confirm`` (the same particles at every check make the first pass an
+        optimistic one)."""
+        cfg, res = self.cfg, self.res
+        if self.solved_seed is None or res.steps < cfg.min_steps:
+            return False
+        if res.steps % self.sched.window:
+            return False
+        assert self.predicted is not None
+        frac = self.predicted(self.solved_seed)
+        res.solved_checks.append([res.steps, frac])
+        log.debug("step %d: %.3f of the particles predicted to succeed", res.steps, frac)
+        if frac >= cfg.solved_stop and cfg.solved_confirm:
+            fresh = self.predicted((self.solved_seed + len(res.solved_checks)) % 2**62)
+            res.solved_checks[-1].append(fresh)
+            frac = min(frac, fresh)
+        if frac < cfg.solved_stop:
+            return False
+        res.stop_reason = "solved"
+        return True
 
     def load(self, resume: dict[str, Any]) -> float:
         """Continue from a checkpoint's state; returns the seconds spent before it."""
