@@ -298,6 +298,93 @@ def _first_nonfinite(a: Tensor) -> tuple[int, int, float]:
     return row, col, float(a[tuple(bad)])
 
 
+def _checked_data(X: Any, Y: Any, b: int, d: int | None) -> tuple[Tensor, Tensor]:
+    """:meth:`ExactGP.set_data`'s checks of ``X [N, D]`` and ``Y [N, B]`` (``[N]`` when
+    ``B == 1``); returns them as tensors, ``Y`` two-dimensional."""
+    X = torch.as_tensor(X)
+    Y = torch.as_tensor(Y)
+    if X.dim() != 2:
+        raise ValueError(f"X: expected shape N x D, got shape {tuple(X.shape)}")
+    if Y.dim() == 1 and b == 1:
+        Y = Y.unsqueeze(-1)
+    if Y.dim() != 2:
+        raise ValueError(f"Y: expected shape N x B (B={b}), got shape {tuple(Y.shape)}")
+    if X.shape[0] == 0 or X.shape[1] == 0:
+        raise ValueError(f"X: empty data set, got shape {tuple(X.shape)}")
+    if d is not None and X.shape[1] != d:
+        raise ValueError(
+            f"X: expected D={d} columns (kernel input_dim), got shape {tuple(X.shape)}"
+        )
+    if Y.shape[1] != b:
+        raise ValueError(f"Y: expected B={b} columns (one per GP), got shape {tuple(Y.shape)}")
+    if Y.shape[0] != X.shape[0]:
+        raise ValueError(
+            f"X and Y: different numbers of rows, X has shape {tuple(X.shape)} and Y has "
+            f"shape {tuple(Y.shape)}"
+        )
+    for name, a in (("X", X), ("Y", Y)):
+        if not (a.is_floating_point() or a.dtype in (torch.int32, torch.int64)):
+            raise ValueError(f"{name}: expected a real-valued array, got dtype {a.dtype}")
+        if a.is_floating_point() and not bool(torch.isfinite(a).all()):
+            row, col, val = _first_nonfinite(a)
+            raise ValueError(
+                f"{name}: non-finite value {val} at row {row}, column {col} "
+                f"(shape {tuple(a.shape)})"
+            )
+    return X, Y
+
+
+_Evaluate = Callable[[torch.optim.Optimizer], Tensor]
+
+
+def _run_adam(
+    params: list[Tensor],
+    iterations: int,
+    lr: float | None,
+    tol: float | None,
+    evaluate: _Evaluate,
+    record: Callable[[Tensor], None],
+    trace: list[float],
+) -> None:
+    """The Adam steps of :meth:`ExactGP.fit` (``evaluate``: the loss with its gradient,
+    ``record``: appends it to ``trace``)."""
+    opt = torch.optim.Adam(params, lr=0.01 if lr is None else lr)
+    for _ in range(int(iterations)):
+        loss = evaluate(opt)
+        opt.step()
+        record(loss)
+        if tol is not None and len(trace) > 1 and abs(trace[-2] - trace[-1]) < tol:
+            break
+
+
+def _run_lbfgs(
+    params: list[Tensor],
+    iterations: int,
+    lr: float | None,
+    tol: float | None,
+    evaluate: _Evaluate,
+    record: Callable[[Tensor], None],
+) -> None:
+    """torch L-BFGS with strong-Wolfe line search, as :meth:`ExactGP.fit` runs it."""
+    opt = torch.optim.LBFGS(
+        params,
+        lr=1.0 if lr is None else lr,
+        max_iter=int(iterations),
+        max_eval=int(iterations) * 2,
+        tolerance_change=1e-9 if tol is None else tol,
+        tolerance_grad=1e-7,
+        history_size=50,
+        line_search_fn="strong_wolfe",
+    )
+
+    def closure() -> Tensor:
+        loss = evaluate(opt)
+        record(loss)
+        return loss
+
+    opt.step(closure)
+
+
 class ExactGP(nn.Module):
     """B independent exact GPs sharing training inputs, with per-output noise.
 
@@ -381,38 +468,8 @@ class ExactGP(nn.Module):
             ValueError: empty data, wrong shapes, or non-finite values (the message names the
                 array, its shape, and the first offending row and column).
         """
-        X = torch.as_tensor(X)
-        Y = torch.as_tensor(Y)
+        X, Y = _checked_data(X, Y, self.num_outputs, self.kernel.input_dim)
         b = self.num_outputs
-        d = self.kernel.input_dim
-        if X.dim() != 2:
-            raise ValueError(f"X: expected shape N x D, got shape {tuple(X.shape)}")
-        if Y.dim() == 1 and b == 1:
-            Y = Y.unsqueeze(-1)
-        if Y.dim() != 2:
-            raise ValueError(f"Y: expected shape N x B (B={b}), got shape {tuple(Y.shape)}")
-        if X.shape[0] == 0 or X.shape[1] == 0:
-            raise ValueError(f"X: empty data set, got shape {tuple(X.shape)}")
-        if d is not None and X.shape[1] != d:
-            raise ValueError(
-                f"X: expected D={d} columns (kernel input_dim), got shape {tuple(X.shape)}"
-            )
-        if Y.shape[1] != b:
-            raise ValueError(f"Y: expected B={b} columns (one per GP), got shape {tuple(Y.shape)}")
-        if Y.shape[0] != X.shape[0]:
-            raise ValueError(
-                f"X and Y: different numbers of rows, X has shape {tuple(X.shape)} and Y has "
-                f"shape {tuple(Y.shape)}"
-            )
-        for name, a in (("X", X), ("Y", Y)):
-            if not (a.is_floating_point() or a.dtype in (torch.int32, torch.int64)):
-                raise ValueError(f"{name}: expected a real-valued array, got dtype {a.dtype}")
-            if a.is_floating_point() and not bool(torch.isfinite(a).all()):
-                row, col, val = _first_nonfinite(a)
-                raise ValueError(
-                    f"{name}: non-finite value {val} at row {row}, column {col} "
-                    f"(shape {tuple(a.shape)})"
-                )
         ref = self.raw_noise
         dtype = X.dtype if X.is_floating_point() else ref.dtype
         if dtype != ref.dtype or X.device != ref.device:
@@ -490,53 +547,29 @@ class ExactGP(nn.Module):
             The loss trace (one entry per Adam step / per L-BFGS function evaluation).
         """
         self._require_data()
-        if rows is not None:
-            rows = torch.as_tensor(rows, dtype=torch.long, device=self.train_x.device)
-            n = self.train_x.shape[0]
-            if rows.dim() != 1 or rows.numel() == 0 or int(rows.min()) < 0 or int(rows.max()) >= n:
-                raise ValueError(f"rows: expected a non-empty 1-D index into {n} points")
+        rows = self._check_rows(rows)
         if optimizer not in ("adam", "lbfgs"):
             raise ValueError(f"optimizer: expected 'adam' or 'lbfgs', got {optimizer!r}")
         params = [p for p in self.parameters() if p.requires_grad]
         trace: list[float] = []
+
+        def evaluate(opt: torch.optim.Optimizer) -> Tensor:  # the loss, with its gradient
+            opt.zero_grad(set_to_none=True)
+            loss = self.neg_log_marginal_likelihood(rows)
+            if not torch.isfinite(loss):
+                raise GPNumericalError(f"ExactGP.fit: non-finite loss {loss.item()}")
+            loss.backward()
+            return loss
+
+        def record(loss: Tensor) -> None:
+            trace.append(loss.item())
+            if callback is not None:
+                callback(len(trace), trace[-1])
+
         if optimizer == "adam":
-            opt = torch.optim.Adam(params, lr=0.01 if lr is None else lr)
-            for _ in range(int(iterations)):
-                opt.zero_grad(set_to_none=True)
-                loss = self.neg_log_marginal_likelihood(rows)
-                if not torch.isfinite(loss):
-                    raise GPNumericalError(f"ExactGP.fit: non-finite loss {loss.item()}")
-                loss.backward()
-                opt.step()
-                trace.append(loss.item())
-                if callback is not None:
-                    callback(len(trace), trace[-1])
-                if tol is not None and len(trace) > 1 and abs(trace[-2] - trace[-1]) < tol:
-                    break
+            _run_adam(params, iterations, lr, tol, evaluate, record, trace)
         else:
-            opt = torch.optim.LBFGS(
-                params,
-                lr=1.0 if lr is None else lr,
-                max_iter=int(iterations),
-                max_eval=int(iterations) * 2,
-                tolerance_change=1e-9 if tol is None else tol,
-                tolerance_grad=1e-7,
-                history_size=50,
-                line_search_fn="strong_wolfe",
-            )
-
-            def closure() -> Tensor:
-                opt.zero_grad(set_to_none=True)
-                loss = self.neg_log_marginal_likelihood(rows)
-                if not torch.isfinite(loss):
-                    raise GPNumericalError(f"ExactGP.fit: non-finite loss {loss.item()}")
-                loss.backward()
-                trace.append(loss.item())
-                if callback is not None:
-                    callback(len(trace), trace[-1])
-                return loss
-
-            opt.step(closure)
+            _run_lbfgs(params, iterations, lr, tol, evaluate, record)
         logger.info(
             "ExactGP.fit(%s): %d evaluations, loss %.4f -> %.4f, noise std %s",
             optimizer,
@@ -546,6 +579,17 @@ class ExactGP(nn.Module):
             np.array2string(self.noise_std.cpu().numpy(), precision=4),
         )
         return trace
+
+    def _check_rows(self, rows: Tensor | None) -> Tensor | None:
+        """``rows`` of :meth:`fit` as a long tensor on the data's device (ValueError when it is
+        not a non-empty 1-D index into the stored points)."""
+        if rows is None:
+            return None
+        rows = torch.as_tensor(rows, dtype=torch.long, device=self.train_x.device)
+        n = self.train_x.shape[0]
+        if rows.dim() != 1 or rows.numel() == 0 or int(rows.min()) < 0 or int(rows.max()) >= n:
+            raise ValueError(f"rows: expected a non-empty 1-D index into {n} points")
+        return rows
 
     # -- prediction cache --------------------------------------------------------------------
     def _check_indices(self, indices: Sequence[Tensor] | None) -> list[Tensor]:
