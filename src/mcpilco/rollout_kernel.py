@@ -512,6 +512,22 @@ def _feature_backward(q, inv, lin, ang, gzc, rows, z_t, g_inv, gq, gx):  # pragm
 
 
 @_jit
+def _centre_grads(pp, zall, cz, cols, g_cz, zero):  # pragma: no cover - compiled
+    """g_c' = sum_t g_E^T z - c' colsum(g_E), one product over all steps (``pp``: g_E of every
+    step, ``zall``: z of every step, ``cols``: g_E's column sums)."""
+    t_steps, m_num, nb = pp.shape[0], pp.shape[1], pp.shape[2]
+    nf = cz.shape[1]
+    if t_steps > 0:
+        ge_all = pp.reshape(t_steps * m_num, nb)
+        np.dot(ge_all.T, zall.reshape(t_steps * m_num, nf), g_cz)
+    else:
+        g_cz[:] = zero
+    for c in range(nb):
+        for j in range(nf):
+            g_cz[c, j] -= cz[c, j] * cols[c]
+
+
+@_jit
 def _backward(
     g_states, g_inputs, a_mat, b_mat, lin, ang, inv, cz, w_eff,
     se, poly, il, idx, coef, palpha, ystd, yvar, sample, eps, bounded, cst,
@@ -564,15 +580,7 @@ def _backward(
     for i in range(m_num):
         for j in range(dx):
             g_x0[i, j] = g_states[0, i, j] + carry[i, j]
-    # g_c' = sum_t g_E^T z - c' colsum(g_E), one product over all steps
-    if t_steps > 0:
-        ge_all = pp.reshape(t_steps * m_num, nb)
-        np.dot(ge_all.T, zall.reshape(t_steps * m_num, nf), g_cz)
-    else:
-        g_cz[:] = zero
-    for c in range(nb):
-        for j in range(nf):
-            g_cz[c, j] -= cz[c, j] * cols[c]
+    _centre_grads(pp, zall, cz, cols, g_cz, zero)
 
 
 # --------------------------------------------------------------------------------------------
