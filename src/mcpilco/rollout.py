@@ -290,6 +290,22 @@ def rollout(
     if kernel != "torch" and RolloutKernel.reason(model, policy, x0, step, observe) is None:
         assert step is not None
         return RolloutKernel(step)(x0, steps, eps, masks)
+    return _stepwise(model, policy, x0, steps, step, eps, masks, observe, timed)
+
+
+def _stepwise(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    x0: Tensor,
+    steps: int,
+    step: FusedStep | None,
+    eps: Tensor | None,
+    masks: tuple[Tensor, float] | None,
+    observe: Callable[[int, Tensor], Tensor] | None,
+    timed: bool,
+) -> tuple[Tensor, Tensor]:
+    """:func:`rollout` one step at a time: a :class:`FusedStep` node per step (``step``), or
+    policy and model called separately (``step`` None)."""
     xs, us = [x0], []
     x = x0
     xp = None if observe is None else observe(0, x0)
@@ -390,16 +406,8 @@ def pms_rollout(
         xhs.append(est.reset(z) if t == 0 else est.update(z))
         return xhs[-1]
 
+    # the noise is given: rollout draws nothing, so generator, dropout and sample are unused
     out = rollout(
-        model,
-        policy,
-        x0,
-        steps,
-        generator,
-        dropout,
-        sample,
-        fused=fused,
-        observe=observe,
-        noise=model_noise,
+        model, policy, x0, steps, generator, fused=fused, observe=observe, noise=model_noise
     )
     return (*out, torch.stack(xhs)) if return_estimates else out
