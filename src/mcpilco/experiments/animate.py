@@ -34,6 +34,48 @@ def _inputs_per_frame(inputs: np.ndarray | None, n: int, du: int = 1) -> np.ndar
     return u
 
 
+def _pivot_and_angle(system: str, true_states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``[n]`` pivot positions (the cart's; zero for the pendulum) and ``[n]`` pole angles of
+    a cart-pole or pendulum trajectory.
+
+    Raises:
+        ValueError: any other system (the message names the functions that animate them).
+    """
+    x = np.asarray(true_states, dtype=float)
+    n = x.shape[0]
+    if system == "cartpole":
+        p, th = x[:, 0], x[:, 1]
+    elif system == "pendulum":
+        p, th = np.zeros(n), x[:, 0]
+    else:
+        raise ValueError(
+            f"cannot animate system {system!r} here; known: cartpole, pendulum (furuta and "
+            "ball-plate: make_furuta_animation, make_ball_plate_animation)"
+        )
+    return p, th
+
+
+def _frame_pole_axes(
+    ax, system: str, p: np.ndarray, tip_x: np.ndarray, length: float, title: str
+) -> None:
+    """Limits, aspect, labels and title of a cart-pole or pendulum axes: the cart-pole's x range
+    follows the cart and the tip (at least 4 pole lengths wide, with the track drawn), the
+    pendulum's is fixed around its pivot."""
+    pad = 1.3 * length
+    if system == "cartpole":
+        lo, hi = min(p.min(), tip_x.min()) - pad / 2, max(p.max(), tip_x.max()) + pad / 2
+        half = max(hi - lo, 4 * length) / 2
+        mid = (hi + lo) / 2
+        ax.set_xlim(mid - half, mid + half)
+        ax.axhline(0, color="0.6", lw=1)
+    else:
+        ax.set_xlim(-pad, pad)
+    ax.set_ylim(-pad, pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("position (m)")
+    ax.set_title(title, fontsize=9)
+
+
 def make_animation(
     system: str,
     true_states: np.ndarray,
@@ -60,34 +102,13 @@ def make_animation(
     from matplotlib.animation import FuncAnimation
     from matplotlib.patches import Rectangle
 
-    x = np.asarray(true_states, dtype=float)
-    n = x.shape[0]
-    if system == "cartpole":
-        p, th = x[:, 0], x[:, 1]
-    elif system == "pendulum":
-        p, th = np.zeros(n), x[:, 0]
-    else:
-        raise ValueError(
-            f"cannot animate system {system!r} here; known: cartpole, pendulum (furuta and "
-            "ball-plate: make_furuta_animation, make_ball_plate_animation)"
-        )
+    p, th = _pivot_and_angle(system, true_states)
+    n = p.shape[0]
     u = _inputs_per_frame(inputs, n)[:, 0]
     tip_x, tip_y = p + length * np.sin(th), -length * np.cos(th)
 
     fig, ax = plt.subplots(figsize=(5, 4) if system == "cartpole" else (4, 4))
-    pad = 1.3 * length
-    if system == "cartpole":
-        lo, hi = min(p.min(), tip_x.min()) - pad / 2, max(p.max(), tip_x.max()) + pad / 2
-        half = max(hi - lo, 4 * length) / 2
-        mid = (hi + lo) / 2
-        ax.set_xlim(mid - half, mid + half)
-        ax.axhline(0, color="0.6", lw=1)
-    else:
-        ax.set_xlim(-pad, pad)
-    ax.set_ylim(-pad, pad)
-    ax.set_aspect("equal")
-    ax.set_xlabel("position (m)")
-    ax.set_title(title, fontsize=9)
+    _frame_pole_axes(ax, system, p, tip_x, length, title)
     cart_w, cart_h = 0.3 * length * 2, 0.15 * length * 2
     cart = Rectangle((0, 0), cart_w, cart_h, color="tab:blue", visible=system == "cartpole")
     ax.add_patch(cart)
@@ -117,6 +138,25 @@ def make_animation(
     return fig, anim
 
 
+def _project_oblique(px, py, pz):
+    """Orthographic view of 3-D points (x, y horizontal, z up): turned by 35 degrees about the
+    vertical, tilted by 25 degrees; returns the 2-D ``(x, y)`` on the figure."""
+    az, el = np.deg2rad(35.0), np.deg2rad(25.0)
+    return px * np.cos(az) - py * np.sin(az), pz * np.cos(el) + (
+        px * np.sin(az) + py * np.cos(az)
+    ) * np.sin(el)
+
+
+def _furuta_arm_and_tip(th: np.ndarray, al: np.ndarray, l_arm: float, l_pend: float):
+    """The projected ``(x, y)`` of the arm's tip and of the pendulum's tip, each a pair of
+    ``[n]`` arrays, for ``[n]`` arm angles ``th`` and pendulum angles ``al``."""
+    n = th.shape[0]
+    arm = np.stack([l_arm * np.cos(th), l_arm * np.sin(th), np.zeros(n)])  # arm tip
+    tangent = np.stack([-np.sin(th), np.cos(th), np.zeros(n)])
+    tip = arm + l_pend * (np.sin(al) * tangent + np.stack([0 * al, 0 * al, -np.cos(al)]))
+    return _project_oblique(*arm), _project_oblique(*tip)
+
+
 def make_furuta_animation(
     true_states: np.ndarray,
     inputs: np.ndarray,
@@ -141,20 +181,9 @@ def make_furuta_animation(
     th, al = x[:, 0], x[:, 1]
     u = _inputs_per_frame(inputs, n)[:, 0]
     u_max = float(np.max(u_max))  # a system's u_max is an array, a config's a number
-    az, el = np.deg2rad(35.0), np.deg2rad(25.0)
-
-    def project(px, py, pz):  # orthographic view, turned by az about the vertical, tilted by el
-        return px * np.cos(az) - py * np.sin(az), pz * np.cos(el) + (
-            px * np.sin(az) + py * np.cos(az)
-        ) * np.sin(el)
-
-    arm = np.stack([l_arm * np.cos(th), l_arm * np.sin(th), np.zeros(n)])  # arm tip
-    tangent = np.stack([-np.sin(th), np.cos(th), np.zeros(n)])
-    tip = arm + l_pend * (np.sin(al) * tangent + np.stack([0 * al, 0 * al, -np.cos(al)]))
-    ax_, ay_ = project(*arm)
-    tx, ty = project(*tip)
+    (ax_, ay_), (tx, ty) = _furuta_arm_and_tip(th, al, l_arm, l_pend)
     ring = np.linspace(0, 2 * np.pi, 60)
-    rx, ry = project(l_arm * np.cos(ring), l_arm * np.sin(ring), 0 * ring)
+    rx, ry = _project_oblique(l_arm * np.cos(ring), l_arm * np.sin(ring), 0 * ring)
 
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
     pad = 1.15 * (l_arm + l_pend)
@@ -164,7 +193,8 @@ def make_furuta_animation(
     ax.set_axis_off()
     ax.set_title(title, fontsize=9)
     ax.plot(rx, ry, color="0.8", lw=1)
-    ax.plot(*project(np.zeros(2), np.zeros(2), np.array([0.0, -0.6 * l_pend])), color="0.5", lw=6)
+    motor_axis = _project_oblique(np.zeros(2), np.zeros(2), np.array([0.0, -0.6 * l_pend]))
+    ax.plot(*motor_axis, color="0.5", lw=6)
     (arm_line,) = ax.plot([], [], lw=4, color="tab:blue", solid_capstyle="round")
     (pend,) = ax.plot([], [], lw=3, color="tab:orange", solid_capstyle="round")
     (bob,) = ax.plot([], [], "o", color="tab:red", ms=7)
@@ -231,6 +261,36 @@ def make_ball_plate_animation(
     return fig, anim
 
 
+def _trial_data(run: RunDir, trial: int):
+    """The arrays of ``trial``'s ``data.npz``.
+
+    Raises:
+        FileNotFoundError: the trial has no data (the message lists the trials that have).
+    """
+    rel = data_file(trial)
+    if not (run.path / rel).is_file():
+        have = run.trials_with(DATA)
+        raise FileNotFoundError(
+            f"{run.path}: trial {trial} has no data ({rel}); trials with data: "
+            f"{', '.join(map(str, have)) or 'none'}"
+        )
+    return run.read_npz(rel)
+
+
+def _system_animation(
+    cfg: config_mod.ExperimentConfig, states: np.ndarray, inputs: np.ndarray, title: str
+):
+    """``(figure, FuncAnimation)`` of a trajectory of the configured matplotlib-drawn system
+    (Furuta, ball and plate, or else cart-pole / pendulum)."""
+    dt, u_max = cfg.system.dt, cfg.system.u_max
+    params = _params(cfg)
+    if cfg.system.name == "furuta":
+        return make_furuta_animation(states, inputs, dt, params.l_arm, params.l_pend, u_max, title)
+    if cfg.system.name == "ball-plate":
+        return make_ball_plate_animation(states, inputs, dt, params.half_width, title)
+    return make_animation(cfg.system.name, states, inputs, dt, params.length, u_max, title=title)
+
+
 def animate_run(run_dir: Path, trial: int, out: Path | None = None) -> Path:
     """Write the GIF of ``trial``'s real trajectory (default ``RUN_DIR/figures/trial_KKK.gif``).
 
@@ -243,33 +303,15 @@ def animate_run(run_dir: Path, trial: int, out: Path | None = None) -> Path:
 
     run = RunDir.open(Path(run_dir))
     cfg = config_mod.load(run.config_path)
-    rel = data_file(trial)
-    if not (run.path / rel).is_file():
-        have = run.trials_with(DATA)
-        raise FileNotFoundError(
-            f"{run.path}: trial {trial} has no data ({rel}); trials with data: "
-            f"{', '.join(map(str, have)) or 'none'}"
-        )
-    data = run.read_npz(rel)
+    data = _trial_data(run, trial)
     out = Path(out) if out else run.figures_dir / f"{trial_dir(trial)}.gif"
     out.parent.mkdir(parents=True, exist_ok=True)
     from mcpilco.experiments.render import RENDERED_SYSTEMS, render_run_trial
 
     if cfg.system.name in RENDERED_SYSTEMS:  # MuJoCo scenes, rendered offscreen
         return render_run_trial(cfg, data["true_states"], out)
-    states, inputs, dt, u_max = data["true_states"], data["inputs"], cfg.system.dt, cfg.system.u_max
     title = f"{run.path.name}: trial {trial}"
-    params = _params(cfg)
-    if cfg.system.name == "furuta":
-        fig, anim = make_furuta_animation(
-            states, inputs, dt, params.l_arm, params.l_pend, u_max, title
-        )
-    elif cfg.system.name == "ball-plate":
-        fig, anim = make_ball_plate_animation(states, inputs, dt, params.half_width, title)
-    else:
-        fig, anim = make_animation(
-            cfg.system.name, states, inputs, dt, params.length, u_max, title=title
-        )
+    fig, anim = _system_animation(cfg, data["true_states"], data["inputs"], title)
     # Rendered inside a temporary folder next to the target (``.NAME.XXXX.tmp``; the GIF
     # writer needs the .gif name), then renamed into place: all or nothing.
     import shutil
