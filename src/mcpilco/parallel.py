@@ -203,9 +203,16 @@ class ParticlePool:
         """CPU seconds of each worker's last step (index 0 unused), for benchmarks."""
         self._dummy = torch.Generator()  # rollout's generator argument, unused with noise=
         self.workers: list[tuple[_Worker, Any]] = []
+        self._fork_workers()
+        log.debug("particle pool: %d processes, slices %s", processes, self.bounds)
+
+    def _fork_workers(self) -> None:
+        """Fork workers 1 .. ``processes - 1``, each appended to :attr:`workers` with the main
+        side of its pipe; if any start fails, close the pool (ending those already forked) and
+        re-raise."""
         me = os.getpid()
         try:
-            for k in range(1, processes):
+            for k in range(1, self.processes):
                 here, there = mp.Pipe()
                 pid = os.fork()
                 if pid == 0:  # the worker: serve, then leave without the parent's clean-up
@@ -223,7 +230,6 @@ class ParticlePool:
         except BaseException:
             self.close()
             raise
-        log.debug("particle pool: %d processes, slices %s", processes, self.bounds)
 
     # -- both sides ------------------------------------------------------------------------
     def _slice(self, k: int, scale: float | None) -> Tensor:
