@@ -166,6 +166,55 @@ class CMAResult:
     stop_reason: str = ""
 
 
+def _cma_options(
+    rng: np.random.Generator, popsize: int, max_evals: int, tolfun: float
+) -> dict[str, Any]:
+    """The ``cma`` options of one start: every sample drawn from ``rng``, silent, no log."""
+    return {
+        "seed": np.nan,
+        "randn": lambda *shape: rng.standard_normal(shape),
+        "popsize": popsize,
+        "maxfevals": max_evals,
+        "tolfun": tolfun,
+        "verbose": -9,
+        "verb_log": 0,
+        "verb_disp": 0,
+        # cma resolves its (unused) log-file prefix against the working directory, which a
+        # long sweep may have lost; an absolute prefix needs none (nothing is written)
+        "verb_filenameprefix": os.path.join(tempfile.gettempdir(), "mcpilco-cma-"),
+    }
+
+
+def _cma_generation(
+    es: Any,
+    objective: Callable[[np.ndarray], np.ndarray],
+    penalty: float,
+    start: int,
+    out: CMAResult,
+) -> dict[str, Any]:
+    """One generation of ``es`` (a ``cma.CMAEvolutionStrategy``): ask, evaluate the population
+    (non-finite values replaced by ``penalty``), tell; counts and the new trace entry go to
+    ``out``, and the entry is returned."""
+    ys = es.ask()
+    f = np.asarray(objective(np.asarray(ys)), dtype=float)
+    bad = ~np.isfinite(f)
+    out.penalised += int(bad.sum())
+    f = np.where(bad, penalty, f)
+    es.tell(ys, f.tolist())
+    out.evaluations += len(ys)
+    entry = {
+        "step": len(out.trace),
+        "cost": float(f.min()),
+        "mean_cost": float(f.mean()),
+        "lr": float(es.sigma),
+        "dropout": 0.0,
+        "evaluations": out.evaluations,
+        "start": start,
+    }
+    out.trace.append(entry)
+    return entry
+
+
 def cmaes(
     objective: Callable[[np.ndarray], np.ndarray],
     start: Callable[[int], np.ndarray],
@@ -199,38 +248,10 @@ def cmaes(
     for r in range(restarts + 1):
         y0 = np.asarray(start(r), dtype=float)
         pop = population or 4 + int(3 * np.log(y0.size))
-        opts = {
-            "seed": np.nan,
-            "randn": lambda *shape: rng.standard_normal(shape),
-            "popsize": pop * 2**r,
-            "maxfevals": max_evals,
-            "tolfun": tolfun,
-            "verbose": -9,
-            "verb_log": 0,
-            "verb_disp": 0,
-            # cma resolves its (unused) log-file prefix against the working directory, which a
-            # long sweep may have lost; an absolute prefix needs none (nothing is written)
-            "verb_filenameprefix": os.path.join(tempfile.gettempdir(), "mcpilco-cma-"),
-        }
+        opts = _cma_options(rng, pop * 2**r, max_evals, tolfun)
         es = cma.CMAEvolutionStrategy(y0, sigma0, opts)
         while not es.stop():
-            ys = es.ask()
-            f = np.asarray(objective(np.asarray(ys)), dtype=float)
-            bad = ~np.isfinite(f)
-            out.penalised += int(bad.sum())
-            f = np.where(bad, penalty, f)
-            es.tell(ys, f.tolist())
-            out.evaluations += len(ys)
-            entry = {
-                "step": len(out.trace),
-                "cost": float(f.min()),
-                "mean_cost": float(f.mean()),
-                "lr": float(es.sigma),
-                "dropout": 0.0,
-                "evaluations": out.evaluations,
-                "start": r,
-            }
-            out.trace.append(entry)
+            entry = _cma_generation(es, objective, penalty, r, out)
             if callback is not None:
                 callback(entry)
         out.stop_reason = ",".join(sorted(es.stop()))
