@@ -16,6 +16,7 @@ import copy
 import functools
 import logging
 import math
+from collections.abc import Callable
 
 import torch
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
@@ -108,28 +109,7 @@ class MomentLBFGS:
                 history_size=pc.history,
                 line_search_fn="strong_wolfe",
             )
-
-            def closure(opt=opt, lr=lr) -> torch.Tensor:
-                opt.zero_grad(set_to_none=True)
-                try:
-                    j = self.expected_cost()
-                except torch.linalg.LinAlgError as e:
-                    raise _FailedEvaluation(f"moment matching failed: {e}") from e
-                if not torch.isfinite(j):
-                    raise _FailedEvaluation(f"expected cost {float(j.detach())}")
-                j.backward()
-                if not all(
-                    bool(torch.isfinite(p.grad).all()) for p in params if p.grad is not None
-                ):
-                    raise _FailedEvaluation("non-finite gradient")
-                cost = float(j.detach())
-                if cost < best["cost"]:
-                    best["cost"], best["x"] = cost, parameters_to_vector(params).detach().clone()
-                entry = {"step": len(trace), "cost": cost, "lr": lr, "dropout": 0.0, "start": start}
-                trace.append(entry)
-                self.loop.events("optim_step", {"trial": trial, **entry})
-                return j
-
+            closure = self._lbfgs_closure(opt, lr, params, best, trial, start, trace)
             try:
                 opt.step(closure)
                 break
@@ -156,6 +136,47 @@ class MomentLBFGS:
                 if failures >= MAX_FAILURES:
                     break
                 lr /= 2
+        return self._final_cost(failures)
+
+    def _lbfgs_closure(
+        self,
+        opt: torch.optim.LBFGS,
+        lr: float,
+        params: list[torch.nn.Parameter],
+        best: dict,
+        trial: int,
+        start: int,
+        trace: list[dict],
+    ) -> Callable[[], torch.Tensor]:
+        """The closure ``opt`` evaluates: the expected cost and its gradient at the current
+        parameters. A failed evaluation (see :meth:`_lbfgs`) raises :class:`_FailedEvaluation`;
+        a good one updates ``best`` (``cost`` and parameter vector ``x``) when it improves on
+        it, and is appended to ``trace`` and sent as an ``optim_step`` event."""
+
+        def closure() -> torch.Tensor:
+            opt.zero_grad(set_to_none=True)
+            try:
+                j = self.expected_cost()
+            except torch.linalg.LinAlgError as e:
+                raise _FailedEvaluation(f"moment matching failed: {e}") from e
+            if not torch.isfinite(j):
+                raise _FailedEvaluation(f"expected cost {float(j.detach())}")
+            j.backward()
+            if not all(bool(torch.isfinite(p.grad).all()) for p in params if p.grad is not None):
+                raise _FailedEvaluation("non-finite gradient")
+            cost = float(j.detach())
+            if cost < best["cost"]:
+                best["cost"], best["x"] = cost, parameters_to_vector(params).detach().clone()
+            entry = {"step": len(trace), "cost": cost, "lr": lr, "dropout": 0.0, "start": start}
+            trace.append(entry)
+            self.loop.events("optim_step", {"trial": trial, **entry})
+            return j
+
+        return closure
+
+    def _final_cost(self, failures: int) -> tuple[float, int]:
+        """The expected cost where a start ended and its failed evaluations (one more, and an
+        infinite cost, when the moment matching fails there)."""
         with torch.no_grad():
             try:
                 return float(self.expected_cost()), failures
