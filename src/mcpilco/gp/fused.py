@@ -113,56 +113,82 @@ class FusedPredictor:
         self.feature_fn = None
         kinv, alpha = post.kinv, post.alpha.unsqueeze(-1)  # [B, N, N], [B, N, 1]
         with torch.no_grad():
-            psi = None
+            psi = psi_kinv = None
             if isinstance(poly, LinearFeatureKernel):
-                self.feature_fn = poly.feature_fn
-                self.num_mono = poly.num_features
-                self.coef = poly.weight.detach()  # [B, F]
-                psi = poly.features(x2).to(x2) * self.coef.unsqueeze(1)
+                psi = self._feature_terms(poly, x2)
             elif poly is not None:
-                self.degree = poly.degree
-                idx, perms, owner = _monomials(d + 1, poly.degree)
-                self.num_mono = idx.shape[0]
-                w = torch.cat([poly.weight, poly.bias.unsqueeze(-1)], -1).detach()  # [p, B, D+1]
-                vals = torch.ones(b, perms.shape[0], dtype=w.dtype, device=w.device)
-                for j in range(poly.degree):
-                    vals = vals * w[j][:, perms[:, j].to(w.device)]
-                coef = torch.zeros(b, self.num_mono, dtype=w.dtype, device=w.device)
-                self.coef = coef.index_add_(1, owner.to(w.device), vals)  # [B, S]
-                # selection matrices [D+1, S]: x~ @ pick[k] is the k-th factor of every monomial
-                self.pick = [
-                    torch.nn.functional.one_hot(idx[:, k], d + 1).to(x2).t().contiguous()
-                    for k in range(poly.degree)
-                ]
-                psi = _phi(torch.cat([x2, ones], -1), self.pick)[0] * self.coef.unsqueeze(1)
+                psi = self._polynomial_terms(poly, x2, ones)
             if psi is not None:
                 psi = psi.transpose(-1, -2)  # [B, S, N]
                 self.psi_alpha = torch.bmm(psi, alpha).squeeze(-1)  # [B, S]
                 psi_kinv = torch.bmm(psi, kinv)  # [B, S, N]
                 self.psi_kinv_psi = torch.bmm(psi_kinv, psi.transpose(-1, -2))  # [B, S, S]
             if se is not None:
-                self.il = (1.0 / se.lengthscale).detach()  # [B, D]
-                self.s2 = se.outputscale.detach()  # [B]
-                s2 = self.s2.view(-1, 1, 1)
-                c = x2 * self.il.unsqueeze(1)
-                base = -0.5 * c.square().sum(-1, keepdim=True)
-                # [a, 1, -|a|^2/2] . [c, -|c|^2/2, 1] = log (K_se / s2) <= 0: the node takes
-                # exp of it and the outputscale s2 comes in through W1 and c1t (so the exponents
-                # are clamped by scalars, several times faster than by per-GP bounds)
-                self.c_aug_t = torch.cat([c, base, ones], -1).transpose(-1, -2).contiguous()
-                c1 = torch.cat([c, ones], -1)  # [B, N, D+1]
-                self.c1t = (c1 * s2).transpose(-1, -2).contiguous()
-                cols = [kinv, alpha]
-                if psi is not None:
-                    cols.append(psi_kinv.transpose(-1, -2))
-                cols.append(alpha * c1)
-                self.w1 = (torch.cat(cols, -1) * s2).contiguous()  # [B, N, N + 1 (+ S) + D + 1]
-                if psi is not None:
-                    zeros = torch.zeros(b, self.num_mono, d + 1, dtype=x2.dtype, device=x2.device)
-                    self.w2 = torch.cat(
-                        [psi_kinv, self.psi_alpha.unsqueeze(-1), self.psi_kinv_psi, zeros], -1
-                    ).contiguous()  # [B, S, same width]
+                self._se_terms(se, x2, ones, kinv, alpha, psi_kinv)
         self._views()
+
+    def _feature_terms(self, poly: LinearFeatureKernel, x2: Tensor) -> Tensor:
+        """A linear kernel on features: its weights and the weighted features ``[B, N, F]``
+        of the training inputs."""
+        self.feature_fn = poly.feature_fn
+        self.num_mono = poly.num_features
+        self.coef = poly.weight.detach()  # [B, F]
+        return poly.features(x2).to(x2) * self.coef.unsqueeze(1)
+
+    def _polynomial_terms(self, poly: PolynomialKernel, x2: Tensor, ones: Tensor) -> Tensor:
+        """MPK as a linear kernel on the monomials of ``[x, 1]``: their coefficients, the
+        selection matrices of their factors and the weighted monomials ``[B, N, S]`` of the
+        training inputs."""
+        b, d = x2.shape[0], self.d
+        self.degree = poly.degree
+        idx, perms, owner = _monomials(d + 1, poly.degree)
+        self.num_mono = idx.shape[0]
+        w = torch.cat([poly.weight, poly.bias.unsqueeze(-1)], -1).detach()  # [p, B, D+1]
+        vals = torch.ones(b, perms.shape[0], dtype=w.dtype, device=w.device)
+        for j in range(poly.degree):
+            vals = vals * w[j][:, perms[:, j].to(w.device)]
+        coef = torch.zeros(b, self.num_mono, dtype=w.dtype, device=w.device)
+        self.coef = coef.index_add_(1, owner.to(w.device), vals)  # [B, S]
+        # selection matrices [D+1, S]: x~ @ pick[k] is the k-th factor of every monomial
+        self.pick = [
+            torch.nn.functional.one_hot(idx[:, k], d + 1).to(x2).t().contiguous()
+            for k in range(poly.degree)
+        ]
+        return _phi(torch.cat([x2, ones], -1), self.pick)[0] * self.coef.unsqueeze(1)
+
+    def _se_terms(
+        self,
+        se: SEKernel,
+        x2: Tensor,
+        ones: Tensor,
+        kinv: Tensor,
+        alpha: Tensor,
+        psi_kinv: Tensor | None,
+    ) -> None:
+        """The SE kernel's terms: scaled centres, the exponent layout and the weights ``W1``
+        (and ``W2`` with a second kernel, whose ``psi_kinv [B, S, N]`` is given)."""
+        b, _, d = x2.shape
+        self.il = (1.0 / se.lengthscale).detach()  # [B, D]
+        self.s2 = se.outputscale.detach()  # [B]
+        s2 = self.s2.view(-1, 1, 1)
+        c = x2 * self.il.unsqueeze(1)
+        base = -0.5 * c.square().sum(-1, keepdim=True)
+        # [a, 1, -|a|^2/2] . [c, -|c|^2/2, 1] = log (K_se / s2) <= 0: the node takes
+        # exp of it and the outputscale s2 comes in through W1 and c1t (so the exponents
+        # are clamped by scalars, several times faster than by per-GP bounds)
+        self.c_aug_t = torch.cat([c, base, ones], -1).transpose(-1, -2).contiguous()
+        c1 = torch.cat([c, ones], -1)  # [B, N, D+1]
+        self.c1t = (c1 * s2).transpose(-1, -2).contiguous()
+        cols = [kinv, alpha]
+        if psi_kinv is not None:
+            cols.append(psi_kinv.transpose(-1, -2))
+        cols.append(alpha * c1)
+        self.w1 = (torch.cat(cols, -1) * s2).contiguous()  # [B, N, N + 1 (+ S) + D + 1]
+        if psi_kinv is not None:
+            zeros = torch.zeros(b, self.num_mono, d + 1, dtype=x2.dtype, device=x2.device)
+            self.w2 = torch.cat(
+                [psi_kinv, self.psi_alpha.unsqueeze(-1), self.psi_kinv_psi, zeros], -1
+            ).contiguous()  # [B, S, same width]
 
     def _views(self) -> None:
         """Broadcast views of the constants, made once instead of at every call."""
