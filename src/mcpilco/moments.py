@@ -139,11 +139,22 @@ def se_moments(
         :class:`Moments` with ``mean [B]``, ``cov [B, B]`` and ``c [D, B]``
         (``cov(z, h) = sz c``).
     """
-    d = mz.shape[-1]
-    eye = torch.eye(d, dtype=mz.dtype, device=mz.device)
     lam = lengthscale.square()  # [B, D]
-    il = 1.0 / lam
+    il = 1.0 / lam  # (made here, before the first moments, as the gradient's order has it)
     nu = x - mz  # [B, N, D]
+    mean, c = _se_first_moments(sz, nu, beta, lam, s2)
+    e2, bigq_diag = _se_second_moments(sz, nu, beta, il, s2, kinv is not None)
+    if kinv is not None:  # latent variances, from the Q_bb (in the order of b)
+        e2 = e2 + torch.diag(s2 - (kinv * bigq_diag).sum((-1, -2)))
+    cov = _sym(e2 - torch.outer(mean, mean))
+    return Moments(mean, cov, c)
+
+
+def _se_first_moments(
+    sz: Tensor, nu: Tensor, beta: Tensor, lam: Tensor, s2: Tensor
+) -> tuple[Tensor, Tensor]:
+    """:func:`se_moments`' means ``[B]`` and ``c [D, B]`` from the differences ``nu = x - mz
+    [B, N, D]`` and the squared lengthscales ``lam [B, D]``."""
     a = sz + torch.diag_embed(lam)  # [B, D, D]
     la = torch.linalg.cholesky(a)
     t = torch.cholesky_solve(nu.transpose(-1, -2), la)  # [B, D, N]
@@ -151,11 +162,18 @@ def se_moments(
     logdet = 2.0 * torch.log(la.diagonal(dim1=-2, dim2=-1)).sum(-1) - torch.log(lam).sum(-1)
     q = s2[:, None] * torch.exp(-0.5 * (quad + logdet[:, None]))  # [B, N]
     bq = beta * q
-    mean = bq.sum(-1)
-    c = (t @ bq.unsqueeze(-1)).squeeze(-1).T  # [D, B]
-    # second moments E[h_a h_b] = beta_a^T Q_ab beta_b, for the pairs a <= b only (Q_ba = Q_ab^T)
+    return bq.sum(-1), (t @ bq.unsqueeze(-1)).squeeze(-1).T
+
+
+def _se_second_moments(
+    sz: Tensor, nu: Tensor, beta: Tensor, il: Tensor, s2: Tensor, diagonal: bool
+) -> tuple[Tensor, Tensor | None]:
+    """:func:`se_moments`' second moments ``E[h_a h_b] = beta_a^T Q_ab beta_b`` ``[B, B]``
+    (``il = 1 / lengthscale^2``) and, with ``diagonal``, the blocks ``Q_bb [B, N, N]``."""
+    eye = torch.eye(sz.shape[-1], dtype=sz.dtype, device=sz.device)
+    # for the pairs a <= b only (Q_ba = Q_ab^T)
     b = beta.shape[0]
-    ia, ib = torch.triu_indices(b, b, device=mz.device)  # pairs p = (a, b)
+    ia, ib = torch.triu_indices(b, b, device=sz.device)  # pairs p = (a, b)
     za = nu * il[:, None, :]  # [B, N, D]
     logk = torch.log(s2)[:, None] - 0.5 * (nu * za).sum(-1)  # [B, N]
     r = sz * (il[ia] + il[ib])[:, None, :] + eye  # [P, D, D]
@@ -174,11 +192,7 @@ def se_moments(
     bigq = torch.exp(left @ right.transpose(-1, -2))  # [P, N, N]
     e2p = (beta[ia].unsqueeze(1) @ bigq @ beta[ib].unsqueeze(-1)).view(-1)  # [P]
     upper = torch.zeros(b, b, dtype=e2p.dtype, device=e2p.device).index_put((ia, ib), e2p)
-    e2 = upper + upper.T - torch.diag(upper.diagonal())
-    if kinv is not None:  # latent variances, from the Q_bb (in the order of b)
-        e2 = e2 + torch.diag(s2 - (kinv * bigq[ia == ib]).sum((-1, -2)))
-    cov = _sym(e2 - torch.outer(mean, mean))
-    return Moments(mean, cov, c)
+    return upper + upper.T - torch.diag(upper.diagonal()), bigq[ia == ib] if diagonal else None
 
 
 def policy_moments(policy: torch.nn.Module, mf: Tensor, sf: Tensor) -> Moments:
