@@ -8,14 +8,7 @@ import torch
 
 from mcpilco import config
 from mcpilco.algorithms import ALGORITHMS, MCPILCO, make_algorithm
-from mcpilco.algorithms.blackdrops import (
-    BlackDrops,
-    batched_policy,
-    cmaes,
-    flatten,
-    load_vector,
-    population_cost,
-)
+from mcpilco.algorithms.blackdrops import BlackDrops, cmaes, population_cost
 from mcpilco.algorithms.pilco import PILCO, MomentLBFGS
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.runs import RunDir, read_jsonl
@@ -133,13 +126,13 @@ def test_cmaes_penalises_non_finite_values():
 def test_batched_policy_equals_each_policy():
     g = torch.Generator().manual_seed(0)
     pols = [RBFPolicy(CARTPOLE_SPEC, 1, 10.0, num_basis=7, generator=g) for _ in range(3)]
-    theta = torch.stack([flatten(p) for p in pols])
+    theta = torch.stack([p.flatten() for p in pols])
     x = torch.randn(3, 11, 4, generator=g, dtype=torch.float64)
-    u = batched_policy(pols[0], theta, x)
+    u = pols[0].batched(theta, x)
     for k, p in enumerate(pols):
         torch.testing.assert_close(u[k], p(x[k]))
     q = RBFPolicy(CARTPOLE_SPEC, 1, 10.0, num_basis=7)
-    load_vector(q, theta[2])
+    q.load_vector(theta[2])
     torch.testing.assert_close(q(x[0]), pols[2](x[0]))
 
 
@@ -152,7 +145,7 @@ def test_population_cost_equals_separate_rollouts(tmp_path):
     x0, eps = alg.optimiser.noise(6, g)
     pols = [alg.policy]
     pols.append(RBFPolicy(alg.spec, 1, 6.0, num_basis=10, generator=g, weight_range=1.0))
-    theta = torch.stack([flatten(p) for p in pols])
+    theta = torch.stack([p.flatten() for p in pols])
     both = population_cost(alg.model, alg.policy, theta, x0, eps, alg.cost_fn)
     for k, p in enumerate(pols):
         xs, x = [x0], x0

@@ -255,23 +255,22 @@ def test_fused_forward_and_backward_equal_plain_autograd(dtype, masked, far):
 
 
 def test_mlp_policy_batched_flat_and_bounded():
-    from mcpilco.algorithms.blackdrops import batched_policy, flatten, load_vector
     from mcpilco.policies.mlp import MLPPolicy
 
     g = torch.Generator().manual_seed(0)
     pol = MLPPolicy(CARTPOLE_SPEC, 1, 10.0, g, hidden=6, input_scale=[5, 5, 10, 1, 1])
-    theta = flatten(pol)
+    theta = pol.flatten()
     assert theta.shape == (pol.num_parameters,) == (6 * 6 + 1 * 7,)
     assert float(theta.abs().max()) <= 5.0  # drawn from [-weight_range, weight_range]
     others = [MLPPolicy(CARTPOLE_SPEC, 1, 10.0, torch.Generator().manual_seed(k), hidden=6,
                         input_scale=[5, 5, 10, 1, 1]) for k in (1, 2)]  # fmt: skip
-    thetas = torch.stack([theta] + [flatten(p) for p in others])
+    thetas = torch.stack([theta] + [p.flatten() for p in others])
     x = torch.randn(3, 7, 4, generator=g, dtype=torch.float64) * 3
-    u = batched_policy(pol, thetas, x)
+    u = pol.batched(thetas, x)
     for k, p in enumerate([pol, *others]):
         torch.testing.assert_close(u[k], p(x[k]), rtol=1e-12, atol=1e-12)
     assert float(u.abs().max()) <= 10.0
-    load_vector(pol, thetas[2])
+    pol.load_vector(thetas[2])
     torch.testing.assert_close(pol(x[0]), others[1](x[0]))
     pol(x[0]).sum().backward()  # differentiable for MC-PILCO's Adam
     assert pol.w1.grad is not None and bool(torch.isfinite(pol.w1.grad).all())

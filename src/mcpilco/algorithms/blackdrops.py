@@ -1,11 +1,12 @@
 """Black-DROPS (Chatzilygeroudis et al., 2017) in the MC-PILCO trial loop.
 
-Only the policy phase differs from MC-PILCO (:class:`CMAESSearch`): the RBF policy's
-parameters are searched by CMA-ES (the ``cma`` package) on the Monte Carlo estimate of the
-cumulative cost through the same GP model, without gradients. A whole CMA-ES population is
-evaluated as one batched rollout (:func:`population_cost`: ``P`` candidates x ``M`` particles
-in one tensor), and every candidate of a generation sees the same initial particles and model
-noise (common random numbers), so the ranking compares policies, not noise draws.
+Only the policy phase differs from MC-PILCO (:class:`CMAESSearch`): the policy's parameters
+(as one vector, :data:`POPULATION_METHODS`) are searched by CMA-ES (the ``cma`` package) on the
+Monte Carlo estimate of the cumulative cost through the same GP model, without gradients. A
+whole CMA-ES population is evaluated as one batched rollout (:func:`population_cost`: ``P``
+candidates x ``M`` particles in one tensor), and every candidate of a generation sees the same
+initial particles and model noise (common random numbers), so the ranking compares policies,
+not noise draws.
 
 Restarts follow IPOP-CMA-ES: start 0 begins at the current policy (the previous trial's), each
 restart at a freshly drawn policy with twice the population. The best mean of every start is
@@ -32,72 +33,8 @@ from mcpilco.algorithms.mcpilco import MCPILCO, PolicySearch, phase_seed
 from mcpilco.costs import Cost, trajectory_costs
 from mcpilco.errors import ConfigError
 from mcpilco.models.dynamics import DynamicsModel
-from mcpilco.policies.rbf import RBFPolicy, default_centre_range
 
 log = logging.getLogger(__name__)
-
-
-def flatten(policy: torch.nn.Module) -> torch.Tensor:
-    """Policy parameters as one vector: the RBF network's ``[centres (nb*F), log_lengthscales
-    (F), weights (nb*du)]``, or another policy's own ``flatten()`` (see :class:`CMAESSearch`)."""
-    if not isinstance(policy, RBFPolicy):
-        return policy.flatten()
-    return torch.cat(
-        [
-            policy.centres.detach().reshape(-1),
-            policy.log_lengthscales.detach(),
-            policy.weights.detach().reshape(-1),
-        ]
-    )
-
-
-def unflatten(
-    policy: RBFPolicy, theta: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``theta [P, n]`` -> centres ``[P, nb, F]``, log-lengthscales ``[P, F]``, weights
-    ``[P, nb, du]`` (the layout of :func:`flatten`)."""
-    nb, f, du = policy.num_basis, policy.feature_dim, policy.input_dim
-    p = theta.shape[0]
-    c = theta[:, : nb * f].reshape(p, nb, f)
-    ll = theta[:, nb * f : nb * f + f]
-    w = theta[:, nb * f + f :].reshape(p, nb, du)
-    return c, ll, w
-
-
-def load_vector(policy: torch.nn.Module, theta: torch.Tensor) -> None:
-    """Copy one parameter vector ``[n]`` into ``policy``."""
-    if not isinstance(policy, RBFPolicy):
-        policy.load_vector(theta)
-        return
-    c, ll, w = unflatten(policy, theta[None].to(policy.centres.dtype))
-    with torch.no_grad():
-        policy.centres.copy_(c[0])
-        policy.log_lengthscales.copy_(ll[0])
-        policy.weights.copy_(w[0])
-
-
-def batched_policy(policy: torch.nn.Module, theta: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """The policy with ``P`` parameter vectors at once (the squashed RBF network, or another
-    policy's own ``batched``).
-
-    Args:
-        policy: Supplies the structure (spec, sizes, ``u_max``).
-        theta: ``[P, n]`` parameter vectors (:func:`flatten` layout).
-        x: ``[P, M, dx]`` states, ``M`` per candidate.
-
-    Returns:
-        ``[P, M, du]`` inputs.
-    """
-    if not isinstance(policy, RBFPolicy):
-        return policy.batched(theta, x)
-    c, ll, w = unflatten(policy, theta)
-    inv = torch.exp(-ll)[:, None, :]  # [P, 1, F]
-    z = policy.spec.features(x) * inv  # [P, M, F]
-    cz = c * inv  # [P, nb, F]
-    e = z @ cz.transpose(-1, -2) - 0.5 * (z * z).sum(-1, keepdim=True)
-    e = e - 0.5 * (cz * cz).sum(-1)[:, None, :]
-    a = torch.exp(e) @ w  # [P, M, du]
-    return policy.u_max * torch.tanh(a / policy.u_max)
 
 
 @torch.no_grad()
@@ -127,30 +64,13 @@ def population_cost(
     x = x0.expand(p, m, dx)
     xs, us = [x], []
     for t in range(eps.shape[0]):
-        u = batched_policy(policy, theta, x)
+        u = policy.batched(theta, x)
         e = eps[t].expand(p, -1, -1).reshape(p * m, -1)
         x = model.step(x.reshape(p * m, dx), u.reshape(p * m, -1), e).reshape(p, m, dx)
         xs.append(x)
         us.append(u)
     inputs = torch.stack(us) if us else None
     return trajectory_costs(cost_fn, torch.stack(xs), inputs).mean(-1).sum(0)
-
-
-def parameter_scale(policy: torch.nn.Module, centre_range: list[float] | None) -> torch.Tensor:
-    """Per-parameter scale ``[n]`` of the CMA-ES search coordinates: for the RBF network the
-    centre box half-width for centres, 1 for log-lengthscales, ``u_max`` for weights; another
-    policy's own ``search_scale(centre_range)``."""
-    if not isinstance(policy, RBFPolicy):
-        return policy.search_scale(centre_range)
-    r = torch.as_tensor(centre_range or default_centre_range(policy.spec), dtype=torch.float64)
-    nb = policy.num_basis
-    return torch.cat(
-        [
-            r.expand(nb, -1).reshape(-1),
-            torch.ones(policy.feature_dim, dtype=torch.float64),
-            policy.u_max.detach().cpu().to(torch.float64).expand(nb, -1).reshape(-1),
-        ]
-    )
 
 
 @dataclass
@@ -260,7 +180,8 @@ def cmaes(
 
 
 POPULATION_METHODS = ("flatten", "load_vector", "batched", "search_scale")
-"""What a policy other than the RBF network needs for :class:`CMAESSearch`: ``flatten() ->
+"""What a policy needs for :class:`CMAESSearch` (:class:`~mcpilco.policies.rbf.RBFPolicy` and
+:class:`~mcpilco.policies.mlp.MLPPolicy` have them): ``flatten() ->
 [n]``, ``load_vector(theta [n])``, ``batched(theta [P, n], x [P, M, dx]) -> [P, M, du]`` and
 ``search_scale(centre_range) -> [n]`` (the scale of each search coordinate)."""
 
@@ -273,7 +194,7 @@ class CMAESSearch:
     def __init__(self, loop: MCPILCO) -> None:
         self.loop = loop
         missing = [m for m in POPULATION_METHODS if not callable(getattr(loop.policy, m, None))]
-        if not isinstance(loop.policy, RBFPolicy) and missing:
+        if missing:
             raise ConfigError(
                 f"policy.name: algorithm 'blackdrops' searches the policy's parameters as one "
                 f"vector; {type(loop.policy).__name__} lacks {', '.join(missing)} (see "
@@ -298,7 +219,7 @@ class CMAESSearch:
         policy = lp.policy
         rng = np.random.default_rng(phase_seed(lp.cfg.seed, trial, "policy"))
         bc = lp.cfg.blackdrops
-        scale = parameter_scale(policy, lp.cfg.policy.centre_range)
+        scale = policy.search_scale(lp.cfg.policy.centre_range)
         scale_t = scale.to(lp.dtype).to(lp.device)
         val_x0, val_eps = self.noise(lp.cfg.optim.particles, g)
 
@@ -313,7 +234,7 @@ class CMAESSearch:
         def restart_point(r: int) -> np.ndarray:
             if r > 0:
                 policy.reinitialize(g)
-            return (flatten(policy).cpu().to(torch.float64) / scale).numpy()
+            return (policy.flatten().cpu().to(torch.float64) / scale).numpy()
 
         start_y = restart_point(0)
         res = cmaes(
@@ -333,7 +254,7 @@ class CMAESSearch:
         vals = np.where(np.isfinite(vals), vals, np.inf)
         best = int(np.argmin(vals))
         log.info("trial %d: CMA-ES candidates' validation costs %s", trial, vals.round(3))
-        load_vector(policy, torch.as_tensor(candidates[best]) * scale)
+        policy.load_vector(torch.as_tensor(candidates[best]) * scale)
         policy.eval()
         row = {
             "steps": len(res.trace),

@@ -298,6 +298,62 @@ class RBFPolicy(torch.nn.Module):
         a = torch.matmul(phi, self.weights)
         return self.u_max * torch.tanh(a / self.u_max)
 
+    # -- the parameters as one vector (Black-DROPS's CMA-ES) -----------------------------
+    def flatten(self) -> torch.Tensor:
+        """The parameters as one vector ``[centres (nb*F), log_lengthscales (F), weights
+        (nb*du)]``."""
+        return torch.cat(
+            [
+                self.centres.detach().reshape(-1),
+                self.log_lengthscales.detach(),
+                self.weights.detach().reshape(-1),
+            ]
+        )
+
+    def _split(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``theta [P, n]`` -> centres ``[P, nb, F]``, log-lengthscales ``[P, F]``, weights
+        ``[P, nb, du]`` (the :meth:`flatten` layout)."""
+        nb, f, du = self.num_basis, self.feature_dim, self.input_dim
+        p = theta.shape[0]
+        c = theta[:, : nb * f].reshape(p, nb, f)
+        ll = theta[:, nb * f : nb * f + f]
+        w = theta[:, nb * f + f :].reshape(p, nb, du)
+        return c, ll, w
+
+    def load_vector(self, theta: torch.Tensor) -> None:
+        """Copy one parameter vector ``[n]`` (the :meth:`flatten` layout) into the policy."""
+        c, ll, w = self._split(theta[None].to(self.centres.dtype))
+        with torch.no_grad():
+            self.centres.copy_(c[0])
+            self.log_lengthscales.copy_(ll[0])
+            self.weights.copy_(w[0])
+
+    def batched(self, theta: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """The policy with ``P`` parameter vectors ``theta [P, n]`` at states ``x [P, M, dx]``
+        -> inputs ``[P, M, du]``."""
+        c, ll, w = self._split(theta)
+        inv = torch.exp(-ll)[:, None, :]  # [P, 1, F]
+        z = self.spec.features(x) * inv  # [P, M, F]
+        cz = c * inv  # [P, nb, F]
+        e = z @ cz.transpose(-1, -2) - 0.5 * (z * z).sum(-1, keepdim=True)
+        e = e - 0.5 * (cz * cz).sum(-1)[:, None, :]
+        a = torch.exp(e) @ w  # [P, M, du]
+        return self.u_max * torch.tanh(a / self.u_max)
+
+    def search_scale(self, centre_range: list[float] | None = None) -> torch.Tensor:
+        """Scale ``[n]`` of the CMA-ES search coordinates: the centre box half-width
+        (``centre_range``, default :func:`default_centre_range`) for centres, 1 for
+        log-lengthscales, ``u_max`` for weights."""
+        r = torch.as_tensor(centre_range or default_centre_range(self.spec), dtype=torch.float64)
+        nb = self.num_basis
+        return torch.cat(
+            [
+                r.expand(nb, -1).reshape(-1),
+                torch.ones(self.feature_dim, dtype=torch.float64),
+                self.u_max.detach().cpu().to(torch.float64).expand(nb, -1).reshape(-1),
+            ]
+        )
+
     def sample_dropout_mask(
         self, shape_prefix: Sequence[int] | torch.Size, p: float, generator: torch.Generator
     ) -> torch.Tensor:
