@@ -55,7 +55,7 @@ import torch
 from mcpilco.costs import trajectory_costs
 from mcpilco.distributions import InitialDistribution
 from mcpilco.models.dynamics import DynamicsModel
-from mcpilco.rollout import rollout
+from mcpilco.rollout import RolloutFn, rollout
 from mcpilco.settings import OptimConfig
 
 log = logging.getLogger(__name__)
@@ -197,7 +197,7 @@ def optimize_policy(
     max_steps: int,
     generator: torch.Generator,
     callback: Callable[[dict[str, Any]], None] | None = None,
-    rollout_fn: Callable[..., tuple[torch.Tensor, torch.Tensor]] = rollout,
+    rollout_fn: RolloutFn = rollout,
     checkpoint: Callable[[dict[str, Any]], None] | None = None,
     checkpoint_every_s: float = 60.0,
     resume: dict[str, Any] | None = None,
@@ -256,7 +256,7 @@ def _rollout_cost(
     cost_fn: CostFn,
     horizon: int,
     particles: int,
-    rollout_fn: Callable[..., tuple[torch.Tensor, torch.Tensor]],
+    rollout_fn: RolloutFn,
     generator: torch.Generator,
     dropout: float,
 ) -> torch.Tensor:
@@ -487,7 +487,7 @@ def predicted_success(
     horizon: int,
     particles: int,
     seed: int,
-    rollout_fn: Callable[..., tuple[torch.Tensor, torch.Tensor]],
+    rollout_fn: RolloutFn,
     success: SuccessFn,
 ) -> float:
     """Fraction of ``particles`` model rollouts of ``policy`` (no dropout) that ``success``

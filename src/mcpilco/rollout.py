@@ -204,6 +204,11 @@ Noise = tuple[Tensor | None, tuple[Tensor, float] | None]
 sampling) and the dropout masks ``(keep [T, M, num_basis] bool, scale)`` (None without
 dropout)."""
 
+RolloutFn = Callable[..., tuple[Tensor, Tensor]]
+"""A particle rollout called like :func:`rollout` (``model, policy, x0, steps, generator``,
+then ``dropout`` and ``sample`` by keyword), returning ``states [T+1, M, dx]`` and ``inputs
+[T, M, du]``."""
+
 
 def draw_noise(
     model: DynamicsModel,

@@ -8,6 +8,7 @@ starts and resumes a run. Each phase draws its randomness from a generator seede
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -37,7 +38,7 @@ from mcpilco.policies import controller, make_policy
 from mcpilco.policies.exploration import make_exploration
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.recovery import counting, note
-from mcpilco.rollout import rollout
+from mcpilco.rollout import RolloutFn, rollout
 from mcpilco.runs import (
     RunDir,
     checkpoint_file,
@@ -314,19 +315,8 @@ class MeasurementChain(Protocol):
         ``inputs [T, du]``."""
         ...
 
-    def rollout(
-        self,
-        model: DynamicsModel,
-        policy: torch.nn.Module,
-        x0: torch.Tensor,
-        steps: int,
-        generator: torch.Generator,
-        dropout: float = 0.0,
-        sample: bool = True,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Particle states ``[T+1, M, dx]`` and inputs ``[T, M, du]`` (as
-        :func:`mcpilco.rollout.rollout`)."""
-        ...
+    rollout: RolloutFn
+    """The particle rollout (:data:`mcpilco.rollout.RolloutFn`)."""
 
     def pool_options(self) -> dict[str, Any] | None:
         """Extra arguments of :class:`mcpilco.parallel.ParticlePool` that make its rollout
@@ -341,26 +331,12 @@ class DirectMeasurement:
 
     def __init__(self, loop: MCPILCO) -> None:
         self.loop = loop
+        self.rollout = functools.partial(rollout, kernel=loop.cfg.optim.kernel)
 
     def process(
         self, trial: int, states: np.ndarray, inputs: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         return states, inputs
-
-    def rollout(
-        self,
-        model: DynamicsModel,
-        policy: torch.nn.Module,
-        x0: torch.Tensor,
-        steps: int,
-        generator: torch.Generator,
-        dropout: float = 0.0,
-        sample: bool = True,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        return rollout(
-            model, policy, x0, steps, generator, dropout=dropout, sample=sample,
-            kernel=self.loop.cfg.optim.kernel,
-        )  # fmt: skip
 
     def pool_options(self) -> dict[str, Any] | None:
         return {}
@@ -716,19 +692,11 @@ class MCPILCO:
     def load_policy(self, trial: int) -> None:
         self._load_state(policy_file(trial), self.policy, "policy")
 
-    def particle_rollout(
-        self,
-        model: DynamicsModel,
-        policy: torch.nn.Module,
-        x0: torch.Tensor,
-        steps: int,
-        generator: torch.Generator,
-        dropout: float = 0.0,
-        sample: bool = True,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    @property
+    def particle_rollout(self) -> RolloutFn:
         """The particle rollout of policy optimisation: the measurement chain's
-        (:meth:`MeasurementChain.rollout`)."""
-        return self.chain.rollout(model, policy, x0, steps, generator, dropout, sample)
+        (:attr:`MeasurementChain.rollout`)."""
+        return self.chain.rollout
 
     def particle_pool(self, particles: int | None = None) -> Any:
         """The processes of ``cfg.processes > 1`` (:class:`mcpilco.parallel.ParticlePool`),

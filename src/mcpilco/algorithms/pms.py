@@ -23,11 +23,9 @@ import logging
 from typing import Any
 
 import numpy as np
-import torch
 
 from mcpilco.algorithms.mcpilco import MCPILCO
 from mcpilco.measurement import MeasuredSystem, MeasurementModel, offline_process
-from mcpilco.models.dynamics import DynamicsModel
 from mcpilco.rollout import pms_rollout
 
 log = logging.getLogger(__name__)
@@ -48,6 +46,7 @@ class FilteredMeasurement:
                 "measurement.measured: algorithm 'mcpilco4pms' needs unmeasured velocities"
             )
         self.measurement: MeasurementModel = loop.system.measurement
+        self.rollout = functools.partial(pms_rollout, measurement=self.measurement)
 
     def process(
         self, trial: int, states: np.ndarray, inputs: np.ndarray
@@ -58,21 +57,6 @@ class FilteredMeasurement:
             return offline_process(self.measurement, states, inputs)
         except ValueError as e:
             raise ValueError(f"trial {trial}: {e}") from None
-
-    def rollout(
-        self,
-        model: DynamicsModel,
-        policy: torch.nn.Module,
-        x0: torch.Tensor,
-        steps: int,
-        generator: torch.Generator,
-        dropout: float = 0.0,
-        sample: bool = True,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """:func:`pms_rollout` with this experiment's measurement model."""
-        return pms_rollout(
-            model, policy, x0, steps, generator, self.measurement, dropout=dropout, sample=sample
-        )
 
     def pool_options(self) -> dict[str, Any] | None:
         return {"measurement": self.measurement}

@@ -334,38 +334,27 @@ def _checked_data(X: Any, Y: Any, b: int, d: int | None) -> tuple[Tensor, Tensor
     return X, Y
 
 
-_Evaluate = Callable[[torch.optim.Optimizer], Tensor]
-
-
-def _run_adam(
+def _minimise(
+    optimizer: str,
     params: list[Tensor],
     iterations: int,
     lr: float | None,
     tol: float | None,
-    evaluate: _Evaluate,
-    record: Callable[[Tensor], None],
-    trace: list[float],
+    evaluate: Callable[[torch.optim.Optimizer], Tensor],
+    record: Callable[[Tensor], list[float]],
 ) -> None:
-    """The Adam steps of :meth:`ExactGP.fit` (``evaluate``: the loss with its gradient,
-    ``record``: appends it to ``trace``)."""
-    opt = torch.optim.Adam(params, lr=0.01 if lr is None else lr)
-    for _ in range(int(iterations)):
-        loss = evaluate(opt)
-        opt.step()
-        record(loss)
-        if tol is not None and len(trace) > 1 and abs(trace[-2] - trace[-1]) < tol:
-            break
-
-
-def _run_lbfgs(
-    params: list[Tensor],
-    iterations: int,
-    lr: float | None,
-    tol: float | None,
-    evaluate: _Evaluate,
-    record: Callable[[Tensor], None],
-) -> None:
-    """torch L-BFGS with strong-Wolfe line search, as :meth:`ExactGP.fit` runs it."""
+    """The loop of :meth:`ExactGP.fit`: Adam steps, or torch L-BFGS with strong-Wolfe line
+    search (``evaluate``: the loss with its gradient; ``record``: appends it to the trace and
+    returns the trace)."""
+    if optimizer == "adam":
+        opt: torch.optim.Optimizer = torch.optim.Adam(params, lr=0.01 if lr is None else lr)
+        for _ in range(int(iterations)):
+            loss = evaluate(opt)
+            opt.step()
+            trace = record(loss)
+            if tol is not None and len(trace) > 1 and abs(trace[-2] - trace[-1]) < tol:
+                break
+        return
     opt = torch.optim.LBFGS(
         params,
         lr=1.0 if lr is None else lr,
@@ -561,15 +550,13 @@ class ExactGP(nn.Module):
             loss.backward()
             return loss
 
-        def record(loss: Tensor) -> None:
+        def record(loss: Tensor) -> list[float]:
             trace.append(loss.item())
             if callback is not None:
                 callback(len(trace), trace[-1])
+            return trace
 
-        if optimizer == "adam":
-            _run_adam(params, iterations, lr, tol, evaluate, record, trace)
-        else:
-            _run_lbfgs(params, iterations, lr, tol, evaluate, record)
+        _minimise(optimizer, params, iterations, lr, tol, evaluate, record)
         logger.info(
             "ExactGP.fit(%s): %d evaluations, loss %.4f -> %.4f, noise std %s",
             optimizer,
