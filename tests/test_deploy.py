@@ -264,6 +264,6 @@ def test_cli_export_of_a_tracking_run(tmp_path, capsys):
     paths = capsys.readouterr().out.split()
     assert [os.path.basename(p) for p in paths] == ["policy.npz", "policy.json", "policy.h"]
     loaded = load_policy(paths[0])
-    np.testing.assert_array_equal(loaded.reference, algo.reference)
-    x = algo.reference[3] + 0.05
+    np.testing.assert_array_equal(loaded.reference, algo.task.reference)
+    x = algo.task.reference[3] + 0.05
     np.testing.assert_allclose(loaded(x, 3), algo.policy.act(x, 3), rtol=0, atol=1e-12)

@@ -3,8 +3,9 @@
 An algorithm is the trial loop (:class:`MCPILCO`) with its parts: PILCO and Black-DROPS are
 the loop with another policy optimiser (:class:`~mcpilco.algorithms.pilco.MomentLBFGS`,
 :class:`~mcpilco.algorithms.blackdrops.CMAESSearch`), MC-PILCO4PMS the loop with another
-measurement chain (:class:`~mcpilco.algorithms.pms.FilteredMeasurement`); tracking extends
-the loop's cost, policy and exploration. ``ALGORITHMS`` maps the config field ``algorithm`` to
+measurement chain (:class:`~mcpilco.algorithms.pms.FilteredMeasurement`), tracking the loop
+with another task (:class:`~mcpilco.algorithms.tracking.ReferenceTracking`: cost, policy and
+exploration bound to the system's reference). ``ALGORITHMS`` maps the config field ``algorithm`` to
 a callable ``(cfg, run, events=None, **parts)`` building it; :func:`make_algorithm` builds the
 one a config names.
 """
@@ -17,6 +18,7 @@ from typing import Any
 from mcpilco.algorithms.blackdrops import BlackDrops
 from mcpilco.algorithms.mcpilco import (
     MCPILCO,
+    ConfiguredTask,
     DirectMeasurement,
     EpisodeSource,
     Events,
@@ -26,6 +28,7 @@ from mcpilco.algorithms.mcpilco import (
     PolicyOptimiser,
     PolicySearch,
     Simulated,
+    Task,
     phase_seed,
 )
 from mcpilco.algorithms.pilco import PILCO
@@ -53,6 +56,7 @@ def make_algorithm(
 __all__ = [
     "ALGORITHMS",
     "MCPILCO",
+    "ConfiguredTask",
     "DirectMeasurement",
     "EpisodeSource",
     "Events",
@@ -62,6 +66,7 @@ __all__ = [
     "PolicyOptimiser",
     "PolicySearch",
     "Simulated",
+    "Task",
     "make_algorithm",
     "phase_seed",
 ]

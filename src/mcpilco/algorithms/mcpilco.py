@@ -19,7 +19,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from mcpilco.costs import cost_from_config, trajectory_costs
+from mcpilco.costs import Cost, cost_from_config, trajectory_costs
 from mcpilco.distributions import InitialDistribution
 from mcpilco.errors import (
     ConfigError,
@@ -237,6 +237,60 @@ class MonteCarloAdam:
         return PolicySearch(res.trace, row, seconds_before=before)
 
 
+Controller = Callable[[np.ndarray | None, int], np.ndarray]
+"""An exploration controller ``act(x, t) -> u``."""
+
+
+class Task(Protocol):
+    """What the loop learns to do, one part of an algorithm: built with the trial loop once its
+    system is (``task(loop)``), it makes the cost, the policy and the exploration controllers;
+    :class:`ConfiguredTask` takes the config's, tracking's
+    (:class:`mcpilco.algorithms.tracking.ReferenceTracking`) bind them to the system's
+    reference trajectory."""
+
+    def cost(self) -> Cost:
+        """The cost of a state (and input), as :func:`mcpilco.costs.cost_from_config` makes."""
+        ...
+
+    def policy(self) -> torch.nn.Module:
+        """A fresh policy, initialised from the run's ``init`` seed."""
+        ...
+
+    def exploration(self, trial: int) -> Controller:
+        """The exploration controller of ``trial``."""
+        ...
+
+
+class ConfiguredTask:
+    """The default task (:class:`Task`): the config's cost, policy (the RBF network or one by
+    reference, :func:`mcpilco.policies.make_policy`) and exploration."""
+
+    def __init__(self, loop: MCPILCO) -> None:
+        self.loop = loop
+
+    def cost(self) -> Cost:
+        lp = self.loop
+        return cost_from_config(lp.cfg.cost.name, lp.cfg.cost.params, lp.spec)
+
+    def policy(self, rbf: Callable[..., Any] = RBFPolicy, **extra: Any) -> Any:
+        """The configured policy (``rbf``: an RBF variant taking the same arguments plus
+        ``extra``), initialised from the run's ``init`` seed."""
+        lp = self.loop
+        g = torch_generator(phase_seed(lp.cfg.seed, 0, "init"), lp.device)
+        policy = make_policy(
+            lp.cfg.policy, lp.spec, lp.system.input_dim, lp.system.u_max, g, lp.dtype,
+            rbf=rbf, **extra,
+        )  # fmt: skip
+        return policy.to(lp.device)
+
+    def exploration(self, trial: int) -> Controller:
+        """``cfg.exploration``, seeded by the trial's ``init`` seed."""
+        lp = self.loop
+        rng = np.random.default_rng(phase_seed(lp.cfg.seed, trial, "init"))
+        sys, cfg = lp.system, lp.cfg
+        return make_exploration(cfg.exploration, sys.u_max, sys.dt, rng, cfg.exploration_params)
+
+
 class EpisodeSource(Protocol):
     """Where the trials' data come from, one part of an algorithm: built with the trial loop
     (``episodes(loop)``); :class:`Simulated` runs the config's system, a rig serves them
@@ -360,6 +414,9 @@ class MCPILCO:
         chain: What lies between the system and the model and policy, built with the loop
             (:class:`MeasurementChain`; default :class:`DirectMeasurement`; MC-PILCO4PMS's is
             :class:`mcpilco.algorithms.pms.FilteredMeasurement`).
+        task: The cost, policy and exploration, built with the loop once its system is
+            (:class:`Task`; default :class:`ConfiguredTask`; tracking's is
+            :class:`mcpilco.algorithms.tracking.ReferenceTracking`).
     """
 
     def __init__(
@@ -370,6 +427,7 @@ class MCPILCO:
         optimiser: Callable[[MCPILCO], PolicyOptimiser] = MonteCarloAdam,
         episodes: Callable[[MCPILCO], EpisodeSource] = Simulated,
         chain: Callable[[MCPILCO], MeasurementChain] = DirectMeasurement,
+        task: Callable[[MCPILCO], Task] = ConfiguredTask,
     ) -> None:
         self.cfg = cfg
         self.run_dir = run
@@ -382,14 +440,15 @@ class MCPILCO:
         self.system = measured_system(self.system, cfg.measurement)
         self.spec = self.system.spec
         self.initial = InitialDistribution.from_config(cfg.initial, self.spec.dim)
-        self.cost_fn = cost_from_config(cfg.cost.name, cfg.cost.params, self.spec)
+        self.task = task(self)
+        self.cost_fn = self.task.cost()
         # Keyword arguments of the criterion named like system parameters follow the config.
         self.success = success_fn(
             cfg.success, getattr(self.system, "params", None), cfg.success_params, self.spec
         )
         self._check_cost_and_success()
         self.model = self._new_model()
-        self.policy = self._new_policy()
+        self.policy = self.task.policy()
         self.chain = chain(self)
         self.optimiser = optimiser(self)
         self.episodes = episodes(self)
@@ -441,17 +500,6 @@ class MCPILCO:
             dtype=self.dtype,
             device=self.device,
         )
-
-    def _new_policy(self, cls: Callable[..., Any] = RBFPolicy, **extra: Any) -> Any:
-        """The configured policy (:func:`mcpilco.policies.make_policy`: the RBF network or a
-        policy by reference; or ``cls``, an RBF variant taking the same arguments plus
-        ``extra``), initialised from the run's ``init`` seed."""
-        g = torch_generator(phase_seed(self.cfg.seed, 0, "init"), self.device)
-        policy = make_policy(
-            self.cfg.policy, self.spec, self.system.input_dim, self.system.u_max, g, self.dtype,
-            rbf=cls, **extra,
-        )  # fmt: skip
-        return policy.to(self.device)
 
     # -- trials ---------------------------------------------------------------------------
     @property
@@ -602,15 +650,8 @@ class MCPILCO:
             )
         return float(c.sum())
 
-    def exploration(self, trial: int) -> Callable[[np.ndarray | None, int], np.ndarray]:
-        """The exploration controller of ``trial`` (``cfg.exploration``, seeded by the
-        trial's ``init`` seed)."""
-        rng = np.random.default_rng(phase_seed(self.cfg.seed, trial, "init"))
-        sys, cfg = self.system, self.cfg
-        return make_exploration(cfg.exploration, sys.u_max, sys.dt, rng, cfg.exploration_params)
-
     def _explore(self, trial: int) -> None:
-        self.episode(trial, "explore", self.exploration(trial))
+        self.episode(trial, "explore", self.task.exploration(trial))
 
     def _fit_model(self, trial: int) -> None:
         t0 = self.begin(trial, "model")

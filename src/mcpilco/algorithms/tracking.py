@@ -14,31 +14,24 @@ The system provides a reference: ``system.reference(times [T+1]) -> [T+1, dx]`` 
 
 from __future__ import annotations
 
-import dataclasses
+import functools
 import logging
 from typing import Any
 
 import numpy as np
 
-from mcpilco.algorithms.mcpilco import MCPILCO, Events
+from mcpilco.algorithms.mcpilco import MCPILCO, ConfiguredTask, Controller
+from mcpilco.costs import Cost, cost_from_config
 from mcpilco.errors import ConfigError
 from mcpilco.policies.tracking import TrackingPolicy
-from mcpilco.runs import RunDir
-from mcpilco.settings import ExperimentConfig
-from mcpilco.systems import system_from_config
 
 log = logging.getLogger(__name__)
 
 
-class TrackingMCPILCO(MCPILCO):
-    """MC-PILCO tracking the system's reference trajectory (see the module docstring).
-
-    Args:
-        cfg: The validated config; ``cost.name`` must be ``trajectory`` without a
-            ``reference`` parameter.
-        run: The run directory.
-        events: Optional observer, as for :class:`MCPILCO`.
-        parts: Further parts (``optimiser``, ``episodes``), as for :class:`MCPILCO`.
+class ReferenceTracking(ConfiguredTask):
+    """Tracking's task (a :class:`~mcpilco.algorithms.mcpilco.Task`): the ``trajectory`` cost
+    bound to the system's reference, a :class:`~mcpilco.policies.tracking.TrackingPolicy` on
+    it and the system's PD controller as ``exploration = "pd"`` (see the module docstring).
 
     Attributes:
         reference: ``[T+1, dx]`` reference states of one episode (``T = episode_steps``).
@@ -48,10 +41,9 @@ class TrackingMCPILCO(MCPILCO):
             reference trajectory.
     """
 
-    def __init__(
-        self, cfg: ExperimentConfig, run: RunDir, events: Events | None = None, **parts: Any
-    ) -> None:
-        sc = cfg.system
+    def __init__(self, loop: MCPILCO) -> None:
+        super().__init__(loop)
+        cfg, system = loop.cfg, loop.system
         if cfg.cost.name != "trajectory":
             raise ConfigError(
                 f"cost.name: algorithm 'mcpilco-tracking' uses cost 'trajectory', "
@@ -61,31 +53,36 @@ class TrackingMCPILCO(MCPILCO):
             raise ConfigError(
                 "cost.params.reference: the reference comes from the system; remove it"
             )
-        system = system_from_config(sc)
         if not callable(getattr(system, "reference", None)):
             raise ConfigError(
-                f"system.name: {sc.name!r} has no reference trajectory (reference(times)); "
-                "algorithm 'mcpilco-tracking' needs one"
+                f"system.name: {cfg.system.name!r} has no reference trajectory "
+                "(reference(times)); algorithm 'mcpilco-tracking' needs one"
             )
         times = system.dt * np.arange(cfg.episode_steps + 1)
         self.reference = np.asarray(system.reference(times), dtype=np.float64)
-        params = {**cfg.cost.params, "reference": self.reference.tolist()}
-        bound = dataclasses.replace(cfg, cost=dataclasses.replace(cfg.cost, params=params))
-        super().__init__(bound, run, events, **parts)
-        self.cfg = cfg  # the config as given; the cost is already bound to the reference
 
-    def _new_policy(self) -> TrackingPolicy:  # type: ignore[override]
-        return super()._new_policy(TrackingPolicy, reference=self.reference)
+    def cost(self) -> Cost:
+        params = {**self.loop.cfg.cost.params, "reference": self.reference.tolist()}
+        return cost_from_config("trajectory", params, self.loop.spec)
 
-    def exploration(self, trial: int):
+    def policy(self, rbf: Any = TrackingPolicy, **extra: Any) -> Any:
+        return super().policy(rbf, reference=self.reference, **extra)
+
+    def exploration(self, trial: int) -> Controller:
         """``exploration = "pd"``: the system's PD controller on the reference; otherwise as
         in MC-PILCO."""
-        if self.cfg.exploration != "pd":
+        lp = self.loop
+        if lp.cfg.exploration != "pd":
             return super().exploration(trial)
-        make_pd = getattr(self.system, "pd_controller", None)
+        make_pd = getattr(lp.system, "pd_controller", None)
         if make_pd is None:
             raise ConfigError(
-                f"exploration: system {self.cfg.system.name!r} has no PD controller "
+                f"exploration: system {lp.cfg.system.name!r} has no PD controller "
                 "(pd_controller(steps)); choose another exploration"
             )
-        return make_pd(self.cfg.episode_steps)
+        return make_pd(lp.cfg.episode_steps)
+
+
+TrackingMCPILCO = functools.partial(MCPILCO, task=ReferenceTracking)
+"""MC-PILCO tracking the system's reference trajectory: the trial loop with the
+:class:`ReferenceTracking` task."""
