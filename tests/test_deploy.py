@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import tiny_config
 from mcpilco import config, faults
 from mcpilco.algorithms import make_algorithm
 from mcpilco.cli import main
@@ -248,15 +249,7 @@ def test_tracking_policy_export_matches_torch(tmp_path, tracked):
 
 def test_cli_export_of_a_tracking_run(tmp_path, capsys):
     pytest.importorskip("mujoco")
-    over = {
-        "trials": 1,
-        "episode_steps": 6,
-        "model": {"fit_iterations": 3},
-        "policy": {"num_basis": 4},
-        "optim": {"particles": 3, "max_steps_first": 2, "min_steps": 1, "n_s": 1,
-                  "particles_saved": 2},
-    }  # fmt: skip
-    cfg = config.load("ur5-tracking", over)
+    cfg = tiny_config("ur5-tracking", episode_steps=6)
     run = RunDir.create(tmp_path / "r", config.to_toml(cfg))
     algo = make_algorithm(cfg, run)
     algo.run()

@@ -13,6 +13,7 @@ import torch
 
 mujoco = pytest.importorskip("mujoco")
 
+from conftest import tiny_config  # noqa: E402
 from mcpilco import config  # noqa: E402
 from mcpilco.algorithms import make_algorithm  # noqa: E402
 from mcpilco.policies.tracking import TrackingPolicy, tracking_errors_deg  # noqa: E402
@@ -103,15 +104,7 @@ def test_tracking_policy_sees_the_error_at_step_t():
 
 def test_tiny_tracking_run(tmp_path):
     torch.set_num_threads(1)
-    over = {
-        "trials": 1,
-        "episode_steps": 15,
-        "model": {"fit_iterations": 20},
-        "policy": {"num_basis": 10},
-        "optim": {"particles": 5, "max_steps_first": 5, "min_steps": 2, "n_s": 2,
-                  "particles_saved": 2},
-    }  # fmt: skip
-    cfg = config.load("ur5-tracking", over)
+    cfg = tiny_config("ur5-tracking", episode_steps=15)
     run = RunDir.create(tmp_path / "r", config.to_toml(cfg))
     algo = make_algorithm(cfg, run)
     rows = algo.run()
