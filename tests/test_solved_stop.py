@@ -59,19 +59,52 @@ def test_off_changes_nothing(setup):
         assert torch.equal(v, pb.state_dict()[k]), k
 
 
+def test_a_starting_policy_predicted_to_succeed_takes_no_step(setup):
+    cfg = dataclasses.replace(CFG, solved_stop=0.9)
+    system, *_ = setup
+    start = _policy(system).state_dict()
+    res, pol, _ = _run(setup, cfg, success=lambda s: True)
+    assert res.stop_reason == "solved" and res.steps == 0 and res.trace == []
+    assert res.solved_checks == [[0, 1.0]]
+    assert not pol.training
+    for k, v in pol.state_dict().items():
+        assert torch.equal(v, start[k]), k
+
+
 def test_stops_at_the_first_check_when_predicted_solved(setup):
     cfg = dataclasses.replace(CFG, solved_stop=0.9)
-    res, pol, _ = _run(setup, cfg, success=lambda s: True)
+    calls = []
+
+    def later(s):  # fails on the starting policy's 8 particles, succeeds afterwards
+        calls.append(1)
+        return len(calls) > 8
+
+    res, pol, _ = _run(setup, cfg, success=later)
     assert res.stop_reason == "solved" and res.steps == cfg.min_steps
-    assert res.solved_checks == [[cfg.min_steps, 1.0]]
+    assert res.solved_checks == [[0, 0.0], [cfg.min_steps, 1.0]]
     assert not pol.training
+
+
+def test_the_start_check_draws_nothing_from_the_generator(setup):
+    """A failed check of the starting policy leaves the optimisation as it was: the same steps
+    as a run whose criterion never passes at the start."""
+    cfg = dataclasses.replace(CFG, solved_stop=0.9)
+    calls = []
+
+    def later(s):
+        calls.append(1)
+        return len(calls) > 8
+
+    a, _, ga = _run(setup, cfg, success=later)
+    b, _, gb = _run(setup, cfg, steps=cfg.min_steps, success=lambda s: False)
+    assert a.trace == b.trace and torch.equal(ga.get_state(), gb.get_state())
 
 
 def test_keeps_going_while_not_predicted_solved(setup):
     cfg = dataclasses.replace(CFG, solved_stop=0.5)
     res, _, _ = _run(setup, cfg, success=lambda s: False)
     assert res.stop_reason == "max_steps" and res.steps == 20
-    assert res.solved_checks == [[k, 0.0] for k in range(6, 21, 2)]
+    assert res.solved_checks == [[0, 0.0]] + [[k, 0.0] for k in range(6, 21, 2)]
 
 
 def test_fraction_is_that_of_fixed_particles_without_dropout(setup):
@@ -112,14 +145,14 @@ def test_resume_across_a_check_gives_the_same_result(setup):
     crit = lambda s: bool(s[0, 1] > 0) and above(s)  # noqa: E731
     cfg = dataclasses.replace(CFG, solved_stop=1.0)
     ref, ref_pol, ref_g = _run(setup, cfg, steps=16, success=crit)
-    assert [c[0] for c in ref.solved_checks] == [6, 8, 10, 12, 14, 16]
+    assert [c[0] for c in ref.solved_checks] == [0, 6, 8, 10, 12, 14, 16]
     assert any(0.0 < c[1] < 1.0 for c in ref.solved_checks)
 
     states = []
     _run(setup, cfg, steps=16, success=crit, checkpoint=lambda s: states.append(_saved(s)),
          checkpoint_every_s=0.0)  # fmt: skip
-    cut = next(s for s in states if len(s["trace"]) == 7)  # after the first check (step 6)
-    assert cut["solved_checks"] == ref.solved_checks[:1]
+    cut = next(s for s in states if len(s["trace"]) == 7)  # after the check at step 6
+    assert cut["solved_checks"] == ref.solved_checks[:2]
     res, pol, g = _run(setup, cfg, steps=16, success=crit, resume=cut)
     assert res.trace == ref.trace and res.solved_checks == ref.solved_checks
     assert res.stop_reason == ref.stop_reason
@@ -169,7 +202,8 @@ def test_run_records_the_checks_in_the_policy_phase(tmp_path):
     MCPILCO(cfg, run).run()
     row = next(m for m in RunDir.open(run.path).metrics() if m["phase"] == "policy")
     checks = row["solved_checks"]
-    assert [c[0] for c in checks] == list(range(4, row["steps"] + 1, 2))
+    # the starting policy, then every window from min_steps on
+    assert [c[0] for c in checks] == [0, *range(4, row["steps"] + 1, 2)]
     assert all(0.0 <= c[1] <= 1.0 for c in checks)
     assert row["stop_reason"] == ("solved" if checks[-1][1] >= 1.0 else "max_steps")
     off = config.load("pendulum", {**over, "optim": {**over["optim"], "solved_stop": 0.0}})
@@ -190,9 +224,9 @@ def test_confirm_repeats_a_passing_check_on_fresh_particles(setup):
         return round(float(states[0, 0]), 12) in fixed
 
     res0, _, _ = _run(setup, dataclasses.replace(cfg, solved_confirm=False), success=lambda s: True)
-    assert res0.stop_reason == "solved" and res0.steps == cfg.min_steps
+    assert res0.stop_reason == "solved" and res0.steps == 0
     res, _, _ = _run(setup, cfg, success=lambda s: True)  # both pass: stops as before
-    assert res.stop_reason == "solved" and res.solved_checks == [[cfg.min_steps, 1.0, 1.0]]
+    assert res.stop_reason == "solved" and res.solved_checks == [[0, 1.0, 1.0]]
 
     seeds = []
     real = predicted_success
@@ -218,3 +252,26 @@ def test_confirm_repeats_a_passing_check_on_fresh_particles(setup):
     assert len(set(seeds[1::2])) == len(seeds[1::2])  # a fresh set at every confirmation
     with pytest.raises(ConfigError, match=r"optim\.solved_confirm: confirms the stop"):
         config.load("cartpole", {"optim": {"solved_confirm": True}})
+
+
+def test_a_phase_without_steps_runs_resumes_and_reports(tmp_path, capsys):
+    """When the model predicts success for the starting policy, the policy phase takes no step:
+    its files and metrics are written (cost None) and the run reads back like any other."""
+    from conftest import tiny_config
+    from mcpilco.cli import main
+
+    cfg = tiny_config("pendulum", episode_steps=25, success="pendulum", optim={"solved_stop": 0.5})
+    run = RunDir.create(tmp_path / "r", config.to_toml(cfg))
+    algo = MCPILCO(cfg, run)
+    algo.success = lambda states, dt: True  # every particle succeeds
+    rows = algo.run()
+    pol = next(r for r in rows if r["phase"] == "policy")
+    assert pol["steps"] == 0 and pol["stop_reason"] == "solved" and pol["cost"] is None
+    assert pol["solved_checks"] == [[0, 1.0]]
+    assert run.read_torch("trial_001/policy.pt") is not None
+    again = MCPILCO(cfg, RunDir.open(run.path))  # a finished run: nothing left to do
+    again.success = algo.success
+    assert again.run() == rows
+    assert main(["status", str(run.path)]) == 0
+    assert main(["report", str(run.path), "--out", str(tmp_path / "rep")]) == 0
+    capsys.readouterr()

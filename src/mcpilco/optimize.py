@@ -15,16 +15,18 @@ all optimisation steps for a median 0.9 % lower predicted cost, but in 4 of 50 o
 the cost kept falling late, and over 10 seeds the rule saved 20-62 % of the steps but solved 8
 of them by trial 5 against 10 with the paper's schedule (see benchmarks/README.md).
 
-``solved_stop > 0`` (off by default) stops as soon as the model already predicts success: from
-``min_steps`` on, every ``n_s // 4`` steps, ``particles_saved`` particles are rolled out through
-the model with the current policy and no dropout, always from the same initial states and the
-same sampling noise (a seed drawn once per optimisation from its generator, so that the checks
-compare policies, not draws, and a resumed run checks the same particles), and the system's
-success criterion is applied to each particle's trajectory. When at least that fraction of them
-succeed, optimisation stops (``stop_reason`` "solved"); the policy checked is the one returned
-(``restore_best`` does not replace it). Every check's predicted fraction is recorded
-(``OptimResult.solved_checks``). On the reference cart-pole most steps of the paper's schedule
-are spent after the policy already swings up in the model (see docs/performance.md).
+``solved_stop > 0`` (off by default) stops as soon as the model already predicts success: before
+the first step (on the starting policy, the previous trial's: when it passes, no step is taken)
+and from ``min_steps`` on, every ``n_s // 4`` steps, ``particles_saved`` particles are rolled
+out through the model with the current policy and no dropout, always from the same initial
+states and the same sampling noise (a seed drawn once per optimisation from its generator, so
+that the checks compare policies, not draws, and a resumed run checks the same particles), and
+the system's success criterion is applied to each particle's trajectory. When at least that
+fraction of them succeed, optimisation stops (``stop_reason`` "solved"); the policy checked is
+the one returned (``restore_best`` does not replace it). Every check's predicted fraction is
+recorded (``OptimResult.solved_checks``). On the reference cart-pole most steps of the paper's
+schedule are spent after the policy already swings up in the model, and in 18 of the 25 trials
+after a first success the starting policy passed the check already (see docs/performance.md).
 
 A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries``
 times) and, when that does not help, by re-initialising the policy and Adam. Both are counted
@@ -296,6 +298,9 @@ class _AdamSearch:
         policy brought back where ``optim.restore_best`` asks (``t0``: the clock's start)."""
         res = self.res
         saved = time.perf_counter()
+        if not res.steps and not res.solved_checks and self.solved(start=True):
+            self.policy.eval()  # the starting policy already solves the task on the model
+            return res
         self.policy.train()
         while res.steps < max_steps:
             J = particle_cost(self.generator, self.sched.dropout)
@@ -331,15 +336,15 @@ class _AdamSearch:
             torch.randint(0, 2**62, (1,), generator=self.generator, device=p0.device)
         )
 
-    def solved(self) -> bool:
-        """The check of ``optim.solved_stop`` where one is due (from ``min_steps`` on, every
-        window): whether the model predicts success, confirmed on fresh particles with
-        ``optim.solved_confirm`` (the same particles at every check make the first pass an
-        optimistic one)."""
+    def solved(self, start: bool = False) -> bool:
+        """The check of ``optim.solved_stop`` where one is due (on the starting policy with
+        ``start``, then from ``min_steps`` on, every window): whether the model predicts
+        success, confirmed on fresh particles with ``optim.solved_confirm`` (the same
+        particles at every check make the first pass an optimistic one)."""
         cfg, res = self.cfg, self.res
-        if self.solved_seed is None or res.steps < cfg.min_steps:
+        if self.solved_seed is None:
             return False
-        if res.steps % self.sched.window:
+        if not start and (res.steps < cfg.min_steps or res.steps % self.sched.window):
             return False
         assert self.predicted is not None
         frac = self.predicted(self.solved_seed)

@@ -162,9 +162,10 @@ class OptimConfig:
     learning rate, dropout, monitoring signal); off by default, which keeps a finished run
     small (the policy phase's metrics line has its steps, last cost and stop reason).
     ``solved_stop``: stop once at least this fraction of ``particles_saved`` fixed model
-    rollouts (no dropout) of the current policy meets the success criterion, checked every
-    ``n_s // 4`` steps from ``min_steps`` on (0: off, the paper's schedule; needs a
-    ``success`` criterion; see :mod:`mcpilco.optimize`).
+    rollouts (no dropout) of the current policy meets the success criterion, checked on the
+    starting policy (when it passes, the phase takes no step) and every ``n_s // 4`` steps
+    from ``min_steps`` on (0: off, the paper's schedule; needs a ``success`` criterion; see
+    :mod:`mcpilco.optimize`).
     ``kernel``: how the particle rollouts run: ``"auto"`` (default) as one compiled numba
     kernel where the model and policy qualify (:mod:`mcpilco.rollout_kernel`; same numbers as
     the torch path up to rounding; 1.3-1.55x faster per float64 step on the reference
