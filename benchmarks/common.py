@@ -110,10 +110,10 @@ def model_setup(
     tmp: str,
     seed: int = 0,
     fit_iterations: int = 100,
-    preset: str = "cartpole",
+    preset: str = "cartpole-paper",
 ):
-    """An MCPILCO object on ``preset`` (default the reference config) whose model keeps exactly
-    ``n_points`` points per GP (random-input data of its system, SoD off, hyper-parameters
+    """An MCPILCO object on ``preset`` (default the paper's cart-pole, 400 particles) whose
+    model keeps exactly ``n_points`` points per GP (random-input data of its system, SoD off, hyper-parameters
     fitted briefly)."""
     cfg = config.load(
         preset,

@@ -42,7 +42,7 @@ def test_registered():
     assert ALGORITHMS["pilco"] is PILCO and ALGORITHMS["blackdrops"] is BlackDrops
     assert ALGORITHMS["pilco"].keywords["optimiser"] is MomentLBFGS
     for name in ("cartpole-pilco", "cartpole-blackdrops"):
-        cfg, ref = config.load(name), config.load("cartpole")
+        cfg, ref = config.load(name), config.load("cartpole-paper")
         assert (cfg.system, cfg.episode_steps, cfg.trials, cfg.exploration, cfg.cost) == (
             ref.system,
             ref.episode_steps,
@@ -62,7 +62,7 @@ def test_registered():
 )
 def test_pilco_refuses_other_kernels_and_speed_integration(over, words):
     with pytest.raises(config.ConfigError) as e:
-        config.load("cartpole", config.merge({"algorithm": "pilco"}, over))
+        config.load("cartpole-paper", config.merge({"algorithm": "pilco"}, over))
     msg = str(e.value)
     for w in [*words, "supports only squared-exponential", "model.kind = 'delta'"]:
         assert w in msg, msg

@@ -9,15 +9,19 @@ def test_presets_load():
         cfg = config.load(name)
         assert cfg.name == name
     assert config.load("cartpole-se").model.kernel == "se"
-    assert config.load("cartpole-se").optim.particles == 400  # inherited from cartpole
+    assert config.load("cartpole-se").optim.particles == 400  # inherited from cartpole-paper
 
 
 def test_reference_defaults():
-    cfg = config.load("cartpole")
+    cfg = config.load("cartpole-paper")
     assert cfg.model.kind == "speed" and cfg.model.kernel == "se+poly"
     assert cfg.model.sod_threshold == 0.5
     assert cfg.optim.particles == 400 and cfg.trials == 5 and cfg.episode_steps == 60
     assert cfg.optim.alpha_s == 0.99 and cfg.optim.sigma_s == 0.08 and cfg.optim.n_s == 200
+    assert cfg.optim.solved_stop == 0
+    default = config.load("cartpole")  # the paper's settings with the solved stop
+    assert default.optim.solved_stop == 0.98 and default.optim.particles == 400
+    assert default.model == cfg.model and default.system == cfg.system
 
 
 def test_toml_round_trip(tmp_path):
