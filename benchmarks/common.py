@@ -113,8 +113,8 @@ def model_setup(
     preset: str = "cartpole-paper",
 ):
     """An MCPILCO object on ``preset`` (default the paper's cart-pole, 400 particles) whose
-    model keeps exactly ``n_points`` points per GP (random-input data of its system, SoD off, hyper-parameters
-    fitted briefly)."""
+    model keeps exactly ``n_points`` points per GP (random-input data of its system, SoD off,
+    hyper-parameters fitted briefly)."""
     cfg = config.load(
         preset,
         {
