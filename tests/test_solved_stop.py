@@ -251,7 +251,7 @@ def test_confirm_repeats_a_passing_check_on_fresh_particles(setup):
     assert all(len(c) == 3 and c[1] == 1.0 and c[2] < 0.9 for c in res.solved_checks)
     assert len(set(seeds[1::2])) == len(seeds[1::2])  # a fresh set at every confirmation
     with pytest.raises(ConfigError, match=r"optim\.solved_confirm: confirms the stop"):
-        config.load("cartpole", {"optim": {"solved_confirm": True}})
+        config.load("cartpole-paper", {"optim": {"solved_confirm": True}})
 
 
 def test_a_phase_without_steps_runs_resumes_and_reports(tmp_path, capsys):
