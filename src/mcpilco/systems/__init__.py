@@ -23,7 +23,15 @@ from mcpilco.systems.ball_plate import (
     ball_plate_energy,
     ball_plate_success,
 )
-from mcpilco.systems.base import Controller, ODESystem, System, Trajectory, run_episode
+from mcpilco.systems.base import (
+    Controller,
+    ODEPlant,
+    ODESystem,
+    PlantDefaults,
+    System,
+    Trajectory,
+    run_episode,
+)
 from mcpilco.systems.cartpole import (
     CARTPOLE_SPEC,
     CartPole,
@@ -238,9 +246,11 @@ __all__ = [
     "MujocoCartPole",
     "MujocoCartPoleParams",
     "MujocoSystem",
+    "ODEPlant",
     "ODESystem",
     "Pendulum",
     "PendulumParams",
+    "PlantDefaults",
     "System",
     "Trajectory",
     "UR5Arm",

@@ -57,7 +57,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mcpilco.spec import StateSpec
-from mcpilco.systems.base import ODESystem
+from mcpilco.systems.base import ODEPlant, PlantDefaults
 from mcpilco.systems.cartpole import _last_samples
 
 BALL_PLATE_SPEC = StateSpec(
@@ -133,46 +133,34 @@ def ball_plate_energy(x: np.ndarray, params: BallPlateParams) -> np.ndarray:
     return kinetic + params.g * (px * np.sin(a) + py * np.sin(b))
 
 
-class BallPlate(ODESystem):
+class BallPlate(ODEPlant):
     """Ball-and-plate plant (see the module docstring for equations and parameters).
 
     Args:
         params: Physical parameters.
-        dt: Sampling time (s).
-        u_max: Bound of both commanded tilt rates (rad/s).
+        dt: Sampling time (s; default 0.05).
+        u_max: Bound of both commanded tilt rates (rad/s; default 1.5).
         noise_std: Measurement noise std, scalar or ``[8]`` (default 2 mm / 2 mrad on every
             component, a camera-and-encoder figure).
         x0_mean: Mean initial state, scalar or ``[8]`` (default: ball at rest at (0.1, 0.1) m on
             the level plate).
-        x0_std: Initial state std, scalar or ``[8]``.
-        substeps: RK4 steps per sample (20: global error below 3e-7 on a 3 s trajectory of
+        x0_std: Initial state std, scalar or ``[8]`` (default 0.005).
+        substeps: RK4 steps per sample (default 20: global error below 3e-7 on a 3 s trajectory of
             random inputs, checked in the tests).
     """
 
-    def __init__(
-        self,
-        params: BallPlateParams | None = None,
-        dt: float = 0.05,
-        u_max: float | np.ndarray = 1.5,
-        noise_std: float | np.ndarray = 0.002,
-        x0_mean: float | np.ndarray | None = None,
-        x0_std: float | np.ndarray = 0.005,
-        substeps: int = 20,
-    ) -> None:
-        if x0_mean is None:
-            x0_mean = np.array([0.1, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-        super().__init__(
-            spec=BALL_PLATE_SPEC,
-            dynamics=ball_plate_dynamics,
-            params=params if params is not None else BallPlateParams(),
-            dt=dt,
-            u_max=u_max,
-            noise_std=noise_std,
-            x0_mean=x0_mean,
-            x0_std=x0_std,
-            substeps=substeps,
-            input_dim=2,
-        )
+    plant_spec = BALL_PLATE_SPEC
+    plant_dynamics = staticmethod(ball_plate_dynamics)
+    plant_params = BallPlateParams
+    plant_inputs = 2
+    plant_defaults = PlantDefaults(
+        dt=0.05,
+        u_max=1.5,
+        noise_std=0.002,
+        substeps=20,
+        x0_mean=(0.1, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+        x0_std=0.005,
+    )
 
 
 def ball_plate_success(

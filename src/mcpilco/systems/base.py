@@ -17,7 +17,7 @@ import abc
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -316,6 +316,59 @@ class ODESystem(System):
         x = np.asarray(x, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
         return rk4(self.dynamics, x, u, self.params, self.dt, self.substeps)
+
+
+@dataclass(frozen=True)
+class PlantDefaults:
+    """A plant's default construction settings (see :class:`ODESystem` for each field)."""
+
+    dt: float
+    u_max: float | tuple[float, ...]
+    noise_std: float
+    substeps: int
+    x0_mean: float | tuple[float, ...] = 0.0
+    x0_std: float = 0.01
+
+
+class ODEPlant(ODESystem):
+    """A named ODE plant: the class declares its model, every setting may be overridden.
+
+    A subclass sets ``plant_spec``, ``plant_dynamics`` (a ``staticmethod``), ``plant_params``
+    (the parameter dataclass, built with its defaults when ``params`` is None),
+    ``plant_inputs`` (``du``) and ``plant_defaults``; a keyword left None takes the default.
+
+    Args:
+        params: Physical parameters (default: ``plant_params()``).
+        dt, u_max, noise_std, x0_mean, x0_std, substeps: as :class:`ODESystem`.
+    """
+
+    plant_spec: ClassVar[StateSpec]
+    plant_dynamics: ClassVar[Callable[[np.ndarray, np.ndarray, Any], np.ndarray]]
+    plant_params: ClassVar[type]
+    plant_inputs: ClassVar[int] = 1
+    plant_defaults: ClassVar[PlantDefaults]
+
+    def __init__(
+        self,
+        params: Any = None,
+        dt: float | None = None,
+        u_max: float | np.ndarray | None = None,
+        noise_std: float | np.ndarray | None = None,
+        x0_mean: float | np.ndarray | None = None,
+        x0_std: float | np.ndarray | None = None,
+        substeps: int | None = None,
+    ) -> None:
+        given = {"dt": dt, "u_max": u_max, "noise_std": noise_std, "x0_mean": x0_mean}
+        given.update(x0_std=x0_std, substeps=substeps)
+        d = self.plant_defaults
+        settings = {k: getattr(d, k) if v is None else v for k, v in given.items()}
+        super().__init__(
+            spec=self.plant_spec,
+            dynamics=self.plant_dynamics,
+            params=self.plant_params() if params is None else params,
+            input_dim=self.plant_inputs,
+            **settings,
+        )
 
 
 def _is_tensor(x: Any) -> bool:

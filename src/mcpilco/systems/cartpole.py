@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mcpilco.spec import StateSpec
-from mcpilco.systems.base import ODESystem, sin_cos, stack_last
+from mcpilco.systems.base import ODEPlant, PlantDefaults, sin_cos, stack_last
 
 CARTPOLE_SPEC = StateSpec(
     names=("p", "theta", "dp", "dtheta"), angles=(1,), positions=(0, 1), velocities=(2, 3)
@@ -112,43 +112,25 @@ def cartpole_energy(x: np.ndarray, params: CartPoleParams) -> np.ndarray:
     return kinetic - 0.5 * m * g * l * np.cos(th)
 
 
-class CartPole(ODESystem):
+class CartPole(ODEPlant):
     """The reference cart-pole swing-up plant (see the module docstring for the equations).
 
     Args:
         params: Physical parameters.
-        dt: Sampling time (s).
-        u_max: Force bound (N).
-        noise_std: Measurement noise std, scalar or ``[4]``.
+        dt: Sampling time (s; default 0.05).
+        u_max: Force bound (N; default 10).
+        noise_std: Measurement noise std, scalar or ``[4]`` (default 0.01).
         x0_mean: Mean initial state, scalar or ``[4]`` (default: at rest, pole down).
         x0_std: Initial state std, scalar or ``[4]`` (default 0.01, i.e. variance 1e-4).
-        substeps: RK4 steps per sample. 30 keeps the global integration error on a 3 s
+        substeps: RK4 steps per sample (default 30). 30 keeps the global integration error on a 3 s
             trajectory with random inputs in [-10, 10] N near 2e-7 (20 steps: up to about 1e-6);
             one 60-step episode takes about 20 ms on one core.
     """
 
-    def __init__(
-        self,
-        params: CartPoleParams | None = None,
-        dt: float = 0.05,
-        u_max: float = 10.0,
-        noise_std: float | np.ndarray = 0.01,
-        x0_mean: float | np.ndarray = 0.0,
-        x0_std: float | np.ndarray = 0.01,
-        substeps: int = 30,
-    ) -> None:
-        super().__init__(
-            spec=CARTPOLE_SPEC,
-            dynamics=cartpole_dynamics,
-            params=params if params is not None else CartPoleParams(),
-            dt=dt,
-            u_max=u_max,
-            noise_std=noise_std,
-            x0_mean=x0_mean,
-            x0_std=x0_std,
-            substeps=substeps,
-            input_dim=1,
-        )
+    plant_spec = CARTPOLE_SPEC
+    plant_dynamics = staticmethod(cartpole_dynamics)
+    plant_params = CartPoleParams
+    plant_defaults = PlantDefaults(dt=0.05, u_max=10.0, noise_std=0.01, substeps=30)
 
 
 def angular_distance(theta: np.ndarray, target: float) -> np.ndarray:

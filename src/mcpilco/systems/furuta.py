@@ -66,7 +66,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mcpilco.spec import StateSpec
-from mcpilco.systems.base import ODESystem, sin_cos, stack_last
+from mcpilco.systems.base import ODEPlant, PlantDefaults, sin_cos, stack_last
 from mcpilco.systems.cartpole import _last_samples, angular_distance
 
 FURUTA_SPEC = StateSpec(
@@ -177,42 +177,24 @@ def furuta_energy(x: np.ndarray, params: FurutaParams) -> np.ndarray:
     return kinetic - p.m_pend * p.g * p.l_com * c
 
 
-class Furuta(ODESystem):
+class Furuta(ODEPlant):
     """Furuta pendulum swing-up plant (see the module docstring for equations and parameters).
 
     Args:
         params: Physical parameters.
-        dt: Sampling time (s).
-        u_max: Voltage bound (V).
-        noise_std: Measurement noise std, scalar or ``[4]``.
+        dt: Sampling time (s; default 0.025).
+        u_max: Voltage bound (V; default 5).
+        noise_std: Measurement noise std, scalar or ``[4]`` (default 0.005).
         x0_mean: Mean initial state, scalar or ``[4]`` (default: at rest, pendulum down).
-        x0_std: Initial state std, scalar or ``[4]``.
-        substeps: RK4 steps per sample. 20 keeps the error of a 3 s trajectory with random
-            inputs below 1e-7 against a tight-tolerance reference (checked in the tests).
+        x0_std: Initial state std, scalar or ``[4]`` (default 0.01).
+        substeps: RK4 steps per sample (default 20: the error of a 3 s trajectory with random
+            inputs stays below 1e-7 against a tight-tolerance reference, checked in the tests).
     """
 
-    def __init__(
-        self,
-        params: FurutaParams | None = None,
-        dt: float = 0.025,
-        u_max: float = 5.0,
-        noise_std: float | np.ndarray = 0.005,
-        x0_mean: float | np.ndarray = 0.0,
-        x0_std: float | np.ndarray = 0.01,
-        substeps: int = 20,
-    ) -> None:
-        super().__init__(
-            spec=FURUTA_SPEC,
-            dynamics=furuta_dynamics,
-            params=params if params is not None else FurutaParams(),
-            dt=dt,
-            u_max=u_max,
-            noise_std=noise_std,
-            x0_mean=x0_mean,
-            x0_std=x0_std,
-            substeps=substeps,
-            input_dim=1,
-        )
+    plant_spec = FURUTA_SPEC
+    plant_dynamics = staticmethod(furuta_dynamics)
+    plant_params = FurutaParams
+    plant_defaults = PlantDefaults(dt=0.025, u_max=5.0, noise_std=0.005, substeps=20)
 
 
 def furuta_success(

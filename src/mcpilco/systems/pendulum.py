@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mcpilco.spec import StateSpec
-from mcpilco.systems.base import ODESystem
+from mcpilco.systems.base import ODEPlant, PlantDefaults
 from mcpilco.systems.cartpole import _last_samples, angular_distance
 
 PENDULUM_SPEC = StateSpec(names=("theta", "dtheta"), angles=(0,), positions=(0,), velocities=(1,))
@@ -89,41 +89,23 @@ def pendulum_energy(x: np.ndarray, params: PendulumParams) -> np.ndarray:
     return 0.5 * params.inertia * dth**2 - params.mass * params.g * params.length * np.cos(th)
 
 
-class Pendulum(ODESystem):
+class Pendulum(ODEPlant):
     """Pendulum swing-up plant (see the module docstring).
 
     Args:
         params: Physical parameters.
-        dt: Sampling time (s).
-        u_max: Torque bound (N m).
-        noise_std: Measurement noise std, scalar or ``[2]``.
+        dt: Sampling time (s; default 0.05).
+        u_max: Torque bound (N m; default 5).
+        noise_std: Measurement noise std, scalar or ``[2]`` (default 0.01).
         x0_mean: Mean initial state, scalar or ``[2]`` (default: at rest, hanging down).
-        x0_std: Initial state std, scalar or ``[2]``.
-        substeps: RK4 steps per sample.
+        x0_std: Initial state std, scalar or ``[2]`` (default 0.01).
+        substeps: RK4 steps per sample (default 10).
     """
 
-    def __init__(
-        self,
-        params: PendulumParams | None = None,
-        dt: float = 0.05,
-        u_max: float = 5.0,
-        noise_std: float | np.ndarray = 0.01,
-        x0_mean: float | np.ndarray = 0.0,
-        x0_std: float | np.ndarray = 0.01,
-        substeps: int = 10,
-    ) -> None:
-        super().__init__(
-            spec=PENDULUM_SPEC,
-            dynamics=pendulum_dynamics,
-            params=params if params is not None else PendulumParams(),
-            dt=dt,
-            u_max=u_max,
-            noise_std=noise_std,
-            x0_mean=x0_mean,
-            x0_std=x0_std,
-            substeps=substeps,
-            input_dim=1,
-        )
+    plant_spec = PENDULUM_SPEC
+    plant_dynamics = staticmethod(pendulum_dynamics)
+    plant_params = PendulumParams
+    plant_defaults = PlantDefaults(dt=0.05, u_max=5.0, noise_std=0.01, substeps=10)
 
 
 def pendulum_success(
