@@ -17,7 +17,10 @@ per step of each trial. Over the seeds: median and quartiles (a seed never solve
 after infinite time, so the median is given while more than half of the seeds were solved), the
 fraction solved by each learning trial with a 95 % Wilson interval, median steps of a run and per
 trial, peak resident memory of the seed processes when this script ran them (the largest one, from
-``getrusage``), the hosts the phases ran on and the commit.
+``getrusage``), the hosts the phases ran on and the commit. ``--pair-with LABEL`` adds the paired
+comparison with an entry of the results file: per seed both ran, whether the first successful trial
+came earlier, later or the same (a seed never solved counts as solved after the last trial), and a
+two-sided sign test on the seeds that differ.
 
 Writes (or updates, keyed by ``--label``) ``benchmarks/results/time_to_solve.json``: a list
 ``results`` of entries holding ``label, seeds, median_run_s, run_s_quartiles,
@@ -41,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from common import commit, machine, write_labelled
+from common import commit, machine, read_results, write_labelled
 from mcpilco import config
 from mcpilco.experiments.record import RunRecord, Sweep, load_sweep
 
@@ -165,6 +168,27 @@ def collect(source: Path, label: str, peak_rss_mb: float | None = None) -> dict[
     }
 
 
+def paired(entry: dict[str, Any], other: dict[str, Any]) -> dict[str, Any]:
+    """First successful trial of ``entry`` against ``other`` on the seeds both ran."""
+    from scipy.stats import binomtest
+
+    never = len(entry["solved_by_trial"]) + 1
+    mine = {s["seed"]: s["solved_by"] or never for s in entry["per_seed"]}
+    theirs = {s["seed"]: s["solved_by"] or never for s in other["per_seed"]}
+    common = sorted(set(mine) & set(theirs))
+    earlier = [k for k in common if mine[k] < theirs[k]]
+    later = [k for k in common if mine[k] > theirs[k]]
+    n = len(earlier) + len(later)
+    return {
+        "label": other["label"],
+        "seeds": len(common),
+        "earlier": earlier,
+        "later": later,
+        "same": len(common) - n,
+        "sign_test_p": float(binomtest(len(earlier), n).pvalue) if n else 1.0,
+    }
+
+
 def run_sweep(args: argparse.Namespace) -> float:
     """Run the sweep with ``mcpilco sweep``; returns the peak RSS (MB) of its largest child."""
     cmd = [
@@ -204,6 +228,7 @@ def main() -> None:
     ap.add_argument("--out", help="sweep directory of run mode")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--json", default=str(OUT), help="results file (default: %(default)s)")
+    ap.add_argument("--pair-with", metavar="LABEL", help="compare per seed with this entry")
     args = ap.parse_args()
     if args.collect:
         entry = collect(Path(args.collect), args.label)
@@ -213,8 +238,15 @@ def main() -> None:
         rss = run_sweep(args)
         entry = collect(Path(args.out), args.label, peak_rss_mb=rss)
         entry["set"] = args.set
+    if args.pair_with:
+        known = read_results(Path(args.json))["results"]
+        other = [e for e in known if e["label"] == args.pair_with]
+        if not other:
+            raise SystemExit(f"--pair-with: no entry labelled {args.pair_with!r} in {args.json}")
+        entry["paired"] = paired(entry, other[0])
     write_labelled(Path(args.json), entry)
     show = ("seeds", "median_run_s", "median_first_success_s", "solved_by_trial", "median_steps")
+    show += ("paired",) * bool(args.pair_with)
     print(json.dumps({k: entry[k] for k in ("label", *show)}, indent=1))
 
 
