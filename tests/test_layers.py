@@ -1,6 +1,6 @@
 """The package's layers: no import circles (module-level or inside functions), the bottom
-modules import nothing of the package above them, and every deliberate error derives from one
-root class."""
+modules import nothing of the package above them, every deliberate error derives from one
+root class, and no function is longer than 60 lines (the CLI's argument parser excepted)."""
 
 from __future__ import annotations
 
@@ -166,3 +166,14 @@ def test_errors_are_the_same_classes_where_they_are_raised():
     assert parallel.WorkerError is errors.WorkerError
     assert exact.GPNumericalError is errors.GPNumericalError
     assert algo.MeasurementError is errors.MeasurementError
+
+
+def test_no_function_over_60_lines_but_the_cli_parser():
+    long = []
+    for path in sorted(SRC.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > 60 and (_module(path), node.name) != ("mcpilco.cli", "build_parser"):
+                    long.append(f"{_module(path)}.{node.name}: {lines} lines")
+    assert not long, long
