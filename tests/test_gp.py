@@ -399,3 +399,34 @@ def test_floored_exp_clamps_only_below_the_underflow_bound(dtype):
     out = floored_exp_(e.clone())
     torch.testing.assert_close(out[:4], torch.exp(e[:4]), rtol=0, atol=0)
     assert out[4] == torch.exp(torch.tensor(exp_floor(dtype), dtype=dtype)) < 1e-30
+
+
+def test_fused_role_is_declared_by_the_class_itself():
+    """A subclass that changes the covariance is not fused unless its own class declares a
+    role; one that declares it (an SE with another parameterisation) is, with the same
+    numbers as the generic path."""
+
+    class ScaledSE(SEKernel):  # inherits no role: its function differs
+        def forward(self, x1, x2):
+            return 2.0 * super().forward(x1, x2)
+
+        def diag(self, x):
+            return 2.0 * super().diag(x)
+
+    class LogSE(SEKernel):  # the same function, declared as such
+        fused_role = "se"
+
+    X = torch.randn(12, 3, dtype=torch.float64)
+    Y = torch.randn(12, 1, dtype=torch.float64)
+    xq = torch.randn(5, 3, dtype=torch.float64)
+    for k, fused in [(ScaledSE(3, 1), False), (LogSE(3, 1) + PolynomialKernel(3, 2, 1), True)]:
+        gp = ExactGP(k).double()
+        gp.set_data(X, Y)
+        post = gp.posterior()
+        assert (post.predictor is not None) == fused
+        if fused:
+            post.fused = True
+            m1, v1 = post.predict(xq)
+            post.fused = False
+            m2, v2 = post.predict(xq)
+            torch.testing.assert_close((m1, v1), (m2, v2), rtol=1e-10, atol=1e-12)

@@ -37,6 +37,12 @@ place of the monomials and ``coef = w``: everything above holds, and the backwar
 ``g_phi`` back to the queries through the feature map (:func:`mcpilco.gp.features.feature_vjp`:
 its hand-written gradient where it has one, else autograd on the ``M x D`` queries).
 
+Which kernels: a kernel, or a sum of at most one of each, whose class declares a
+:attr:`~mcpilco.gp.kernels.Kernel.fused_role` (``"se"``, ``"polynomial"`` or ``"features"``):
+the shipped SE, polynomial and linear-feature kernels do, and a kernel of your own that is one
+of these functions (another parameterisation of the SE, say) declares the role and gets the
+fused node without a change here. The role is read from the class's own body, not inherited.
+
 The precomputed matrices are formed in the posterior's dtype (float64 from a fit) and
 converted by :meth:`FusedPredictor.to`, so a float32 rollout does not lose their precision.
 ``tests/test_gp.py`` checks values and gradients against the generic path.
@@ -52,7 +58,7 @@ import torch
 from torch import Tensor
 
 from mcpilco.gp.features import feature_vjp
-from mcpilco.gp.kernels import LinearFeatureKernel, PolynomialKernel, SEKernel, SumKernel
+from mcpilco.gp.kernels import Kernel, SumKernel, fused_role
 from mcpilco.numerics import cached_ones, exp_floor
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -91,8 +97,8 @@ class FusedPredictor:
     def __init__(
         self,
         post: Posterior,
-        se: SEKernel | None,
-        poly: PolynomialKernel | LinearFeatureKernel | None,
+        se: Kernel | None,
+        poly: Kernel | None,
     ):
         x2 = post.train_x  # [B, N, D]
         b, n, d = x2.shape
@@ -114,7 +120,7 @@ class FusedPredictor:
         kinv, alpha = post.kinv, post.alpha.unsqueeze(-1)  # [B, N, N], [B, N, 1]
         with torch.no_grad():
             psi = psi_kinv = None
-            if isinstance(poly, LinearFeatureKernel):
+            if poly is not None and fused_role(poly) == "features":
                 psi = self._feature_terms(poly, x2)
             elif poly is not None:
                 psi = self._polynomial_terms(poly, x2, ones)
@@ -127,7 +133,7 @@ class FusedPredictor:
                 self._se_terms(se, x2, ones, kinv, alpha, psi_kinv)
         self._views()
 
-    def _feature_terms(self, poly: LinearFeatureKernel, x2: Tensor) -> Tensor:
+    def _feature_terms(self, poly: Kernel, x2: Tensor) -> Tensor:
         """A linear kernel on features: its weights and the weighted features ``[B, N, F]``
         of the training inputs."""
         self.feature_fn = poly.feature_fn
@@ -135,7 +141,7 @@ class FusedPredictor:
         self.coef = poly.weight.detach()  # [B, F]
         return poly.features(x2).to(x2) * self.coef.unsqueeze(1)
 
-    def _polynomial_terms(self, poly: PolynomialKernel, x2: Tensor, ones: Tensor) -> Tensor:
+    def _polynomial_terms(self, poly: Kernel, x2: Tensor, ones: Tensor) -> Tensor:
         """MPK as a linear kernel on the monomials of ``[x, 1]``: their coefficients, the
         selection matrices of their factors and the weighted monomials ``[B, N, S]`` of the
         training inputs."""
@@ -158,7 +164,7 @@ class FusedPredictor:
 
     def _se_terms(
         self,
-        se: SEKernel,
+        se: Kernel,
         x2: Tensor,
         ones: Tensor,
         kinv: Tensor,
@@ -205,8 +211,8 @@ class FusedPredictor:
     def build(cls, post: Posterior) -> FusedPredictor | None:
         k = post.kernel
         parts = list(k.kernels) if isinstance(k, SumKernel) else [k]
-        se = [p for p in parts if type(p) is SEKernel]
-        poly = [p for p in parts if type(p) in (PolynomialKernel, LinearFeatureKernel)]
+        se = [p for p in parts if fused_role(p) == "se"]
+        poly = [p for p in parts if fused_role(p) in ("polynomial", "features")]
         if len(se) + len(poly) != len(parts) or len(se) > 1 or len(poly) > 1:
             return None
         if post.train_x.dim() != 3:

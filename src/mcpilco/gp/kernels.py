@@ -22,7 +22,7 @@ training-side work (scaling, norms, features) done once. Gradients flow to ``x1`
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -83,6 +83,11 @@ def _t(x: Tensor) -> Tensor:
     return x.transpose(-1, -2)
 
 
+def fused_role(kernel: Kernel) -> str | None:
+    """``kernel``'s :attr:`Kernel.fused_role` as its own class declares it (not inherited)."""
+    return type(kernel).__dict__.get("fused_role")
+
+
 class CrossKernel:
     """Kernel with frozen hyper-parameters and a fixed second argument ``x2``.
 
@@ -110,10 +115,19 @@ class Kernel(nn.Module):
         num_outputs: Number of independent GPs ``B``.
         input_dim: Input width ``D`` (``None`` when the kernel does not know it, e.g. a
             feature kernel built without ``input_dim``).
+        fused_role: Which term of the fused prediction node (:mod:`mcpilco.gp.fused`) the
+            kernel is: ``"se"`` (it has ``lengthscale [B, D]`` and ``outputscale [B]`` and is
+            :class:`SEKernel`'s function of them), ``"polynomial"`` (``degree``, ``weight``,
+            ``bias`` as :class:`PolynomialKernel`), ``"features"`` (``feature_fn``,
+            ``num_features``, ``weight``, ``features`` as :class:`LinearFeatureKernel`), or
+            None: predicted on the generic path. Read from the class's own body only
+            (:func:`fused_role`), so a subclass that changes the function is not fused unless
+            it says so again.
     """
 
     num_outputs: int
     input_dim: int | None
+    fused_role: ClassVar[str | None] = None
 
     def __init__(self, num_outputs: int = 1, input_dim: int | None = None) -> None:
         super().__init__()
@@ -187,6 +201,8 @@ class SEKernel(Kernel):
     inputs (one batched matmul), clamped at zero; forward and backward are hand-fused
     (``_SEFunction``).
     """
+
+    fused_role = "se"
 
     def __init__(
         self,
@@ -314,6 +330,8 @@ class PolynomialKernel(Kernel):
         bias: Initial biases, broadcastable to ``degree x B`` (default 1).
     """
 
+    fused_role = "polynomial"
+
     def __init__(
         self,
         input_dim: int,
@@ -420,6 +438,8 @@ class LinearFeatureKernel(Kernel):
         weight: Initial non-negative weights broadcastable to ``B x F`` (default 1).
         input_dim: Optional input width ``D``, used for validation only.
     """
+
+    fused_role = "features"
 
     def __init__(
         self,
