@@ -72,6 +72,26 @@ def test_fixed_length_without_termination_and_frozen_with_it():
     np.testing.assert_array_equal(b.true_states[k:], np.broadcast_to(b.true_states[k], (41 - k, 4)))
 
 
+def test_action_repeat_steps_the_environment_k_times_per_control_step():
+    params = {"env_id": "InvertedPendulum-v5", "action_repeat": 3}
+    s = build_system("gym", 0.12, 3.0, 0.0, params)
+    assert s.dt == pytest.approx(0.12)
+    x0 = np.array([0.05, 0.02, 0.1, -0.1])
+    us = np.random.default_rng(2).uniform(-3, 3, size=(8, 1))
+    traj = run_episode(s, lambda x, t: us[t], 8, np.random.default_rng(0), x0=x0)
+    env = gym.make("InvertedPendulum-v5")
+    env.reset(seed=0)
+    env.unwrapped.set_state(x0[:2], x0[2:])
+    for t in range(8):
+        for _ in range(3):
+            obs = env.step(us[t].astype(np.float32))[0]
+        np.testing.assert_allclose(traj.true_states[t + 1], obs, atol=1e-9)
+    with pytest.raises(ValueError, match=r"a control step is 3 steps of 0.04 s; set system.dt"):
+        build_system("gym", 0.04, 3.0, 0.0, params)
+    with pytest.raises(config.ConfigError, match=r"^gym-mountain-car.toml: system.params.action"):
+        config.load("gym-mountain-car", {"system": {"params": {"action_repeat": 0}}})
+
+
 def test_declared_state_setter_for_pendulum_v1():
     s = build_system("gym", 0.05, 2.0, 0.0, {"env_id": "Pendulum-v1"})
     x0 = np.array([np.cos(2.0), np.sin(2.0), 0.5])

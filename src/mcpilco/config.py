@@ -130,6 +130,11 @@ def _check_system_params(cfg: ExperimentConfig) -> None:
             )
         if hints.get(k) in (bool, int, float, str):
             cfg.system.params[k] = _coerce(f"system.params.{k}", v, hints[k])
+    try:  # the dataclass's own checks, before any run directory exists
+        cls(**cfg.system.params)
+    except ValueError as e:
+        msg = str(e)
+        raise ConfigError(msg if msg.startswith("system.params") else f"system.params: {msg}")
 
 
 def from_dict(data: dict[str, Any]) -> ExperimentConfig:

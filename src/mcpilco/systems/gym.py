@@ -232,6 +232,9 @@ class GymSystem(System):
             environment's setter, or :func:`set_mujoco_state` for MuJoCo environments that
             observe ``[qpos, qvel]``.
         terminate: Honour the environment's ``terminated`` flag by freezing the state.
+        action_repeat: Environment steps per control step, each with the same action (the
+            sampling time is this many of the environment's steps; the model and the cost
+            see every ``action_repeat``-th state).
         layout: Declared observation layout (then ``spec`` must be None): the state is built
             from each observation by :meth:`ObservationLayout.to_state`.
         set_state_mode: ``auto`` (``set_state`` or the default above), ``qpos_qvel`` (MuJoCo
@@ -257,6 +260,7 @@ class GymSystem(System):
         terminate: bool = False,
         layout: ObservationLayout | None = None,
         set_state_mode: str = "auto",
+        action_repeat: int = 1,
     ) -> None:
         name = _env_name(env)
         self.env, self.env_name = env, name
@@ -266,9 +270,9 @@ class GymSystem(System):
         spec, known = _state_spec(name, obs, spec, layout, known)
         n = spec.dim
         bound = _input_bound(name, act, u_max)
-        super().__init__(
-            spec, _sampling_time(name, env, dt), bound, noise_std, input_dim=act.shape[0]
-        )
+        self.action_repeat = _action_repeat(action_repeat)
+        dt = _sampling_time(name, env, dt, self.action_repeat)
+        super().__init__(spec, dt, bound, noise_std, input_dim=act.shape[0])
         if set_state_mode not in SET_STATE_MODES:
             raise ValueError(
                 f"system.layout.set_state: {set_state_mode!r} is not allowed; choose one of "
@@ -333,7 +337,8 @@ class GymSystem(System):
         return self.measure(x, rng)
 
     def transition(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """One ``env.step(u)`` from ``x`` (set first when it is not the current state)."""
+        """``action_repeat`` calls of ``env.step(u)`` from ``x`` (set first when it is not the
+        current state); a terminated episode stays where it ended when ``terminate``."""
         if self._state is None or not np.array_equal(x, self._state):
             if self.set_state is None:
                 raise ValueError(
@@ -341,13 +346,15 @@ class GymSystem(System):
                     "(no set_state)"
                 )
             self.set_state(self.env, np.asarray(x, dtype=np.float64))
-        if self.terminate and self._terminated:
-            return np.asarray(x, dtype=np.float64).copy()
-        obs, _reward, terminated, _truncated, _info = self.env.step(
-            np.asarray(u).astype(self._action_dtype)
-        )
-        self._terminated = bool(terminated)
-        return self._state_of(obs, np.asarray(x, dtype=np.float64))
+        x = np.asarray(x, dtype=np.float64)
+        action = np.asarray(u).astype(self._action_dtype)
+        for _ in range(self.action_repeat):
+            if self.terminate and self._terminated:
+                return x.copy()
+            obs, _reward, terminated, _truncated, _info = self.env.step(action)
+            self._terminated = bool(terminated)
+            x = self._state_of(obs, x)
+        return x
 
 
 @dataclass(frozen=True)
@@ -361,6 +368,8 @@ class GymParams:
         positions: Indices of positions (with ``names``).
         velocities: Indices of the velocities of ``positions`` (with ``names``).
         terminate: Honour the environment's ``terminated`` flag.
+        action_repeat: Environment steps per control step (``system.dt`` is that many of
+            the environment's steps).
     """
 
     env_id: str = "InvertedPendulum-v5"
@@ -369,10 +378,12 @@ class GymParams:
     positions: tuple[int, ...] = ()
     velocities: tuple[int, ...] = ()
     terminate: bool = False
+    action_repeat: int = 1
 
     def __post_init__(self) -> None:
         if not isinstance(self.env_id, str) or not self.env_id:
             raise ValueError(f"system.params.env_id: expected a Gymnasium id, got {self.env_id!r}")
+        _action_repeat(self.action_repeat)
         for f in ("names", "angles", "positions", "velocities"):
             object.__setattr__(self, f, tuple(getattr(self, f)))
         if not self.names and (self.angles or self.positions or self.velocities):
@@ -437,6 +448,7 @@ class GymEnvSystem(GymSystem):
             u_max=u_max,
             noise_std=noise_std,
             terminate=self.params.terminate,
+            action_repeat=self.params.action_repeat,
             layout=parsed,
             set_state_mode=layout.get("set_state", "auto"),
         )
@@ -515,17 +527,31 @@ def _input_bound(name: str, act: Any, u_max: float | np.ndarray | None) -> np.nd
     return np.minimum(np.broadcast_to(u_max, high.shape), high)
 
 
-def _sampling_time(name: str, env: Any, dt: float | None) -> float:
-    """The environment's ``dt``, or the declared one where it has none (they must agree)."""
+def _action_repeat(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(
+            f"system.params.action_repeat: expected a whole number of environment steps "
+            f"(1 or more), got {value!r}"
+        )
+    return value
+
+
+def _sampling_time(name: str, env: Any, dt: float | None, repeat: int = 1) -> float:
+    """The environment's ``dt`` times ``repeat``, or the declared one where the environment
+    has none (they must agree)."""
     env_dt = getattr(env.unwrapped, "dt", None)
     if env_dt is None and dt is None:
         raise ValueError(f"environment {name}: has no dt; declare the sampling time")
-    if env_dt is not None and dt is not None and not math.isclose(dt, env_dt, rel_tol=1e-9):
+    if env_dt is None:
+        return float(dt)
+    period = env_dt * repeat
+    if dt is not None and not math.isclose(dt, period, rel_tol=1e-9):
+        steps = f"{repeat} steps of {env_dt} s" if repeat > 1 else f"{env_dt} s"
         raise ValueError(
-            f"environment {name}: declared dt = {dt} s but the environment steps "
-            f"{env_dt} s; set system.dt = {env_dt}"
+            f"environment {name}: declared dt = {dt} s but a control step is {steps}; "
+            f"set system.dt = {period}"
         )
-    return float(env_dt if env_dt is not None else dt)
+    return float(period)
 
 
 def _declared_setter(mode: str, env: Any, name: str, n: int) -> StateSetter:
