@@ -133,8 +133,8 @@ def _check_system_params(cfg: ExperimentConfig) -> None:
     try:  # the dataclass's own checks, before any run directory exists
         cls(**cfg.system.params)
     except ValueError as e:
-        msg = str(e)
-        raise ConfigError(msg if msg.startswith("system.params") else f"system.params: {msg}")
+        msg = str(e) if str(e).startswith("system.params") else f"system.params: {e}"
+        raise ConfigError(msg) from None
 
 
 def from_dict(data: dict[str, Any]) -> ExperimentConfig:
