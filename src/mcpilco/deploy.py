@@ -196,7 +196,8 @@ class DeployedPolicy:
         # A huge finite state overflows ||z||^2 to inf and the expansion to inf - inf = nan;
         # the exact value there is a vanishing basis function.
         phi = np.exp(np.where(np.isnan(expo), -np.inf, expo))
-        return self.u_max * np.tanh((phi @ self.weights) / self.u_max)
+        with np.errstate(over="ignore"):  # a tiny u_max: tanh(+-inf) = +-1, exact
+            return self.u_max * np.tanh((phi @ self.weights) / self.u_max)
 
     def to_dict(self) -> dict[str, Any]:
         """Metadata plus the parameter arrays (numpy)."""
