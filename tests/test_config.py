@@ -77,3 +77,13 @@ def test_every_preset_loads_and_is_documented():
         assert f"`{name}`" in readme, name
     assert config.load("cartpole-two-starts").initial.kind == "mixture"
     assert config.load("cartpole-delta").model.kind == "delta"
+
+
+def test_params_merge_while_the_part_keeps_its_name():
+    mc = config.load("gym-mountain-car", {"system": {"params": {"action_repeat": 2}}})
+    assert mc.system.params["env_id"] == "MountainCarContinuous-v0"  # kept
+    assert mc.system.params["action_repeat"] == 2
+    cp = config.load("cartpole", {"cost": {"params": {"l_theta": 2.0}}})
+    assert cp.cost.params == {"l_theta": 2.0, "l_p": 1.0}
+    other = {"name": "saturating", "params": {"target": [0.0] * 4, "lengthscales": [1.0] * 4}}
+    assert config.load("cartpole", {"cost": other}).cost.params == other["params"]  # replaced

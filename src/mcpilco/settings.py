@@ -664,11 +664,14 @@ def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    """``base`` with the fields of ``over`` set, table by table (``params`` tables replaced
-    whole)."""
+    """``base`` with the fields of ``over`` set, table by table. A ``params`` table is merged
+    key by key while its table keeps its ``name`` (``--set system.params.action_repeat=5``
+    keeps the preset's ``env_id``) and replaced whole where ``over`` names another part (the
+    parameters of one cost or system mean nothing to another)."""
     out = dict(base)
+    renamed = "name" in over and over["name"] != base.get("name")
     for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict) and k != "params":
+        if isinstance(v, dict) and isinstance(out.get(k), dict) and not (k == "params" and renamed):
             out[k] = merge(out[k], v)
         else:
             out[k] = v
