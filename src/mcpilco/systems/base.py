@@ -358,10 +358,10 @@ class ODEPlant(ODESystem):
         x0_std: float | np.ndarray | None = None,
         substeps: int | None = None,
     ) -> None:
-        given = {"dt": dt, "u_max": u_max, "noise_std": noise_std, "x0_mean": x0_mean}
-        given.update(x0_std=x0_std, substeps=substeps)
+        names = ("dt", "u_max", "noise_std", "x0_mean", "x0_std", "substeps")
+        given = (dt, u_max, noise_std, x0_mean, x0_std, substeps)
         d = self.plant_defaults
-        settings = {k: getattr(d, k) if v is None else v for k, v in given.items()}
+        settings = {k: getattr(d, k) if v is None else v for k, v in zip(names, given, strict=True)}
         super().__init__(
             spec=self.plant_spec,
             dynamics=self.plant_dynamics,
