@@ -25,8 +25,9 @@ the system's success criterion is applied to each particle's trajectory. When at
 fraction of them succeed, optimisation stops (``stop_reason`` "solved"); the policy checked is
 the one returned (``restore_best`` does not replace it). Every check's predicted fraction is
 recorded (``OptimResult.solved_checks``). On the reference cart-pole most steps of the paper's
-schedule are spent after the policy already swings up in the model, and in 18 of the 25 trials
-after a first success the starting policy passed the check already (see docs/performance.md).
+schedule are spent after the policy already swings up in the model, and in 23 of the 32 trials
+after a first success of a 20-seed sweep the starting policy passed the check already (see
+docs/performance.md).
 
 A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries``
 times) and, when that does not help, by re-initialising the policy and Adam. Both are counted
@@ -234,8 +235,13 @@ def optimize_policy(
         rollout_fn = functools.partial(rollout, kernel=cfg.kernel)
     search = _AdamSearch(policy, cfg, generator)
     if cfg.solved_stop > 0:
+        if success is None:
+            raise ValueError(
+                "optim.solved_stop: stopping when the model predicts success needs a success "
+                "criterion (the config's 'success' is 'none')"
+            )
         search.watch_success(
-            None if success is None else functools.partial(
+            functools.partial(
                 predicted_success, model, policy, initial, horizon, cfg.particles_saved,
                 rollout_fn=rollout_fn, success=success,
             )
@@ -320,15 +326,9 @@ class _AdamSearch:
         self.policy.eval()
         return res
 
-    def watch_success(self, predicted: Callable[[int], float] | None) -> None:
+    def watch_success(self, predicted: Callable[[int], float]) -> None:
         """Turn on the check of ``optim.solved_stop``: ``predicted(seed)`` is the fraction of
-        the particles of ``seed`` the model predicts to succeed (None: no success criterion,
-        a ValueError)."""
-        if predicted is None:
-            raise ValueError(
-                "optim.solved_stop: stopping when the model predicts success needs a success "
-                "criterion (the config's 'success' is 'none')"
-            )
+        the particles of ``seed`` the model predicts to succeed."""
         self.predicted = predicted
         # Drawn only when the check is on, so that the paper's schedule sees the same numbers.
         p0 = next(self.policy.parameters())
