@@ -235,17 +235,9 @@ def optimize_policy(
         rollout_fn = functools.partial(rollout, kernel=cfg.kernel)
     search = _AdamSearch(policy, cfg, generator)
     if cfg.solved_stop > 0:
-        if success is None:
-            raise ValueError(
-                "optim.solved_stop: stopping when the model predicts success needs a success "
-                "criterion (the config's 'success' is 'none')"
-            )
         search.watch_success(
-            functools.partial(
-                predicted_success, model, policy, initial, horizon, cfg.particles_saved,
-                rollout_fn=rollout_fn, success=success,
-            )
-        )  # fmt: skip
+            _success_check(model, policy, initial, horizon, cfg, rollout_fn, success)
+        )
     if resume is not None:
         t0 -= search.load(resume)
     if particle_cost is None:
@@ -255,6 +247,28 @@ def optimize_policy(
     res = search.run(particle_cost, max_steps, callback, checkpoint, checkpoint_every_s, t0)
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def _success_check(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    initial: InitialDistribution,
+    horizon: int,
+    cfg: OptimConfig,
+    rollout_fn: RolloutFn,
+    success: SuccessFn | None,
+) -> Callable[[int], float]:
+    """``seed -> fraction`` of :func:`predicted_success` for ``optim.solved_stop``, which
+    needs a success criterion (a ValueError without one)."""
+    if success is None:
+        raise ValueError(
+            "optim.solved_stop: stopping when the model predicts success needs a success "
+            "criterion (the config's 'success' is 'none')"
+        )
+    return functools.partial(
+        predicted_success, model, policy, initial, horizon, cfg.particles_saved,
+        rollout_fn=rollout_fn, success=success,
+    )  # fmt: skip
 
 
 def _rollout_cost(

@@ -52,7 +52,7 @@ from mcpilco.runs import (
 )
 from mcpilco.settings import ExperimentConfig, trial_optim
 from mcpilco.systems import success_fn, system_from_config
-from mcpilco.systems.base import System, Trajectory
+from mcpilco.systems.base import Controller, System, Trajectory
 
 log = logging.getLogger(__name__)
 
@@ -235,10 +235,6 @@ class MonteCarloAdam:
         }
         before = 0.0 if resume is None else float(resume["seconds"])  # up to the checkpoint
         return PolicySearch(res.trace, row, seconds_before=before)
-
-
-Controller = Callable[[np.ndarray | None, int], np.ndarray]
-"""An exploration controller ``act(x, t) -> u``."""
 
 
 class Task(Protocol):

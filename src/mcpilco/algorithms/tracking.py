@@ -20,10 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from mcpilco.algorithms.mcpilco import MCPILCO, ConfiguredTask, Controller
+from mcpilco.algorithms.mcpilco import MCPILCO, ConfiguredTask
 from mcpilco.costs import Cost, cost_from_config
 from mcpilco.errors import ConfigError
 from mcpilco.policies.tracking import TrackingPolicy
+from mcpilco.systems.base import Controller
 
 log = logging.getLogger(__name__)
 
