@@ -27,11 +27,14 @@ def _plt():
     return plt
 
 
-def _save(fig, path: Path, dpi: int) -> None:
-    """PNG written atomically: a run killed while drawing leaves no half-written figure."""
+def _save(plt, fig, path: Path, dpi: int) -> None:
+    """Lay ``fig`` out, write it as a PNG atomically (a run killed while drawing leaves no
+    half-written figure) and close it."""
+    fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
     atomic_write_bytes(path, buf.getvalue())
+    plt.close(fig)
 
 
 def _spec_names(run: RunDir) -> list[str]:
@@ -60,9 +63,7 @@ def _save_cost_per_trial(plt, real: list[dict], path: Path) -> None:
     ax.set_ylabel("cumulative cost")
     ax.set_title("real cost per trial (star: success)")
     ax.set_xticks(trials)
-    fig.tight_layout()
-    _save(fig, path, dpi=100)
-    plt.close(fig)
+    _save(plt, fig, path, dpi=100)
 
 
 def _save_optim_trace(plt, run: RunDir, traced: list[int], path: Path) -> None:
@@ -74,9 +75,7 @@ def _save_optim_trace(plt, run: RunDir, traced: list[int], path: Path) -> None:
     ax.set_xlabel("optimisation step")
     ax.set_ylabel("predicted cost J")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    _save(fig, path, dpi=100)
-    plt.close(fig)
+    _save(plt, fig, path, dpi=100)
 
 
 def _save_particles(plt, run: RunDir, k: int, executed: bool, names: list[str], path: Path) -> None:
@@ -97,9 +96,7 @@ def _save_particles(plt, run: RunDir, k: int, executed: bool, names: list[str], 
         ax.set_ylabel(names[i] if i < len(names) else f"x{i}")
     axes[0].set_title(f"trial {k}: predicted particles (blue) and real trajectory (red)")
     axes[-1].set_xlabel("time step")
-    fig.tight_layout()
-    _save(fig, path, dpi=90)
-    plt.close(fig)
+    _save(plt, fig, path, dpi=90)
 
 
 def save_run_figures(run_dir: Path) -> list[Path]:
