@@ -5,7 +5,7 @@ import pytest
 
 from mcpilco import config
 from mcpilco.algorithms.mcpilco import MCPILCO
-from mcpilco.cli import _clock, main, status_lines
+from mcpilco.cli import _clock, _sweep_line, main, status_lines
 from mcpilco.experiments import sweep as sweep_mod
 from mcpilco.experiments.status import PROC_LOCKS, lock_holder, run_status, statuses
 from mcpilco.runs import RunDir, read_jsonl
@@ -84,9 +84,11 @@ def test_cli_table_and_json(sweep_dir, capsys):
     took = run_status(sweep_dir / "seed_000").seconds  # the one done run
     # what the two others lack of the median, in time of one worker
     rest = sum(max(took - run_status(sweep_dir / s).seconds, 0) for s in ("seed_001", "seed_002"))
+    # tiny runs: a stopped one can take as long as the done one, and then no estimate is shown
+    estimate = f", so the rest needs about {_clock(rest)} of one worker" if rest > 0 else ""
     assert lines[-1].endswith(
-        f"0 running, 1 stopped, 1 failed or unfinished; a done run took {_clock(took)} (median), "
-        f"so the rest needs about {_clock(rest)} of one worker"
+        f"0 running, 1 stopped, 1 failed or unfinished; a done run took {_clock(took)} (median)"
+        + estimate
     )
     assert main(["status", str(sweep_dir), "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
@@ -125,3 +127,20 @@ def test_progress_of_a_running_phase(tmp_path, monkeypatch):
     assert done.state == "done" and done.progress is None
     assert not (run.path / ".progress.json").exists()  # removed when the run finished
     assert ".progress.json" not in RunDir.open(run.path).checksums()
+
+
+def test_sweep_line_estimates_the_rest_from_the_median_done_run(sweep_dir):
+    import dataclasses
+
+    done, stopped, failed = statuses(sweep_dir)
+    sts = [
+        dataclasses.replace(done, seconds=600.0),
+        dataclasses.replace(stopped, seconds=100.0),
+        dataclasses.replace(failed, seconds=700.0),  # past the median: lacks nothing
+    ]
+    line = _sweep_line(sweep_dir, sts)
+    assert line.endswith(
+        "a done run took 0:10:00 (median), so the rest needs about 0:08:20 of one worker"
+    )
+    sts[1] = dataclasses.replace(stopped, seconds=650.0)
+    assert _sweep_line(sweep_dir, sts).endswith("a done run took 0:10:00 (median)")
