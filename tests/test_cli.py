@@ -60,6 +60,18 @@ def test_model_phase_line_says_how_many_points_the_fit_used():
     assert _phase_line({**row, "kept_points": [60, 60]}) == full.replace("[216, 231]", "[60, 60]")
 
 
+def test_policy_phase_line_when_the_starting_policy_already_passes_the_solved_check():
+    # optim.solved_stop: no step taken, so no step's cost; the CLI crashed on this row
+    row = {"trial": 4, "phase": "policy", "seconds": 0.02, "steps": 0, "cost": None}
+    row |= {"stop_reason": "solved", "predicted_cost": 15.8048, "predicted_success": 1.0}
+    want = "trial 4 policy: 0.0 s, 0 steps (solved), predicted cost 15.80"
+    assert _phase_line(row) == want
+    assert _phase_line({**row, "predicted_cost": None}) == want.replace("15.80", "-")
+    assert _phase_line({**row, "steps": 7, "cost": 9.0}).endswith(
+        "7 steps (solved), predicted cost 9.00"
+    )
+
+
 # Eval without a success criterion.
 def test_eval_without_success_criterion_reports_none(tmp_path, capsys):
     cfg = tiny_config("pendulum", success="none")

@@ -161,7 +161,11 @@ def _phase_line(r: dict[str, Any]) -> str:
         if r.get("fit_points", r["transitions"]) < r["transitions"]:
             parts.append(f"fitted on {r['fit_points']}")
     elif r["phase"] == "policy":
-        parts.append(f"{r['steps']} steps ({r['stop_reason']}), predicted cost {r['cost']:.2f}")
+        # no step taken (the starting policy passed the solved check): no step's cost; the
+        # saved particles' estimate stands in for it
+        cost = r["cost"] if r.get("cost") is not None else r.get("predicted_cost")
+        shown = "-" if cost is None else f"{cost:.2f}"
+        parts.append(f"{r['steps']} steps ({r['stop_reason']}), predicted cost {shown}")
     return ", ".join(parts)
 
 
