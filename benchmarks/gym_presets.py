@@ -6,7 +6,8 @@
 Sweeps each preset (``gym-pendulum``, ``gym-mountain-car``, ``gym-inverted-pendulum``,
 ``gym-reacher``) over the seeds, one sweep directory per preset under ``--runs`` (default
 ``/tmp/gym_presets``; interrupted sweeps resume), and writes ``--out`` (default
-``benchmarks/results/gym_presets.json``): per preset the seeds, the success rate of the last
+``benchmarks/results/gym_presets.json``; the rows of presets not run are kept): per preset
+the seeds, the success rate of the last
 trial over them, the first successful trial of each seed (None: never) and each seed's wall time,
 plus a markdown table on stdout in the layout of the docs table. ``--quick`` shrinks every
 setting to check the script works (its numbers mean nothing). ``--seed-list`` runs the seeds
@@ -67,12 +68,12 @@ def main() -> None:
                 "first_success": [r.solved_by for r in res],
                 "trials": max(len(r.cost) - 1 for r in res),
                 "seconds": [r.seconds for r in res],
+                "machine": machine(),
+                "commit": commit(),
             }
         )
-    out = {"machine": machine(), "commit": commit(), "quick": args.quick, "presets": rows}
     if not args.quick:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(args.out, (json.dumps(out, indent=1) + "\n").encode())
+        _write(args.out, rows)
     print("| preset | success rate | first successful trial per seed | trials | wall time |")
     print("|---|---|---|---|---|")
     for r in rows:
@@ -82,6 +83,20 @@ def main() -> None:
             f"| `{r['preset']}` | {r['success_rate']:.0%} of {r['seeds']} | {first} | "
             f"{r['trials']} | median {minutes:.1f} min per seed |"
         )
+
+
+def _write(path: Path, rows: list[dict]) -> None:
+    """Replace the rows of the presets just run in ``path``, keep the others (each row holds the
+    machine and commit it was measured on)."""
+    out = json.loads(path.read_text()) if path.exists() else {}
+    ran = {r["preset"] for r in rows}
+    fill = {k: out[k] for k in ("machine", "commit") if k in out}  # a file of one commit
+    kept = [{**fill, **r} for r in out.get("presets", []) if r["preset"] not in ran]
+    order = {p: i for i, p in enumerate(PRESETS)}
+    out = {k: v for k, v in out.items() if k not in ("machine", "commit", "quick")}
+    out["presets"] = sorted(kept + rows, key=lambda r: order.get(r["preset"], len(order)))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, (json.dumps(out, indent=1) + "\n").encode())
 
 
 if __name__ == "__main__":
