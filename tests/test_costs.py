@@ -171,6 +171,7 @@ def test_registry_and_errors():
         "furuta",
         "trajectory",
         "state",
+        "planar-tip",
     }
     x = torch.randn(4, 3, 4, generator=_gen(2), dtype=torch.float64)
     torch.testing.assert_close(make_cost("cartpole", l_theta=2.0)(x), cartpole_cost(x, l_theta=2.0))

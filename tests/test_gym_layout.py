@@ -91,6 +91,25 @@ def test_layout_errors_name_the_entry(obs, velocities, match):
         ObservationLayout.parse(obs, velocities=velocities)
 
 
+def test_ignored_observation_components_are_not_in_the_state():
+    obs = ["cos(q)", "sin(q)", "dq", "e"]
+    lay = ObservationLayout.parse(obs, velocities={"q": "dq"}, ignore=["e"])
+    assert lay.spec.names == ("q", "dq") and lay.spec.velocities == (1,)
+    x = lay.to_state(np.array([0.0, 1.0, 0.5, 7.0]))
+    assert x.tolist() == pytest.approx([math.pi / 2, 0.5])
+    back = lay.to_observation(x)  # the state does not determine an ignored component
+    assert back[:3] == pytest.approx([0.0, 1.0, 0.5]) and np.isnan(back[3])
+    for ignore, match in [
+        (["q"], r"ignore\[0\]: 'q' is not a plain name"),  # a cos/sin pair
+        (["f"], r"ignore\[0\]: 'f' is not a plain name"),
+        (["dq"], r"ignore\[0\]: 'dq' is an angle or velocity"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            ObservationLayout.parse(obs, velocities={"q": "dq"}, ignore=ignore)
+    with pytest.raises(ConfigError, match=r"^system.layout: angles, velocities and ignore need"):
+        config.from_dict(_gym({"system": {"layout": {"ignore": ["e"]}}}))
+
+
 def _gym(extra: dict) -> dict:
     base = {
         "system": {"name": "gym", "dt": 0.05, "u_max": 2.0, "params": {"env_id": "Pendulum-v1"}},
@@ -159,6 +178,56 @@ def test_state_success_window_and_angles():
     assert not state_success(x, 0.05, window=0.0, **{**kw, "tolerances": {"dtheta": 0.5}})
     with pytest.raises(ValueError, match="need 61"):
         state_success(x, 0.05, window=3.0, **kw)
+
+
+ARM_SPEC = StateSpec(("q1", "q2", "tx", "ty", "dq1", "dq2"), angles=(0, 1))
+ARM = {"joints": ["q1", "q2"], "lengths": [0.1, 0.11], "target": ["tx", "ty"]}
+
+
+def test_planar_tip_cost_and_success():
+    cost = make_cost("planar-tip", **ARM, width=0.1, spec=ARM_SPEC)
+    x = torch.tensor([[0.0, math.pi / 2, 0.1, 0.11, 0, 0], [0.0, 0.0, 0.0, 0.0, 0, 0]])
+    c = cost(x.double())
+    assert c[0].item() == pytest.approx(0.0, abs=1e-12)  # tip at (0.1, 0.11)
+    assert c[1].item() == pytest.approx(1 - math.exp(-(0.21**2) / 0.01))  # tip at (0.21, 0)
+    fixed = make_cost("planar-tip", **{**ARM, "target": [0.21, 0.0]}, spec=ARM_SPEC)
+    assert fixed(x.double())[1].item() == pytest.approx(0.0, abs=1e-12)
+    on = np.tile([0.0, math.pi / 2, 0.1, 0.11, 0.0, 0.0], (15, 1))  # the window: 11
+    ok = success_fn("planar-tip", None, {**ARM, "tolerance": 0.02, "window": 0.2}, ARM_SPEC)
+    assert ok(on, 0.02)
+    on[0, 1] += 0.3  # off the target before the window: still a success
+    assert ok(on, 0.02)
+    on[-1, 1] += 0.3
+    assert not ok(on, 0.02)
+    for params, match in [
+        ({**ARM, "lengths": [0.1]}, r"^cost.params.lengths: expected 2 link lengths"),
+        ({**ARM, "joints": ["q3"]}, r"^cost.params.joints\[0\]: 'q3' is not a state component"),
+        ({**ARM, "target": ["tx"]}, r"^cost.params.target: expected \[x, y\]"),
+        ({**ARM, "width": 0}, r"^cost.params.width: expected a number > 0"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            cost_from_config("planar-tip", params, ARM_SPEC)
+    with pytest.raises(ValueError, match=r"^success_params.tolerance: must be > 0"):
+        success_fn("planar-tip", None, {**ARM, "tolerance": 0.0}, ARM_SPEC)
+    with pytest.raises(ValueError, match=r"^success_params.joints: expected a list"):
+        success_fn("planar-tip", None, {}, ARM_SPEC)
+
+
+def test_planar_tip_is_the_reacher_fingertip():
+    gym = pytest.importorskip("gymnasium")
+    pytest.importorskip("mujoco")
+    from mcpilco.kinematics import PlanarArm
+
+    lay = ObservationLayout.parse(config.load("gym-reacher").system.layout.observation)
+    arm = PlanarArm.parse(lay.spec, ["q1", "q2"], [0.1, 0.11], ["tx", "ty"])
+    env = gym.make("Reacher-v5")
+    obs, _ = env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        obs, *_ = env.step(rng.uniform(-1, 1, 2))
+        x = torch.from_numpy(lay.to_state(obs))
+        offset = (arm.tip(x) - arm.target(x)).numpy()
+        assert offset == pytest.approx(obs[8:10], abs=1e-5)  # the observed fingertip - target
 
 
 def test_declared_input_term_enters_the_real_cost(tmp_path, capsys):
@@ -327,7 +396,7 @@ def test_gym_preset_validates_and_runs_one_short_trial(preset, tmp_path):
     steps = f"episode_steps={GYM_PRESETS[preset]}"
     assert main(["run", preset, "--out", str(run), "-q", *TINY_SET, "--set", steps]) == 0
     cfg = config.load(run / "config.toml")
-    assert cfg.system.name == "gym" and cfg.success == "state"
+    assert cfg.system.name == "gym" and cfg.success in ("state", "planar-tip")
     assert len(cfg.initial.mean) == len(cfg.initial.std) > 0  # declared or estimated
     rows = [r for r in (run / "metrics.jsonl").read_text().splitlines() if '"execute"' in r]
     assert len(rows) == 1 and ('"success": false' in rows[0] or '"success": true' in rows[0])
@@ -356,7 +425,7 @@ def test_unsettable_environment_refused_before_the_run_directory(tmp_path):
     assert main(["run", "--config", str(toml), "--out", str(run), "-q"]) == 2
     assert not run.exists()
     toml.write_text('extends = "gym-reacher"\n[model]\nkind = "speed"\n')
-    with pytest.raises(ConfigError, match=r"^model.kind: 'speed' .*\['tx', 'ty', 'ex', 'ey'\]"):
+    with pytest.raises(ConfigError, match=r"^model.kind: 'speed' .*\['tx', 'ty'\] of"):
         from mcpilco.layout import prepare
 
         prepare(config.load(toml))

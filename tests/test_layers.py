@@ -90,7 +90,7 @@ def test_the_cycle_finder_finds_one():
 # The layers of docs/architecture.md, bottom to top (a package name covers its modules).
 LAYERS = [
     ["errors"],
-    ["settings", "references", "spec", "numerics", "faults"],
+    ["settings", "references", "spec", "numerics", "faults", "kinematics"],
     ["runs", "recovery"],
     ["gp"],
     "models policies systems costs distributions measurement layout".split(),

@@ -24,6 +24,7 @@ from collections.abc import Callable, Sequence
 
 import torch
 
+from mcpilco.kinematics import PlanarArm
 from mcpilco.spec import StateSpec
 
 Cost = Callable[..., torch.Tensor]
@@ -250,6 +251,43 @@ def state_cost(
     return c + input_weight * _input_term(u, input_widths, input_penalty)
 
 
+def planar_tip_cost(
+    x: torch.Tensor,
+    joints: Sequence[str] = (),
+    lengths: Sequence[float] = (),
+    target: Sequence[str | float] = (0.0, 0.0),
+    width: float = 0.1,
+    input_weight: float = 0.0,
+    input_widths: float | Sequence[float] = 1.0,
+    input_penalty: str = "quadratic",
+    spec: StateSpec | None = None,
+    u: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Saturating distance of a planar arm's tip to a target (``cost.name = "planar-tip"``).
+
+    ``c(x) = 1 - exp(-|tip(x) - target(x)|^2 / width^2)``, the tip from the joint angles named
+    in ``joints`` (base first, each relative to the link before) and the link ``lengths``, the
+    target ``[x, y]`` two state component names or two numbers (see
+    :mod:`mcpilco.kinematics`); the input term as in :func:`state_cost`.
+    """
+    arm = _planar_arm(spec, joints, lengths, target, width)
+    c = -torch.expm1(-arm.squared_distance(x) / (width * width))
+    if not input_weight:
+        return c
+    if u is None:
+        raise ValueError("cost.params.input_weight: the input term needs the inputs (u)")
+    return c + input_weight * _input_term(u, input_widths, input_penalty)
+
+
+def _planar_arm(
+    spec: StateSpec | None, joints: object, lengths: object, target: object, width: object
+) -> PlanarArm:
+    """The arm of :func:`planar_tip_cost`; ``ValueError`` names the parameter."""
+    if isinstance(width, bool) or not isinstance(width, int | float) or not 0 < width < math.inf:
+        raise ValueError(f"cost.params.width: expected a number > 0, got {width!r}")
+    return PlanarArm.parse(spec, joints, lengths, target, "cost.params")
+
+
 def _input_term(u: torch.Tensor, widths: float | Sequence[float], penalty: str) -> torch.Tensor:
     """``q(u) [...]`` of :func:`state_cost` for inputs ``u [..., du]``."""
     w = _vector(widths, u)
@@ -328,6 +366,7 @@ COSTS: dict[str, Callable[..., torch.Tensor]] = {
     "furuta": furuta_cost,
     "trajectory": trajectory_cost,
     "state": state_cost,
+    "planar-tip": planar_tip_cost,
 }
 """Name -> cost function ``f(x, **params)``."""
 
@@ -356,6 +395,11 @@ def make_cost(name: str, **params: object) -> Cost:
         raise ValueError(f"cost {name!r}: missing required parameter(s) {', '.join(missing)}")
     if "angles" in params:
         params["angles"] = tuple(int(i) for i in params["angles"])  # type: ignore[union-attr]
+    if fn is planar_tip_cost:
+        b = sig.bind_partial(None, **params)
+        b.apply_defaults()
+        a = b.arguments
+        _planar_arm(a["spec"], a["joints"], a["lengths"], a["target"], a["width"])
     if fn is state_cost:
         _state_terms(
             params.get("target"),  # type: ignore[arg-type]
@@ -363,6 +407,7 @@ def make_cost(name: str, **params: object) -> Cost:
             params.get("angle_distance", "circle"),  # type: ignore[arg-type]
             params.get("spec"),  # type: ignore[arg-type]
         )
+    if fn in (state_cost, planar_tip_cost):
         _input_params(
             params.get("input_weight", 0.0),
             params.get("input_widths", 1.0),

@@ -64,11 +64,11 @@ def check_config(cfg: ExperimentConfig) -> None:
         from mcpilco.systems.gym import ObservationLayout
 
         try:
-            ObservationLayout.parse(lay.observation, lay.angles, lay.velocities)
+            ObservationLayout.parse(lay.observation, lay.angles, lay.velocities, lay.ignore)
         except ValueError as e:
             raise ConfigError(f"system.layout.{e}") from None
-    elif lay.angles or lay.velocities:
-        raise ConfigError("system.layout: angles and velocities need observation as well")
+    elif lay.angles or lay.velocities or lay.ignore:
+        raise ConfigError("system.layout: angles, velocities and ignore need observation as well")
     if cfg.success_params and cfg.success in ("none",):
         raise ConfigError("success_params: success = 'none' takes no parameters")
 
@@ -148,7 +148,7 @@ def _check_components(cfg: ExperimentConfig, system: Any) -> None:
     try:
         if cfg.algorithm != "mcpilco-tracking":  # its cost gets the system's reference later
             cost = cost_from_config(cfg.cost.name, cfg.cost.params, spec)
-            if cfg.cost.name == "state":  # the input term's widths against the input size
+            if cfg.cost.name in ("state", "planar-tip"):  # input widths against the inputs
                 x = torch.zeros((2, 1, spec.dim), dtype=torch.float64)
                 trajectory_costs(cost, x, torch.zeros((1, 1, system.input_dim), dtype=x.dtype))
     except ValueError as e:

@@ -37,7 +37,9 @@ class LayoutConfig:
     ``sin(NAME)`` (both present: the pair becomes one angle ``NAME``, unwrapped along an
     episode). The state is the names in order of first appearance; empty: no declared layout.
     ``angles``: names of observation components that are raw angles. ``velocities``: position
-    name -> the name of its velocity. ``set_state``: how a state is put into the environment:
+    name -> the name of its velocity. ``ignore``: names of observation components left out of
+    the state (observed but not modelled; e.g. a distance the cost computes from the state's
+    angles). ``set_state``: how a state is put into the environment:
     ``auto`` (a known environment's setter, or MuJoCo ``set_state`` when the state is
     ``[qpos, qvel]``), ``qpos_qvel``, ``attribute`` (``env.unwrapped.state = x``) or ``reset``
     (a state cannot be set: every episode starts from ``reset()``). ``reset_samples``: how many
@@ -47,6 +49,7 @@ class LayoutConfig:
     observation: list[str] = field(default_factory=list)
     angles: list[str] = field(default_factory=list)
     velocities: dict[str, str] = field(default_factory=dict)
+    ignore: list[str] = field(default_factory=list)
     set_state: str = "auto"
     reset_samples: int = 100
 

@@ -41,7 +41,12 @@ from mcpilco.systems.cartpole import (
     cartpole_energy,
     cartpole_success,
 )
-from mcpilco.systems.criteria import check_state_success, state_success
+from mcpilco.systems.criteria import (
+    check_planar_tip_success,
+    check_state_success,
+    planar_tip_success,
+    state_success,
+)
 from mcpilco.systems.furuta import (
     FURUTA_SPEC,
     Furuta,
@@ -95,7 +100,10 @@ SUCCESS = {
 SYSTEMS.update({"mujoco_cartpole": MujocoCartPole, "ur5": UR5Arm, "gym": GymEnvSystem})
 SYSTEM_PARAMS.update({"mujoco_cartpole": MujocoCartPoleParams, "ur5": UR5Params, "gym": GymParams})
 SUCCESS["mujoco_cartpole"] = cartpole_success
-SUCCESS["state"] = state_success  # declared in the config by success_params (spec bound)
+# declared in the config by success_params (spec bound), their parameters checked when bound
+SUCCESS["state"] = state_success
+SUCCESS["planar-tip"] = planar_tip_success
+_CHECKS = {state_success: check_state_success, planar_tip_success: check_planar_tip_success}
 
 
 def make_system(name: str, **kwargs: Any) -> System:
@@ -181,15 +189,16 @@ def success_fn(
             criterion's ``half_width`` follows ``system.params.half_width``).
         success_params: The config's ``[success_params]``, keyword arguments of the
             criterion (they win over ``params``); ``name`` may be ``"state"``
-            (:func:`~mcpilco.systems.criteria.state_success`) or ``"module:function"``.
+            (:func:`~mcpilco.systems.criteria.state_success`), ``"planar-tip"``
+            (:func:`~mcpilco.systems.criteria.planar_tip_success`) or ``"module:function"``.
         spec: The state description, bound to a criterion with a ``spec`` parameter.
     """
     if name == "none":
         return None
-    if name == "state" or ":" in name or success_params:
+    if SUCCESS.get(name) in _CHECKS or ":" in name or success_params:
         from mcpilco.references import resolve
 
-        fn = state_success if name == "state" else SUCCESS.get(name)
+        fn = SUCCESS.get(name)
         if fn is None and ":" in name:
             fn = resolve("success", name)
         if fn is None:
@@ -208,8 +217,8 @@ def success_fn(
             inspect.signature(fn).bind(None, 0.0, **kw)
         except TypeError as e:
             raise ValueError(f"success_params: {e}") from None
-        if fn is state_success:
-            check_state_success(spec, **{k: v for k, v in kw.items() if k != "spec"})
+        if fn in _CHECKS:
+            _CHECKS[fn](spec, **{k: v for k, v in kw.items() if k != "spec"})
         return functools.partial(fn, **kw)
     try:
         fn = SUCCESS[name]

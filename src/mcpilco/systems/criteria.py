@@ -94,3 +94,53 @@ def state_success(
         if not np.all(np.abs(d) < tol):
             return False
     return True
+
+
+def planar_tip_success(
+    true_states: np.ndarray,
+    dt: float,
+    joints: Any = (),
+    lengths: Any = (),
+    target: Any = (0.0, 0.0),
+    tolerance: float = 0.02,
+    window: float = 1.0,
+    spec: Any = None,
+) -> bool:
+    """Whether a planar arm's tip is within ``tolerance`` of the target at every sample of the
+    last ``window`` seconds (``success = "planar-tip"``; ``joints``, ``lengths`` and ``target``
+    as in :mod:`mcpilco.kinematics`).
+
+    Raises:
+        ValueError: when the trajectory is shorter than the window, or for bad parameters.
+    """
+    import torch
+
+    arm = check_planar_tip_success(spec, joints, lengths, target, tolerance, window)
+    x = np.asarray(true_states, dtype=np.float64)
+    n = round(window / dt) + 1
+    if x.ndim != 2 or x.shape[1] != spec.dim or n > x.shape[0]:
+        raise ValueError(
+            f"planar_tip_success: true_states must be [T+1 >= {n}, {spec.dim}], got {x.shape}"
+        )
+    return bool(np.all(arm.distance(torch.from_numpy(x[-n:])).numpy() < tolerance))
+
+
+def check_planar_tip_success(
+    spec: Any,
+    joints: Any = (),
+    lengths: Any = (),
+    target: Any = (0.0, 0.0),
+    tolerance: Any = 0.02,
+    window: Any = 1.0,
+) -> Any:
+    """The :class:`~mcpilco.kinematics.PlanarArm` of ``success = "planar-tip"``; refuses bad
+    ``[success_params]`` with a message naming the field."""
+    from mcpilco.kinematics import PlanarArm
+
+    arm = PlanarArm.parse(spec, joints, lengths, target, "success_params")
+    for field, v in (("tolerance", tolerance), ("window", window)):
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < math.inf:
+            raise ValueError(f"success_params.{field}: expected a number >= 0, got {v!r}")
+    if not tolerance > 0:
+        raise ValueError(f"success_params.tolerance: must be > 0, got {tolerance!r}")
+    return arm

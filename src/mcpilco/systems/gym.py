@@ -117,9 +117,11 @@ class ObservationLayout:
         observation: list[str] | tuple[str, ...],
         angles: list[str] | tuple[str, ...] = (),
         velocities: dict[str, str] | None = None,
+        ignore: list[str] | tuple[str, ...] = (),
     ) -> ObservationLayout:
         """Build a layout; ``ValueError`` names the field (``observation``, ``angles``,
-        ``velocities``) and the offending entry."""
+        ``velocities``, ``ignore``) and the offending entry. Names in ``ignore`` are observed
+        but left out of the state (a quantity the cost computes from the state instead)."""
         velocities = dict(velocities or {})
         names: list[str] = []
         pairs: dict[str, dict[str, int]] = {}
@@ -147,19 +149,7 @@ class ObservationLayout:
                     f"observation: {have}({name}) needs {other}({name}) as well (a cos/sin pair "
                     "makes one angle)"
                 )
-        for a in angles:
-            if a not in names:
-                raise ValueError(f"angles: {a!r} is not a name of observation {list(names)}")
-        for q, v in velocities.items():
-            for what, n in (("position", q), ("velocity", v)):
-                if not isinstance(n, str) or n not in names:
-                    raise ValueError(
-                        f"velocities.{q}: {what} {n!r} is not a name of observation {list(names)}"
-                    )
-            if v in pairs or v in angles:
-                raise ValueError(f"velocities.{q}: {v!r} is an angle, not a velocity")
-        if len(set(velocities.values())) != len(velocities):
-            raise ValueError("velocities: two positions share one velocity")
+        names = _state_names(names, plain, {*pairs, *angles}, angles, velocities, ignore)
         idx = {n: k for k, n in enumerate(names)}
         spec = StateSpec(
             names=tuple(names),
@@ -192,14 +182,47 @@ class ObservationLayout:
         return x
 
     def to_observation(self, x: np.ndarray) -> np.ndarray:
-        """Observation ``[n]`` of a state (the inverse of :meth:`to_state`)."""
-        obs = np.empty(self.obs_dim)
+        """Observation ``[n]`` of a state (the inverse of :meth:`to_state`; NaN for the
+        ignored components, which the state does not determine)."""
+        obs = np.full(self.obs_dim, np.nan)
         for k, src in enumerate(self.sources):
             if len(src) == 1:
                 obs[src[0]] = x[k]
             else:
                 obs[src[0]], obs[src[1]] = math.cos(x[k]), math.sin(x[k])
         return obs
+
+
+def _state_names(
+    names: list[str],
+    plain: dict[str, int],
+    all_angles: set[str],
+    angles: list[str] | tuple[str, ...],
+    velocities: dict[str, str],
+    ignore: list[str] | tuple[str, ...],
+) -> list[str]:
+    """The state's names (the observation's without ``ignore``), with the declared angles,
+    velocities and ignored names checked against them (``ValueError`` names the field)."""
+    for i, n in enumerate(ignore):
+        if n not in plain:
+            raise ValueError(f"ignore[{i}]: {n!r} is not a plain name of observation {names}")
+        if n in angles or n in velocities or n in velocities.values():
+            raise ValueError(f"ignore[{i}]: {n!r} is an angle or velocity of the state")
+    names = [n for n in names if n not in ignore]
+    for a in angles:
+        if a not in names:
+            raise ValueError(f"angles: {a!r} is not a name of observation {names}")
+    for q, v in velocities.items():
+        for what, n in (("position", q), ("velocity", v)):
+            if not isinstance(n, str) or n not in names:
+                raise ValueError(
+                    f"velocities.{q}: {what} {n!r} is not a name of observation {names}"
+                )
+        if v in all_angles:
+            raise ValueError(f"velocities.{q}: {v!r} is an angle, not a velocity")
+    if len(set(velocities.values())) != len(velocities):
+        raise ValueError("velocities: two positions share one velocity")
+    return names
 
 
 def set_state_attribute(env: Any, x: np.ndarray) -> None:
@@ -433,7 +456,10 @@ class GymEnvSystem(GymSystem):
                 )
             try:
                 parsed = ObservationLayout.parse(
-                    layout["observation"], layout.get("angles", ()), layout.get("velocities")
+                    layout["observation"],
+                    layout.get("angles", ()),
+                    layout.get("velocities"),
+                    layout.get("ignore", ()),
                 )
             except ValueError as e:
                 raise ValueError(f"system.layout.{e}") from None
