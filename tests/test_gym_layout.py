@@ -414,6 +414,8 @@ def test_prepare_records_what_the_run_uses(tmp_path):
     assert -0.55 < mc.initial.mean[0] < -0.45 and 0.04 < mc.initial.std[0] < 0.08
     assert mc.initial.std[1] == 1e-6  # at rest at every reset
     assert prepare(mc).initial == mc.initial  # idempotent: a resumed run rebuilds the same
+    # the environment's start, whatever the run's seed: a sweep's seed 3 is `run --set seed=3`
+    assert prepare(config.load("gym-mountain-car", {"seed": 3})).initial == mc.initial
 
 
 def test_unsettable_environment_refused_before_the_run_directory(tmp_path):

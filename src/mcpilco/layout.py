@@ -176,7 +176,9 @@ def _as_run_uses(cfg: ExperimentConfig, system: Any) -> ExperimentConfig:
         log.info("system.u_max: %s recorded as %s, the bound applied", sc.u_max, bound)
     estimate = getattr(system, "estimate_initial", None)
     if estimate is not None and ic.kind == "gaussian" and not ic.mean:
-        mean, std = estimate(sc.layout.reset_samples, cfg.seed)
+        # seeded 0, not by the run's seed: the start distribution is the environment's, and
+        # seed k of a sweep (estimated once for all seeds) and `run --set seed=k` must agree
+        mean, std = estimate(sc.layout.reset_samples, 0)
         given = np.asarray(ic.std, dtype=float) if ic.std else None
         if given is not None and given.shape != std.shape:
             raise ConfigError(f"initial.std: has {given.size} entries, the state has {std.size}")
