@@ -243,12 +243,9 @@ def state_cost(
     if ang:
         diff = diff.clone()
         diff[..., ang] = wrap_angle(diff[..., ang])
-    c = _saturate(diff, _vector(wid, x))
-    if not input_weight:
-        return c
-    if u is None:
-        raise ValueError("cost.params.input_weight: the input term needs the inputs (u)")
-    return c + input_weight * _input_term(u, input_widths, input_penalty)
+    return _with_input(
+        _saturate(diff, _vector(wid, x)), u, input_weight, input_widths, input_penalty
+    )
 
 
 def planar_tip_cost(
@@ -272,11 +269,7 @@ def planar_tip_cost(
     """
     arm = _planar_arm(spec, joints, lengths, target, width)
     c = -torch.expm1(-arm.squared_distance(x) / (width * width))
-    if not input_weight:
-        return c
-    if u is None:
-        raise ValueError("cost.params.input_weight: the input term needs the inputs (u)")
-    return c + input_weight * _input_term(u, input_widths, input_penalty)
+    return _with_input(c, u, input_weight, input_widths, input_penalty)
 
 
 def _planar_arm(
@@ -286,6 +279,21 @@ def _planar_arm(
     if isinstance(width, bool) or not isinstance(width, int | float) or not 0 < width < math.inf:
         raise ValueError(f"cost.params.width: expected a number > 0, got {width!r}")
     return PlanarArm.parse(spec, joints, lengths, target, "cost.params")
+
+
+def _with_input(
+    c: torch.Tensor,
+    u: torch.Tensor | None,
+    weight: float,
+    widths: float | Sequence[float],
+    penalty: str,
+) -> torch.Tensor:
+    """``c + weight * q(u)`` (the input term of :func:`state_cost`), ``c`` when ``weight`` is 0."""
+    if not weight:
+        return c
+    if u is None:
+        raise ValueError("cost.params.input_weight: the input term needs the inputs (u)")
+    return c + weight * _input_term(u, widths, penalty)
 
 
 def _input_term(u: torch.Tensor, widths: float | Sequence[float], penalty: str) -> torch.Tensor:
