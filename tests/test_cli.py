@@ -1,4 +1,5 @@
 import json
+import re
 
 import pytest
 import torch
@@ -58,6 +59,21 @@ def test_model_phase_line_says_how_many_points_the_fit_used():
     sub = _phase_line({**row, "kept_points": [216, 231], "fit_points": 232})
     assert sub == full + ", fitted on 232"
     assert _phase_line({**row, "kept_points": [60, 60]}) == full.replace("[216, 231]", "[60, 60]")
+
+
+def test_run_prints_a_phase_that_took_no_step(tmp_path, capsys):
+    # a criterion every trajectory meets: the solved check passes on the starting policy
+    toml = tmp_path / "solved.toml"
+    toml.write_text(
+        'extends = "pendulum"\ntrials = 1\nepisode_steps = 10\nsuccess = "state"\n'
+        "[success_params]\ntolerances = { theta = 1e9 }\nwindow = 0.0\n"
+        "[model]\nfit_iterations = 8\n[policy]\nnum_basis = 4\n"
+        "[optim]\nparticles = 4\nmax_steps_first = 5\nmin_steps = 2\nn_s = 2\n"
+        "particles_saved = 2\nsolved_stop = 0.5\n"
+    )
+    assert main(["run", "--config", str(toml), "--out", str(tmp_path / "r")]) == 0
+    out = capsys.readouterr()
+    assert re.search(r"trial 1 policy: [\d.]+ s, 0 steps \(solved\), predicted cost \d", out.out)
 
 
 def test_policy_phase_line_when_the_starting_policy_already_passes_the_solved_check():
