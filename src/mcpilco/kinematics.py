@@ -101,8 +101,7 @@ class PlanarArm:
 
     def distance(self, x: torch.Tensor) -> torch.Tensor:
         """``[...]`` distances from tip to target."""
-        d = self.tip(x) - self.target(x)
-        return (d * d).sum(-1).sqrt()
+        return self.squared_distance(x).sqrt()
 
     def squared_distance(self, x: torch.Tensor) -> torch.Tensor:
         """``[...]`` squared distances (smooth at the target, for a cost's gradient)."""

@@ -141,14 +141,15 @@ def _check_components(cfg: ExperimentConfig, system: Any) -> None:
     state, so that their parameters are refused now."""
     import torch
 
-    from mcpilco.costs import cost_from_config, trajectory_costs
+    from mcpilco.costs import cost_from_config, takes_inputs, trajectory_costs
     from mcpilco.systems import success_fn
 
     spec = system.spec
     try:
         if cfg.algorithm != "mcpilco-tracking":  # its cost gets the system's reference later
             cost = cost_from_config(cfg.cost.name, cfg.cost.params, spec)
-            if cfg.cost.name in ("state", "planar-tip"):  # input widths against the inputs
+            # a built-in cost's input term: its widths against the system's inputs
+            if takes_inputs(cost) and ":" not in cfg.cost.name:
                 x = torch.zeros((2, 1, spec.dim), dtype=torch.float64)
                 trajectory_costs(cost, x, torch.zeros((1, 1, system.input_dim), dtype=x.dtype))
     except ValueError as e:

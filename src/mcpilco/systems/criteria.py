@@ -49,8 +49,31 @@ def check_state_success(
     bad = [k for k, v in tol.items() if not v > 0]
     if bad:
         raise ValueError(f"success_params.tolerances.{bad[0]}: must be > 0")
-    if isinstance(window, bool) or not isinstance(window, int | float) or not window >= 0:
+    _check_window(window)
+
+
+def _check_window(window: Any) -> None:
+    """``success_params.window``: finite seconds >= 0."""
+    if (
+        isinstance(window, bool)
+        or not isinstance(window, int | float)
+        or not 0 <= window < math.inf
+    ):
         raise ValueError(f"success_params.window: expected seconds >= 0, got {window!r}")
+
+
+def _final_window(true_states: np.ndarray, dt: float, window: float, spec: Any, who: str):
+    """The samples ``[n, dx]`` of the last ``window`` seconds (``n = round(window / dt) + 1``)
+    of ``true_states [T+1, dx]``; ``ValueError`` for another shape or a shorter trajectory."""
+    x = np.asarray(true_states, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != spec.dim:
+        raise ValueError(f"{who}: true_states must be [T+1, {spec.dim}], got {x.shape}")
+    n = round(window / dt) + 1
+    if n > x.shape[0]:
+        raise ValueError(
+            f"trajectory has {x.shape[0]} samples, the last {window} s at dt={dt} need {n}"
+        )
+    return x[-n:]
 
 
 def state_success(
@@ -76,15 +99,7 @@ def state_success(
         ValueError: when the trajectory is shorter than the window, or for bad parameters.
     """
     check_state_success(spec, target, tolerances, window)
-    x = np.asarray(true_states, dtype=np.float64)
-    if x.ndim != 2 or x.shape[1] != spec.dim:
-        raise ValueError(f"state_success: true_states must be [T+1, {spec.dim}], got {x.shape}")
-    n = round(window / dt) + 1
-    if n > x.shape[0]:
-        raise ValueError(
-            f"trajectory has {x.shape[0]} samples, the last {window} s at dt={dt} need {n}"
-        )
-    tail = x[-n:]
+    tail = _final_window(true_states, dt, window, spec, "state_success")
     target = target or {}
     for name, tol in (tolerances or {}).items():
         k = spec.names.index(name)
@@ -116,13 +131,8 @@ def planar_tip_success(
     import torch
 
     arm = check_planar_tip_success(spec, joints, lengths, target, tolerance, window)
-    x = np.asarray(true_states, dtype=np.float64)
-    n = round(window / dt) + 1
-    if x.ndim != 2 or x.shape[1] != spec.dim or n > x.shape[0]:
-        raise ValueError(
-            f"planar_tip_success: true_states must be [T+1 >= {n}, {spec.dim}], got {x.shape}"
-        )
-    return bool(np.all(arm.distance(torch.from_numpy(x[-n:])).numpy() < tolerance))
+    tail = _final_window(true_states, dt, window, spec, "planar_tip_success")
+    return bool(np.all(arm.distance(torch.from_numpy(tail)).numpy() < tolerance))
 
 
 def check_planar_tip_success(
@@ -138,9 +148,9 @@ def check_planar_tip_success(
     from mcpilco.kinematics import PlanarArm
 
     arm = PlanarArm.parse(spec, joints, lengths, target, "success_params")
-    for field, v in (("tolerance", tolerance), ("window", window)):
-        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v < math.inf:
-            raise ValueError(f"success_params.{field}: expected a number >= 0, got {v!r}")
-    if not tolerance > 0:
+    if isinstance(tolerance, bool) or not isinstance(tolerance, int | float):
+        raise ValueError(f"success_params.tolerance: expected a number > 0, got {tolerance!r}")
+    if not 0 < tolerance < math.inf:
         raise ValueError(f"success_params.tolerance: must be > 0, got {tolerance!r}")
+    _check_window(window)
     return arm
