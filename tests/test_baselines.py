@@ -1,6 +1,8 @@
 """PILCO and Black-DROPS baselines: CMA-ES, batched policies, tiny runs, resume, refusals."""
 
 import math
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,7 +11,7 @@ import torch
 from mcpilco import config
 from mcpilco.algorithms import ALGORITHMS, MCPILCO, make_algorithm
 from mcpilco.algorithms.blackdrops import BlackDrops, cmaes, population_cost
-from mcpilco.algorithms.pilco import PILCO, MomentLBFGS
+from mcpilco.algorithms.pilco import PILCO, MomentLBFGS, PseudoTargets
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.runs import RunDir, read_jsonl
 from mcpilco.systems.cartpole import CARTPOLE_SPEC
@@ -230,13 +232,13 @@ def test_pilco_recovers_from_a_failed_line_search_evaluation(tmp_path, monkeypat
     plain = MomentLBFGS.expected_cost
     calls = []
 
-    def flaky(self):
+    def flaky(self, policy=None):
         calls.append(len(calls))
         if len(calls) == 3:
             if failure == "linalg":
                 raise torch.linalg.LinAlgError("linalg.cholesky: not positive-definite")
-            return plain(self) * float("nan")
-        return plain(self)
+            return plain(self, policy) * float("nan")
+        return plain(self, policy)
 
     monkeypatch.setattr(MomentLBFGS, "expected_cost", flaky)
     cfg = tiny("pilco", episode_steps=25, pilco={"iterations": 6, "restarts": 0})
@@ -316,3 +318,76 @@ def test_pilco_draws_a_fresh_policy_when_a_start_ends_dead(tmp_path, monkeypatch
     assert len([e for e in trace if e["start"] == 1]) > 1
     centres = rd.read_torch("trial_002/policy.pt")["centres"]
     assert bool((centres.abs() < 100).all())  # the fresh start won over the dead policy
+
+
+def test_pseudo_targets_are_the_network_in_other_coordinates():
+    # the view's weights are the network's until its targets move; the expected cost is a
+    # function of the centres, the lengthscales and the targets, and write_back hands the
+    # moved weights to the network
+    g = torch.Generator().manual_seed(0)
+    policy = RBFPolicy(CARTPOLE_SPEC, 1, 10.0, num_basis=6, generator=g)
+    view = PseudoTargets(policy, 0.01)
+    assert torch.allclose(view.weights, policy.weights, atol=1e-9)
+    assert view.centres is policy.centres and view.u_max is policy.u_max
+    names = {id(p) for p in view.parameters_to_search()}
+    assert names == {id(policy.centres), id(policy.log_lengthscales), id(view.targets)}
+    m = torch.tensor([0.0, 0.3, 0.0, 0.0], dtype=torch.float64)
+    s = 0.01 * torch.eye(4, dtype=torch.float64)
+    from mcpilco.moments import feature_moments, policy_moments
+
+    mf, sf, _ = feature_moments(CARTPOLE_SPEC, m, s)
+    policy_moments(view, mf, sf).mean.sum().backward()
+    assert all(
+        p.grad is not None and bool(p.grad.abs().sum() > 0) for p in view.parameters_to_search()
+    )
+    with torch.no_grad():
+        view.targets.add_(1.0)
+    moved = view.weights.detach().clone()
+    assert not torch.allclose(moved, policy.weights)
+    view.write_back()
+    assert torch.equal(policy.weights.detach(), moved)
+
+
+def test_pilco_initial_policy_sits_at_the_initial_states():
+    # PILCO's own first policy: centres at the features of start states (the cart-pole
+    # hangs: cos theta near 1), lengthscales as configured, inputs near zero at the start
+    cfg = config.load("cartpole-pilco-native")
+    loop = make_algorithm(cfg, RunDir.create(Path(tempfile.mkdtemp()) / "r", config.to_toml(cfg)))
+    loop.optimiser.fresh_policy(torch.Generator().manual_seed(0))
+    pol = loop.policy
+    cos = pol.centres[:, 4]
+    assert bool((cos > 0.9).all()) and bool((pol.centres[:, :3].abs() < 0.5).all())
+    assert torch.allclose(
+        pol.lengthscales, torch.tensor([1.0, 1.0, 1.0, 0.7, 0.7], dtype=torch.float64)
+    )
+    with torch.no_grad():
+        u = pol(loop.initial.sample(1000, torch.Generator().manual_seed(1))).abs()
+    # pseudo-targets of 0.1 N, the network between its centres up to about 1 N
+    assert float(u.median()) < 0.02 * cfg.system.u_max and float(u.max()) < 0.2 * cfg.system.u_max
+
+
+@pytest.mark.parametrize(
+    ("search", "init", "runs_off"),
+    [("targets", "initial", False), ("weights", "box", True)],
+    ids=["pilco-coordinates", "weights-from-a-box"],
+)
+def test_pilco_lengthscales_stay_finite_in_pilco_coordinates(tmp_path, search, init, runs_off):
+    # on its own cart-pole, L-BFGS in the network's weights follows a valley where lengthscales
+    # and weights grow together without end (after trial 1 the policy ignored three of its
+    # five features and PILCO never learned); in PILCO's coordinates it does not
+    torch.set_num_threads(1)
+    cfg = config.load(
+        "cartpole-pilco-native",
+        {"trials": 1, "pilco": {"iterations": 40, "search": search, "init": init},
+         "optim": {"particles_saved": 2}},
+    )  # fmt: skip
+    rd = run(tmp_path / "p", cfg)
+    log_l = rd.read_torch("trial_001/policy.pt")["log_lengthscales"]
+    assert bool((log_l.abs() > 5).any()) == runs_off, log_l.tolist()
+
+
+def test_pilco_search_settings_are_checked():
+    with pytest.raises(config.ConfigError, match=r"pilco\.search"):
+        config.load("cartpole-pilco-native", {"pilco": {"search": "raw"}})
+    with pytest.raises(config.ConfigError, match=r"pilco\.target_noise"):
+        config.load("cartpole-pilco-native", {"pilco": {"target_noise": 0.0}})

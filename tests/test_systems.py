@@ -19,6 +19,7 @@ from mcpilco.systems import (
     angular_distance,
     cartpole_energy,
     cartpole_success,
+    cartpole_tip_success,
     make_system,
     pendulum_energy,
     pendulum_success,
@@ -259,6 +260,26 @@ def test_cartpole_success_crafted():
     assert cartpole_success(x, dt)
     with pytest.raises(ValueError):
         cartpole_success(x[:10], dt)
+
+
+def test_cartpole_tip_success_crafted():
+    dt = 0.1
+    x = np.zeros((41, 4))
+    x[:, 1] = 3 * np.pi  # upright (one turn more) over the origin
+    assert cartpole_tip_success(x, dt)
+    # tilted 0.15 rad with the cart under the tip: the tip criterion holds, the state one not
+    x[:, 1] = np.pi + 0.15
+    x[:, 0] = 0.5 * np.sin(0.15)
+    assert cartpole_tip_success(x, dt) and not cartpole_success(x, dt)
+    x[-11, 0] += 0.1  # the tip 0.1 m off at the first sample of the last second
+    assert not cartpole_tip_success(x, dt)
+    assert cartpole_tip_success(x, dt, tip_tol=0.11)
+    x[-11, 0] -= 0.1
+    x[-12, :2] = 0.0  # hanging just before the last second: not in the window
+    assert cartpole_tip_success(x, dt)
+    assert not cartpole_tip_success(x, dt, length=2.0)  # a longer pole's tip is elsewhere
+    with pytest.raises(ValueError, match="true_states"):
+        cartpole_tip_success(x[:, :2], dt)
 
 
 def test_pendulum_success_crafted():

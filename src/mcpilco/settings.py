@@ -233,12 +233,24 @@ class PILCOConfig:
 
     ``iterations``: L-BFGS iterations per start; ``restarts``: extra starts from a fresh random
     policy in every policy phase (the lowest expected cost wins); ``history``: L-BFGS memory.
+    ``search``: the coordinates L-BFGS moves the RBF network's output layer in, ``"targets"``
+    (PILCO's own: the network is the mean of a GP through pseudo-targets at the centres, the
+    weights ``(K + target_noise^2 I)^-1 targets`` with ``K`` the SE kernel of the centres) or
+    ``"weights"`` (the weights themselves). ``init``: the policy of the first learning trial and
+    of every fresh start, ``"initial"`` (PILCO's own: centres at the features of states drawn
+    from the initial-state distribution, lengthscales ``policy.lengthscale_init``, pseudo-targets
+    normal with standard deviation ``target_std * u_max``) or ``"box"`` (the RBF network's own
+    draw in its centre box, ``policy.centre_range``).
     """
 
     iterations: int = 150
     restarts: int = 0
     history: int = 50
     lr: float = 1.0
+    search: str = "targets"
+    init: str = "initial"
+    target_noise: float = 0.01
+    target_std: float = 0.01
 
 
 @dataclass
@@ -306,6 +318,8 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "optim.kernel": ("auto", "numba", "torch"),
     "system.layout.set_state": ("auto", "qpos_qvel", "attribute", "reset"),
     "policy.name": ("rbf",),
+    "pilco.search": ("targets", "weights"),
+    "pilco.init": ("initial", "box"),
 }
 
 POLICY_REFERENCE_ALGORITHMS = ("mcpilco", "mcpilco4pms", "blackdrops")
@@ -357,6 +371,8 @@ RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "pilco.restarts": (0, 1000, True),
     "pilco.history": (1, 10**4, True),
     "pilco.lr": (0, 100, False),
+    "pilco.target_noise": (0, 10, False),
+    "pilco.target_std": (0, 10, True),
     "blackdrops.population": (0, 10**5, True),
     "blackdrops.sigma0": (0, 100, False),
     "blackdrops.restarts": (0, 100, True),

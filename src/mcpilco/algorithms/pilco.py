@@ -4,7 +4,9 @@ Only the policy phase differs (:class:`MomentLBFGS`): the state distribution is 
 one Gaussian by analytic moment matching (:func:`mcpilco.moments.rollout_moments`) through
 SE-kernel GPs of the delta-state model, and the expected saturating cost
 (:func:`mcpilco.moments.gaussian_cost`, the configured cost with angle distances as chords)
-summed over the horizon is minimised by L-BFGS with gradients by autograd. Exploration, model
+summed over the horizon is minimised by L-BFGS with gradients by autograd, by default in PILCO's
+own coordinates of the RBF network (:class:`PseudoTargets`) from PILCO's own initial policy
+(``pilco.search``, ``pilco.init``). Exploration, model
 learning and execution, the run directory files and the metrics rows are those of MC-PILCO;
 ``particles.npz`` holds particles sampled through the model with the final policy (as MC-PILCO
 writes) plus the moment-matched ``mean`` ``[T+1, dx]`` and ``cov`` ``[T+1, dx, dx]``.
@@ -38,6 +40,61 @@ DEAD_INPUT = 0.01
 trajectory is dead (:meth:`MomentLBFGS.dead_policy`)."""
 
 
+LINE_SEARCH_EVALUATIONS = 25
+"""Evaluations per L-BFGS iteration a start may use (torch's strong-Wolfe line search takes at
+most 25), so that ``pilco.iterations`` bounds the iterations, as PILCO's own budget of line
+searches does; torch's default of 1.25 evaluations per iteration can end a start first (trial 1
+of PILCO's own cart-pole, seed 0: 187 evaluations)."""
+
+
+class PseudoTargets(torch.nn.Module):
+    """PILCO's coordinates of an RBF network: the network as the mean of a GP.
+
+    The output layer is given by pseudo-targets ``y [nb, du]`` at the centres instead of the
+    weights: ``W = (K + noise^2 I)^-1 y`` with ``K_ij = exp(-0.5 ||(c_i - c_j) / lambda||^2)``,
+    the network's own basis functions at its centres, so the network passes (nearly) through
+    ``y`` at the centres whatever its lengthscales. The function class is the network's; only
+    the search moves differently: in the weights, L-BFGS on the cart-pole follows a valley in
+    which lengthscales and weights grow together without end (the network tends to a
+    polynomial of a few features, its other inputs ignored), which PILCO's coordinates do not
+    have. The view reads the network's centres and lengthscales and has the attributes the
+    moment matching reads (``centres``, ``lengthscales``, ``weights``, ``u_max``,
+    ``input_dim``); :meth:`write_back` copies its weights into the network.
+    """
+
+    def __init__(self, policy: torch.nn.Module, noise: float) -> None:
+        super().__init__()
+        self.__dict__["net"] = policy  # not a submodule: the parameters stay the network's
+        self.noise = float(noise)
+        with torch.no_grad():
+            y = self.gram() @ policy.weights
+        self.targets = torch.nn.Parameter(y.clone())
+
+    def gram(self) -> torch.Tensor:
+        """``K + noise^2 I`` ``[nb, nb]`` of the network's centres."""
+        z = self.net.centres / self.net.lengthscales
+        sq = (z * z).sum(-1)
+        d2 = (sq[:, None] + sq[None, :] - 2.0 * z @ z.T).clamp_min(0.0)
+        eye = torch.eye(z.shape[0], dtype=z.dtype, device=z.device)
+        return torch.exp(-0.5 * d2) + self.noise**2 * eye
+
+    @property
+    def weights(self) -> torch.Tensor:
+        return torch.linalg.solve(self.gram(), self.targets)
+
+    def __getattr__(self, name: str):
+        if name in ("centres", "lengthscales", "u_max", "input_dim"):
+            return getattr(self.__dict__["net"], name)
+        return super().__getattr__(name)
+
+    def parameters_to_search(self) -> list[torch.nn.Parameter]:
+        return [self.net.centres, self.net.log_lengthscales, self.targets]
+
+    @torch.no_grad()
+    def write_back(self) -> None:
+        self.net.weights.copy_(self.weights)
+
+
 class _FailedEvaluation(Exception):
     """An expected-cost evaluation that L-BFGS must not see (raised inside its closure)."""
 
@@ -60,15 +117,16 @@ class MomentLBFGS:
     def policy(self) -> torch.nn.Module:
         return self.loop.policy
 
-    def _moments(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def _moments(self, policy: torch.nn.Module | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         lp = self.loop
         m0, s0 = initial_moments(lp.initial, lp.dtype, str(lp.device))
-        return rollout_moments(lp.model, lp.policy, m0, s0, lp.cfg.episode_steps)
+        return rollout_moments(lp.model, policy or lp.policy, m0, s0, lp.cfg.episode_steps)
 
-    def expected_cost(self) -> torch.Tensor:
+    def expected_cost(self, policy: torch.nn.Module | None = None) -> torch.Tensor:
         """Sum over ``t = 0..T`` of the expected cost of the moment-matched state (differentiable
-        with respect to the policy parameters)."""
-        ms, ss = self._moments()
+        with respect to the policy parameters); ``policy``: the network or a view of it
+        (:class:`PseudoTargets`), default the loop's policy."""
+        ms, ss = self._moments(policy)
         return sum(self.gcost.expected_state(ms[t], ss[t]) for t in range(ms.shape[0]))
 
     def dead_policy(self) -> bool:
@@ -98,7 +156,20 @@ class MomentLBFGS:
         that best point.
         """
         pc = self.loop.cfg.pilco
-        params = [p for p in self.policy.parameters() if p.requires_grad]
+        view = PseudoTargets(self.policy, pc.target_noise) if pc.search == "targets" else None
+        try:
+            return self._lbfgs_in(view or self.policy, trial, start, trace)
+        finally:
+            if view is not None:
+                view.write_back()
+
+    def _lbfgs_in(
+        self, target: torch.nn.Module, trial: int, start: int, trace: list[dict]
+    ) -> tuple[float, int]:
+        """:meth:`_lbfgs` in the coordinates of ``target`` (the network or its view)."""
+        pc = self.loop.cfg.pilco
+        search = getattr(target, "parameters_to_search", target.parameters)
+        params = [p for p in search() if p.requires_grad]
         best: dict = {"cost": math.inf, "x": None}
         lr, used, failures = pc.lr, 0, 0
         while used < pc.iterations:
@@ -106,10 +177,11 @@ class MomentLBFGS:
                 params,
                 lr=lr,
                 max_iter=pc.iterations - used,
+                max_eval=LINE_SEARCH_EVALUATIONS * (pc.iterations - used),
                 history_size=pc.history,
                 line_search_fn="strong_wolfe",
             )
-            closure = self._lbfgs_closure(opt, lr, params, best, trial, start, trace)
+            closure = self._lbfgs_closure(opt, lr, params, best, (target, trial, start), trace)
             try:
                 opt.step(closure)
                 break
@@ -136,7 +208,7 @@ class MomentLBFGS:
                 if failures >= MAX_FAILURES:
                     break
                 lr /= 2
-        return self._final_cost(failures)
+        return self._final_cost(failures, target)
 
     def _lbfgs_closure(
         self,
@@ -144,19 +216,20 @@ class MomentLBFGS:
         lr: float,
         params: list[torch.nn.Parameter],
         best: dict,
-        trial: int,
-        start: int,
+        where: tuple[torch.nn.Module, int, int],
         trace: list[dict],
     ) -> Callable[[], torch.Tensor]:
-        """The closure ``opt`` evaluates: the expected cost and its gradient at the current
-        parameters. A failed evaluation (see :meth:`_lbfgs`) raises :class:`_FailedEvaluation`;
-        a good one updates ``best`` (``cost`` and parameter vector ``x``) when it improves on
-        it, and is appended to ``trace`` and sent as an ``optim_step`` event."""
+        """The closure ``opt`` evaluates: the expected cost of ``where = (policy or view,
+        trial, start)`` and its gradient at the current parameters. A failed evaluation (see
+        :meth:`_lbfgs`) raises :class:`_FailedEvaluation`; a good one updates ``best`` (``cost``
+        and parameter vector ``x``) when it improves on it, and is appended to ``trace`` and
+        sent as an ``optim_step`` event."""
+        target, trial, start = where
 
         def closure() -> torch.Tensor:
             opt.zero_grad(set_to_none=True)
             try:
-                j = self.expected_cost()
+                j = self.expected_cost(target)
             except torch.linalg.LinAlgError as e:
                 raise _FailedEvaluation(f"moment matching failed: {e}") from e
             if not torch.isfinite(j):
@@ -174,14 +247,45 @@ class MomentLBFGS:
 
         return closure
 
-    def _final_cost(self, failures: int) -> tuple[float, int]:
+    def _final_cost(self, failures: int, target: torch.nn.Module) -> tuple[float, int]:
         """The expected cost where a start ended and its failed evaluations (one more, and an
         infinite cost, when the moment matching fails there)."""
         with torch.no_grad():
             try:
-                return float(self.expected_cost()), failures
+                return float(self.expected_cost(target)), failures
             except torch.linalg.LinAlgError:
                 return math.inf, failures + 1
+
+    @torch.no_grad()
+    def fresh_policy(self, generator: torch.Generator) -> None:
+        """Fresh parameters, drawn as ``pilco.init`` says: ``"box"`` the network's own
+        ``reinitialize``; ``"initial"`` PILCO's (centres at the features of ``num_basis``
+        states drawn from the initial-state distribution, the lengthscales reset, pseudo-targets
+        normal with standard deviation ``target_std * u_max``, the weights from them)."""
+        pc, pol, lp = self.loop.cfg.pilco, self.policy, self.loop
+        if pc.init == "box":
+            pol.reinitialize(generator)
+            return
+        dtype, device = pol.centres.dtype, pol.centres.device
+        x = lp.initial.sample(pol.num_basis, generator, dtype=dtype, device=device)
+        pol.centres.copy_(pol.spec.features(x))
+        pol.log_lengthscales.copy_(pol._lengthscale_init.log())
+        shape = (pol.num_basis, pol.input_dim)
+        y = torch.randn(shape, generator=generator, dtype=dtype, device=device)
+        view = PseudoTargets(pol, pc.target_noise)
+        view.targets.copy_(y * pc.target_std * pol.u_max)
+        view.write_back()
+
+    def _stalled(self, cost: float, failed: int, evaluations: int) -> str:
+        """Why a start stalled, or "": L-BFGS stopped at its first point (the gradient is below
+        its tolerance: a policy saturated or dead along the whole predicted trajectory) or the
+        start ended with a dead policy (also after a failed evaluation it recovered from);
+        warm-starting from it can hand it on forever."""
+        if evaluations == 1 and not failed:
+            return "stalled at its first point (gradient below the L-BFGS tolerance)"
+        if math.isfinite(cost) and self.dead_policy():
+            return f"ended with a dead policy (inputs below {DEAD_INPUT:g} u_max)"
+        return ""
 
     def search(self, trial: int, generator: torch.Generator) -> PolicySearch:
         g = generator
@@ -189,10 +293,12 @@ class MomentLBFGS:
         best_cost, best_state, reinit, nonfinite, stalls = math.inf, None, 0, 0, 0
         self.policy.train()
         starts, start = self.loop.cfg.pilco.restarts + 1, 0
+        # the first learning trial starts from PILCO's own initial policy (pilco.init)
+        first = trial == self.loop.cfg.exploration_trials and self.loop.cfg.pilco.init != "box"
         while start < starts:
-            if start > 0:
-                self.policy.reinitialize(g)
-                reinit += 1
+            if start > 0 or first:
+                self.fresh_policy(g)
+                reinit += int(start > 0)
             evaluated = len(trace)
             cost, failed = self._lbfgs(trial, start, trace)
             nonfinite += failed
@@ -200,28 +306,18 @@ class MomentLBFGS:
                 log.warning("trial %d: PILCO start %d ended with a non-finite cost", trial, start)
             elif cost < best_cost:
                 best_cost, best_state = cost, copy.deepcopy(self.policy.state_dict())
-            # A start stalls when L-BFGS stops at its first point (the gradient is below its
-            # tolerance: a policy saturated or dead along the whole predicted trajectory) or
-            # ends with a dead policy (also after a failed evaluation it recovered from);
-            # warm-starting from it can hand it on forever.
-            if stalls < MAX_STALLS:
-                if len(trace) - evaluated == 1 and not failed:
-                    why = "stalled at its first point (gradient below the L-BFGS tolerance)"
-                elif math.isfinite(cost) and self.dead_policy():
-                    why = f"ended with a dead policy (inputs below {DEAD_INPUT:g} u_max)"
-                else:
-                    why = ""
-                if why:
-                    stalls += 1
-                    starts += 1
-                    log.warning(
-                        "trial %d: PILCO start %d %s, expected cost %.4g; one more start from "
-                        "a fresh policy",
-                        trial,
-                        start,
-                        why,
-                        cost,
-                    )
+            why = self._stalled(cost, failed, len(trace) - evaluated) if stalls < MAX_STALLS else ""
+            if why:
+                stalls += 1
+                starts += 1
+                log.warning(
+                    "trial %d: PILCO start %d %s, expected cost %.4g; one more start from a "
+                    "fresh policy",
+                    trial,
+                    start,
+                    why,
+                    cost,
+                )
             start += 1
         if best_state is None:
             raise OptimisationError(

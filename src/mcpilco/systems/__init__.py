@@ -40,6 +40,7 @@ from mcpilco.systems.cartpole import (
     cartpole_dynamics,
     cartpole_energy,
     cartpole_success,
+    cartpole_tip_success,
 )
 from mcpilco.systems.criteria import (
     check_planar_tip_success,
@@ -90,6 +91,7 @@ SYSTEM_PARAMS: dict[str, type] = {
 
 SUCCESS = {
     "cartpole": cartpole_success,
+    "cartpole-tip": cartpole_tip_success,
     "pendulum": pendulum_success,
     "furuta": furuta_success,
     "ball-plate": ball_plate_success,

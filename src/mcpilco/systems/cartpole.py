@@ -173,3 +173,34 @@ def cartpole_success(
     tail = x[-_last_samples(x.shape[0], dt, last_seconds) :]
     ok = (angular_distance(tail[:, 1], np.pi) < angle_tol) & (np.abs(tail[:, 0]) < pos_tol)
     return bool(np.all(ok))
+
+
+def cartpole_tip_success(
+    true_states: np.ndarray,
+    dt: float,
+    last_seconds: float = 1.0,
+    tip_tol: float = 0.1,
+    length: float = 0.5,
+) -> bool:
+    """Whether the pole tip ends held at its upright position above the origin, the target of
+    the ``cartpole-tip`` cost (PILCO's and Black-DROPS's own cart-pole task).
+
+    True when every sample in the last ``last_seconds`` has the tip within ``tip_tol`` of
+    ``(0, l)``: ``(p + l sin theta)^2 + (l cos theta + l)^2 < tip_tol^2``. A tilted pole over a
+    shifted cart can meet it (for example 0.15 rad off upright with the cart 0.07 m to the
+    side), which :func:`cartpole_success` does not accept.
+
+    Args:
+        true_states: ``[T+1, 4]`` noiseless states.
+        dt: Sampling time (s).
+        last_seconds: Length of the final window (s).
+        tip_tol: Tolerance of the tip's distance (m).
+        length: Pole length ``l`` (m); bound to ``system.params.length``.
+    """
+    x = np.asarray(true_states, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 4:
+        raise ValueError(f"cartpole_tip_success: true_states must be [T+1, 4], got {x.shape}")
+    tail = x[-_last_samples(x.shape[0], dt, last_seconds) :]
+    dx = tail[:, 0] + length * np.sin(tail[:, 1])
+    dy = length * (np.cos(tail[:, 1]) + 1.0)
+    return bool(np.all(dx * dx + dy * dy < tip_tol**2))
