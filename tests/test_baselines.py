@@ -1,8 +1,6 @@
 """PILCO and Black-DROPS baselines: CMA-ES, batched policies, tiny runs, resume, refusals."""
 
 import math
-import tempfile
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +10,7 @@ from mcpilco import config
 from mcpilco.algorithms import ALGORITHMS, MCPILCO, make_algorithm
 from mcpilco.algorithms.blackdrops import BlackDrops, cmaes, population_cost
 from mcpilco.algorithms.pilco import PILCO, MomentLBFGS, PseudoTargets
+from mcpilco.moments import feature_moments, policy_moments
 from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.runs import RunDir, read_jsonl
 from mcpilco.systems.cartpole import CARTPOLE_SPEC
@@ -321,9 +320,9 @@ def test_pilco_draws_a_fresh_policy_when_a_start_ends_dead(tmp_path, monkeypatch
 
 
 def test_pseudo_targets_are_the_network_in_other_coordinates():
-    # the view's weights are the network's until its targets move; the expected cost is a
-    # function of the centres, the lengthscales and the targets, and write_back hands the
-    # moved weights to the network
+    # the view's weights are the network's until its targets move; the moment matching
+    # differentiates through the centres, the lengthscales and the targets, and write_back
+    # hands the moved weights to the network
     g = torch.Generator().manual_seed(0)
     policy = RBFPolicy(CARTPOLE_SPEC, 1, 10.0, num_basis=6, generator=g)
     view = PseudoTargets(policy, 0.01)
@@ -333,8 +332,6 @@ def test_pseudo_targets_are_the_network_in_other_coordinates():
     assert names == {id(policy.centres), id(policy.log_lengthscales), id(view.targets)}
     m = torch.tensor([0.0, 0.3, 0.0, 0.0], dtype=torch.float64)
     s = 0.01 * torch.eye(4, dtype=torch.float64)
-    from mcpilco.moments import feature_moments, policy_moments
-
     mf, sf, _ = feature_moments(CARTPOLE_SPEC, m, s)
     policy_moments(view, mf, sf).mean.sum().backward()
     assert all(
@@ -348,11 +345,11 @@ def test_pseudo_targets_are_the_network_in_other_coordinates():
     assert torch.equal(policy.weights.detach(), moved)
 
 
-def test_pilco_initial_policy_sits_at_the_initial_states():
+def test_pilco_initial_policy_sits_at_the_initial_states(tmp_path):
     # PILCO's own first policy: centres at the features of start states (the cart-pole
     # hangs: cos theta near 1), lengthscales as configured, inputs near zero at the start
     cfg = config.load("cartpole-pilco-native")
-    loop = make_algorithm(cfg, RunDir.create(Path(tempfile.mkdtemp()) / "r", config.to_toml(cfg)))
+    loop = make_algorithm(cfg, RunDir.create(tmp_path / "r", config.to_toml(cfg)))
     loop.optimiser.fresh_policy(torch.Generator().manual_seed(0))
     pol = loop.policy
     cos = pol.centres[:, 4]

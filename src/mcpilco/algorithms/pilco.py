@@ -269,7 +269,7 @@ class MomentLBFGS:
         dtype, device = pol.centres.dtype, pol.centres.device
         x = lp.initial.sample(pol.num_basis, generator, dtype=dtype, device=device)
         pol.centres.copy_(pol.spec.features(x))
-        pol.log_lengthscales.copy_(pol._lengthscale_init.log())
+        pol.reset_lengthscales()
         shape = (pol.num_basis, pol.input_dim)
         y = torch.randn(shape, generator=generator, dtype=dtype, device=device)
         view = PseudoTargets(pol, pc.target_noise)

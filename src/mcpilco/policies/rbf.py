@@ -229,6 +229,11 @@ class RBFPolicy(torch.nn.Module):
         weights = (2.0 * torch.rand(nb, du, generator=generator, dtype=torch.float64) - 1.0) * wr
         self.centres.copy_(centres)
         self.weights.copy_(weights)
+        self.reset_lengthscales()
+
+    @torch.no_grad()
+    def reset_lengthscales(self) -> None:
+        """Set the lengthscales back to ``lengthscale_init``."""
         self.log_lengthscales.copy_(self._lengthscale_init.log())
 
     def basis(self, x: torch.Tensor) -> torch.Tensor:
