@@ -57,8 +57,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mcpilco.spec import StateSpec
-from mcpilco.systems.base import ODEPlant, PlantDefaults
-from mcpilco.systems.cartpole import _last_samples
+from mcpilco.systems.base import ODEPlant, PlantDefaults, final_window
 
 BALL_PLATE_SPEC = StateSpec(
     names=("x", "y", "a", "b", "dx", "dy", "da", "db"),
@@ -186,9 +185,7 @@ def ball_plate_success(
             :func:`mcpilco.systems.success_fn`).
     """
     x = np.asarray(true_states, dtype=np.float64)
-    if x.ndim != 2 or x.shape[1] != 8:
-        raise ValueError(f"ball_plate_success: true_states must be [T+1, 8], got {x.shape}")
-    tail = x[-_last_samples(x.shape[0], dt, last_seconds) :]
+    tail = final_window(true_states, dt, last_seconds, 8, "ball_plate_success")
     on_plate = np.all(np.abs(x[:, :2]) <= half_width)
     centred = np.all(np.hypot(tail[:, 0], tail[:, 1]) < pos_tol)
     return bool(on_plate and centred)

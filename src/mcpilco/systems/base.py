@@ -402,3 +402,24 @@ def rk4(f: Callable, x: Any, u: Any, params: Any, dt: float, substeps: int) -> A
         k4 = f(x + h * k3, u, params)
         x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return x
+
+
+def final_window(
+    true_states: np.ndarray, dt: float, seconds: float, dim: int, who: str
+) -> np.ndarray:
+    """The samples ``[n, dim]`` of the last ``seconds`` (``n = round(seconds / dt) + 1``, times
+    in ``[t_end - seconds, t_end]``) of ``true_states [T+1, dim]``, the window every success
+    criterion checks.
+
+    Raises:
+        ValueError: naming ``who`` for another shape, or for a trajectory shorter than the window.
+    """
+    x = np.asarray(true_states, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != dim:
+        raise ValueError(f"{who}: true_states must be [T+1, {dim}], got {x.shape}")
+    n = round(seconds / dt) + 1
+    if n > x.shape[0]:
+        raise ValueError(
+            f"trajectory has {x.shape[0]} samples, the last {seconds} s at dt={dt} need {n}"
+        )
+    return x[-n:]

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mcpilco.spec import StateSpec
-from mcpilco.systems.base import ODEPlant, PlantDefaults, sin_cos, stack_last
+from mcpilco.systems.base import ODEPlant, PlantDefaults, final_window, sin_cos, stack_last
 
 CARTPOLE_SPEC = StateSpec(
     names=("p", "theta", "dp", "dtheta"), angles=(1,), positions=(0, 1), velocities=(2, 3)
@@ -138,15 +138,6 @@ def angular_distance(theta: np.ndarray, target: float) -> np.ndarray:
     return np.abs(np.mod(np.asarray(theta, dtype=np.float64) - target + np.pi, 2 * np.pi) - np.pi)
 
 
-def _last_samples(n_total: int, dt: float, last_seconds: float) -> int:
-    n = round(last_seconds / dt) + 1
-    if n > n_total:
-        raise ValueError(
-            f"trajectory has {n_total} samples, the last {last_seconds} s at dt={dt} need {n}"
-        )
-    return n
-
-
 def cartpole_success(
     true_states: np.ndarray,
     dt: float,
@@ -167,10 +158,7 @@ def cartpole_success(
         angle_tol: Angle tolerance (rad).
         pos_tol: Cart position tolerance (m).
     """
-    x = np.asarray(true_states, dtype=np.float64)
-    if x.ndim != 2 or x.shape[1] != 4:
-        raise ValueError(f"cartpole_success: true_states must be [T+1, 4], got {x.shape}")
-    tail = x[-_last_samples(x.shape[0], dt, last_seconds) :]
+    tail = final_window(true_states, dt, last_seconds, 4, "cartpole_success")
     ok = (angular_distance(tail[:, 1], np.pi) < angle_tol) & (np.abs(tail[:, 0]) < pos_tol)
     return bool(np.all(ok))
 
@@ -197,10 +185,7 @@ def cartpole_tip_success(
         tip_tol: Tolerance of the tip's distance (m).
         length: Pole length ``l`` (m); bound to ``system.params.length``.
     """
-    x = np.asarray(true_states, dtype=np.float64)
-    if x.ndim != 2 or x.shape[1] != 4:
-        raise ValueError(f"cartpole_tip_success: true_states must be [T+1, 4], got {x.shape}")
-    tail = x[-_last_samples(x.shape[0], dt, last_seconds) :]
+    tail = final_window(true_states, dt, last_seconds, 4, "cartpole_tip_success")
     dx = tail[:, 0] + length * np.sin(tail[:, 1])
     dy = length * (np.cos(tail[:, 1]) + 1.0)
     return bool(np.all(dx * dx + dy * dy < tip_tol**2))

@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from mcpilco.systems.base import final_window
+
 
 def _table(field: str, value: Any, names: tuple[str, ...]) -> dict[str, float]:
     if not isinstance(value, dict):
@@ -62,20 +64,6 @@ def _check_window(window: Any) -> None:
         raise ValueError(f"success_params.window: expected seconds >= 0, got {window!r}")
 
 
-def _final_window(true_states: np.ndarray, dt: float, window: float, spec: Any, who: str):
-    """The samples ``[n, dx]`` of the last ``window`` seconds (``n = round(window / dt) + 1``)
-    of ``true_states [T+1, dx]``; ``ValueError`` for another shape or a shorter trajectory."""
-    x = np.asarray(true_states, dtype=np.float64)
-    if x.ndim != 2 or x.shape[1] != spec.dim:
-        raise ValueError(f"{who}: true_states must be [T+1, {spec.dim}], got {x.shape}")
-    n = round(window / dt) + 1
-    if n > x.shape[0]:
-        raise ValueError(
-            f"trajectory has {x.shape[0]} samples, the last {window} s at dt={dt} need {n}"
-        )
-    return x[-n:]
-
-
 def state_success(
     true_states: np.ndarray,
     dt: float,
@@ -99,7 +87,7 @@ def state_success(
         ValueError: when the trajectory is shorter than the window, or for bad parameters.
     """
     check_state_success(spec, target, tolerances, window)
-    tail = _final_window(true_states, dt, window, spec, "state_success")
+    tail = final_window(true_states, dt, window, spec.dim, "state_success")
     target = target or {}
     for name, tol in (tolerances or {}).items():
         k = spec.names.index(name)
@@ -131,7 +119,7 @@ def planar_tip_success(
     import torch
 
     arm = check_planar_tip_success(spec, joints, lengths, target, tolerance, window)
-    tail = _final_window(true_states, dt, window, spec, "planar_tip_success")
+    tail = final_window(true_states, dt, window, spec.dim, "planar_tip_success")
     return bool(np.all(arm.distance(torch.from_numpy(tail)).numpy() < tolerance))
 
 

@@ -66,8 +66,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mcpilco.spec import StateSpec
-from mcpilco.systems.base import ODEPlant, PlantDefaults, sin_cos, stack_last
-from mcpilco.systems.cartpole import _last_samples, angular_distance
+from mcpilco.systems.base import ODEPlant, PlantDefaults, final_window, sin_cos, stack_last
+from mcpilco.systems.cartpole import angular_distance
 
 FURUTA_SPEC = StateSpec(
     names=("theta", "alpha", "dtheta", "dalpha"),
@@ -218,9 +218,6 @@ def furuta_success(
         angle_tol: Pendulum angle tolerance (rad).
         arm_tol: Arm angle tolerance (rad).
     """
-    x = np.asarray(true_states, dtype=np.float64)
-    if x.ndim != 2 or x.shape[1] != 4:
-        raise ValueError(f"furuta_success: true_states must be [T+1, 4], got {x.shape}")
-    tail = x[-_last_samples(x.shape[0], dt, last_seconds) :]
+    tail = final_window(true_states, dt, last_seconds, 4, "furuta_success")
     ok = (angular_distance(tail[:, 1], np.pi) < angle_tol) & (np.abs(tail[:, 0]) < arm_tol)
     return bool(np.all(ok))

@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mcpilco.spec import StateSpec
-from mcpilco.systems.base import ODEPlant, PlantDefaults
-from mcpilco.systems.cartpole import _last_samples, angular_distance
+from mcpilco.systems.base import ODEPlant, PlantDefaults, final_window
+from mcpilco.systems.cartpole import angular_distance
 
 PENDULUM_SPEC = StateSpec(names=("theta", "dtheta"), angles=(0,), positions=(0,), velocities=(1,))
 
@@ -121,8 +121,5 @@ def pendulum_success(
         last_seconds: Length of the final window (s).
         angle_tol: Angle tolerance (rad).
     """
-    x = np.asarray(true_states, dtype=np.float64)
-    if x.ndim != 2 or x.shape[1] != 2:
-        raise ValueError(f"pendulum_success: true_states must be [T+1, 2], got {x.shape}")
-    tail = x[-_last_samples(x.shape[0], dt, last_seconds) :]
+    tail = final_window(true_states, dt, last_seconds, 2, "pendulum_success")
     return bool(np.all(angular_distance(tail[:, 0], np.pi) < angle_tol))
