@@ -135,6 +135,19 @@ def test_kernel_exp_within_an_ulp():
     assert _exp(710.0) == np.inf and _exp(-710.0) == 0.0 and np.isnan(_exp(np.nan))
 
 
+def test_kernel_float32_exp_within_an_ulp():
+    from mcpilco.rollout_kernel import _exp32
+
+    f32 = np.float32
+    x = np.concatenate([np.linspace(-86.6, 88.7, 20001), -np.geomspace(1e-30, 80, 500), [0.0]])
+    x = x.astype(f32)
+    got = np.array([_exp32(f32(v)) for v in x], dtype=np.float64)
+    ref = np.exp(x.astype(np.float64)).astype(f32)  # correctly rounded to float32
+    assert np.all(np.abs(got - ref) <= 1.0 * np.spacing(ref))
+    assert _exp32(f32(88.8)) == np.inf and _exp32(f32(-90.0)) == 0.0
+    assert np.isnan(_exp32(f32(np.nan)))
+
+
 def test_kernel_applies_only_where_it_covers():
     model, policy = _setup("speed-se+poly", torch.float64)
     x0 = torch.zeros(3, 4, dtype=torch.float64)

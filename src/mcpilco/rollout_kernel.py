@@ -112,6 +112,20 @@ if numba is not None:
 
         return _types.float64(_types.int64), codegen
 
+    @_intrinsic
+    def _f32_bits(typingctx, x):  # pragma: no cover - compiled
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], _ir.IntType(32))
+
+        return _types.int32(_types.float32), codegen
+
+    @_intrinsic
+    def _bits_f32(typingctx, x):  # pragma: no cover - compiled
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], _ir.FloatType())
+
+        return _types.float32(_types.int32), codegen
+
 
 def _jit_exp(fn):
     if numba is None:  # pragma: no cover
@@ -148,6 +162,52 @@ def _exp(v):  # pragma: no cover - compiled
     if v > 709.78:
         return np.inf
     return p * _bits_f64((ki - 0x4338000000000000 + 1023) << 52)
+
+
+# The float32 twin, in float32 throughout (eight lanes where float64 has four): k =
+# round(x / ln 2) by 1.5 * 2^23, ln 2 split as Cephes does (0.693359375 - 2.12194440e-4), the
+# degree-7 Taylor polynomial of exp(r) (truncation below 6e-9 relative); within 2 ulp of
+# float32(numpy's float64 exp) over [-86.6, 88.7] (tests/test_rollout_kernel.py), 0 below
+# -86.6 (no subnormal results; the callers clamp at -80), inf above 88.72.
+_F32 = np.float32
+
+
+@_jit_exp
+def _exp32(v):  # pragma: no cover - compiled
+    """``exp`` of a float32 ``v`` (see above)."""
+    kd = v * _F32(1.4426950408889634) + _F32(12582912.0)
+    ki = _f32_bits(kd)
+    kd = kd - _F32(12582912.0)
+    r = (v - kd * _F32(0.693359375)) + kd * _F32(2.12194440e-4)
+    p = _F32(1.0 / 5040.0)
+    p = p * r + _F32(1.0 / 720.0)
+    p = p * r + _F32(1.0 / 120.0)
+    p = p * r + _F32(1.0 / 24.0)
+    p = p * r + _F32(1.0 / 6.0)
+    p = p * r + _F32(0.5)
+    p = p * r + _F32(1.0)
+    p = p * r + _F32(1.0)
+    if v < _F32(-86.6):
+        return _F32(0.0)
+    if v > _F32(88.72):
+        return _F32(np.inf)
+    # (2 p) 2^(k - 1): 2^k itself overflows for k = 128 (x above 88.38)
+    return (p + p) * _bits_f32((ki - np.int32(0x4B400000) + np.int32(126)) << np.int32(23))
+
+
+def _exp_t(v):
+    """``exp`` in the dtype of ``v``: :func:`_exp32` for float32, :func:`_exp` otherwise."""
+    return np.exp(v)
+
+
+if numba is not None:
+    from numba.extending import overload as _overload
+
+    @_overload(_exp_t, jit_options={"fastmath": {"contract"}})
+    def _exp_t_impl(v):  # pragma: no cover - compiled
+        if v == _types.float32:
+            return lambda v: _exp32(v)
+        return lambda v: _exp(np.float64(v))
 
 
 # --------------------------------------------------------------------------------------------
@@ -187,9 +247,9 @@ def _policy_forward(f, inv, czt, czn, z, p, has_mask, mask, t, cst):  # pragma: 
             e = p[i, k] + czn[k] - zz
             if e < floor:
                 e = floor
-            e = _exp(np.float64(e))
+            e = _exp_t(e)
             if has_mask and mask[t, i, k] == 0:
-                e = 0.0
+                e = zero
             p[i, k] = e
 
 
@@ -244,7 +304,7 @@ def _se_products(q, il, ct, cbase, w12, c1, aq, ka, kp, r, sb, cst):  # pragma: 
                 e = floor
             elif e > zero:
                 e = zero
-            kp[i, c] = _exp(np.float64(e))
+            kp[i, c] = _exp_t(e)
     np.dot(kp, w12, r)
     for i in range(m_num):
         for c in range(n):
