@@ -282,6 +282,16 @@ def test_cartpole_tip_success_crafted():
         cartpole_tip_success(x[:, :2], dt)
 
 
+def test_success_params_of_a_builtin_criterion_checked_at_load():
+    from mcpilco import config
+    from mcpilco.errors import ConfigError
+
+    cfg = config.load("cartpole", {"success": "cartpole-tip", "success_params": {"tip_tol": 0.2}})
+    assert cfg.success_params == {"tip_tol": 0.2}
+    with pytest.raises(ConfigError, match=r"success_params.tip_toll: .*takes: last_seconds"):
+        config.load("cartpole", {"success": "cartpole-tip", "success_params": {"tip_toll": 1}})
+
+
 def test_pendulum_success_crafted():
     x = np.zeros((61, 2))
     x[:, 0] = -np.pi

@@ -12,6 +12,7 @@ environment without a declared start (``initial.mean`` empty) the Gaussian estim
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import logging
 from typing import Any
 
@@ -71,6 +72,23 @@ def check_config(cfg: ExperimentConfig) -> None:
         raise ConfigError("system.layout: angles, velocities and ignore need observation as well")
     if cfg.success_params and cfg.success in ("none",):
         raise ConfigError("success_params: success = 'none' takes no parameters")
+    _check_success_keys(cfg.success, cfg.success_params)
+
+
+def _check_success_keys(name: str, params: dict) -> None:
+    """``[success_params]`` keys a built-in criterion takes (its keyword parameters after
+    ``(true_states, dt)``); a ``module:function`` criterion is checked when it is bound."""
+    from mcpilco.systems import SUCCESS
+
+    if name not in SUCCESS:  # "none" (checked above) or module:function
+        return
+    takes = [k for k in inspect.signature(SUCCESS[name]).parameters if k != "spec"][2:]
+    for key in params:
+        if key not in takes:
+            raise ConfigError(
+                f"success_params.{key}: success {name!r} takes no such parameter; "
+                f"it takes: {', '.join(takes) or 'none'}"
+            )
 
 
 def prepare(cfg: ExperimentConfig) -> ExperimentConfig:
