@@ -98,33 +98,22 @@ if numba is not None:
     from numba.core import types as _types
     from numba.extending import intrinsic as _intrinsic
 
-    @_intrinsic
-    def _f64_bits(typingctx, x):  # pragma: no cover - compiled
-        def codegen(context, builder, signature, args):
-            return builder.bitcast(args[0], _ir.IntType(64))
+    def _bitcast(src, dst, ir_dst):
+        """An intrinsic reinterpreting the bits of a ``src`` value as ``dst``."""
 
-        return _types.int64(_types.float64), codegen
+        @_intrinsic
+        def cast(typingctx, x):  # pragma: no cover - compiled
+            def codegen(context, builder, signature, args):
+                return builder.bitcast(args[0], ir_dst)
 
-    @_intrinsic
-    def _bits_f64(typingctx, x):  # pragma: no cover - compiled
-        def codegen(context, builder, signature, args):
-            return builder.bitcast(args[0], _ir.DoubleType())
+            return dst(src), codegen
 
-        return _types.float64(_types.int64), codegen
+        return cast
 
-    @_intrinsic
-    def _f32_bits(typingctx, x):  # pragma: no cover - compiled
-        def codegen(context, builder, signature, args):
-            return builder.bitcast(args[0], _ir.IntType(32))
-
-        return _types.int32(_types.float32), codegen
-
-    @_intrinsic
-    def _bits_f32(typingctx, x):  # pragma: no cover - compiled
-        def codegen(context, builder, signature, args):
-            return builder.bitcast(args[0], _ir.FloatType())
-
-        return _types.float32(_types.int32), codegen
+    _f64_bits = _bitcast(_types.float64, _types.int64, _ir.IntType(64))
+    _bits_f64 = _bitcast(_types.int64, _types.float64, _ir.DoubleType())
+    _f32_bits = _bitcast(_types.float32, _types.int32, _ir.IntType(32))
+    _bits_f32 = _bitcast(_types.int32, _types.float32, _ir.FloatType())
 
 
 def _jit_exp(fn):
