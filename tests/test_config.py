@@ -19,8 +19,10 @@ def test_reference_defaults():
     assert cfg.optim.particles == 400 and cfg.trials == 5 and cfg.episode_steps == 60
     assert cfg.optim.alpha_s == 0.99 and cfg.optim.sigma_s == 0.08 and cfg.optim.n_s == 200
     assert cfg.optim.solved_stop == 0
-    default = config.load("cartpole")  # the paper's settings with the solved stop
+    assert cfg.dtype == "float64"
+    default = config.load("cartpole")  # the paper's settings, the solved stop, float32 rollouts
     assert default.optim.solved_stop == 0.98 and default.optim.particles == 400
+    assert default.dtype == "float32"
     assert default.model == cfg.model and default.system == cfg.system
 
 
