@@ -155,8 +155,8 @@ def _exp(v):  # pragma: no cover - compiled
 
 # The float32 twin, in float32 throughout (eight lanes where float64 has four): k =
 # round(x / ln 2) by 1.5 * 2^23, ln 2 split as Cephes does (0.693359375 - 2.12194440e-4), the
-# degree-7 Taylor polynomial of exp(r) (truncation below 6e-9 relative); within 2 ulp of
-# float32(numpy's float64 exp) over [-86.6, 88.7] (tests/test_rollout_kernel.py), 0 below
+# degree-7 Taylor polynomial of exp(r) (truncation below 6e-9 relative); within 1 ulp of the
+# correctly rounded float32 value over [-86.6, 88.7] (tests/test_rollout_kernel.py), 0 below
 # -86.6 (no subnormal results; the callers clamp at -80), inf above 88.72.
 _F32 = np.float32
 
