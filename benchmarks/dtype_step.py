@@ -5,8 +5,9 @@
 Builds the reference cart-pole's MCPILCO object twice per N (``common.model_setup``: N kept
 points per GP, 400 particles, T = 60, the default rollout kernel), once per dtype, and times one
 optimisation step of each in turn (``policy_step.stepper``: sample, rollout, cost, backward,
-Adam), ``--repeats`` rounds, in CPU seconds of this process (less sensitive to other jobs on a
-shared machine than wall time). Writes ``benchmarks/results/dtype_step.json``.
+Adam; ``policy_step.round_robin``), ``--repeats`` rounds after one warm-up, in CPU seconds of
+this process (less sensitive to other jobs on a shared machine than wall time). Writes
+``benchmarks/results/dtype_step.json``.
 """
 
 from __future__ import annotations
@@ -15,14 +16,13 @@ import argparse
 import json
 import os
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from common import commit, machine, model_setup
-from policy_step import stepper
+from policy_step import cpu_timed, round_robin, stepper
 
 OUT = Path(__file__).resolve().parent / "results" / "dtype_step.json"
 DTYPES = ("float64", "float32")
@@ -39,19 +39,12 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.points:
-            steps = {
-                d: stepper(model_setup(n, getattr(torch, d), f"{tmp}/{d}-{n}"), 400, "auto")
+            steps = [
+                cpu_timed(stepper(model_setup(n, getattr(torch, d), f"{tmp}/{d}-{n}"), 400))
                 for d in DTYPES
-            }
-            for step in steps.values():  # the first call compiles or loads the kernel
-                step()
-            cpu = {d: [] for d in DTYPES}
-            for _ in range(args.repeats):
-                for d, step in steps.items():
-                    t0 = time.process_time()
-                    step()
-                    cpu[d].append(time.process_time() - t0)
-            med = {d: float(np.median(v)) for d, v in cpu.items()}
+            ]
+            round_robin(steps, args.repeats, warmup=1)  # the first call compiles the kernel
+            med = {d: float(np.median(step.cpu[1:])) for d, step in zip(DTYPES, steps)}
             rows.append({"N": n, **{f"{d}_cpu_s": med[d] for d in DTYPES},
                          "ratio": med["float64"] / med["float32"]})  # fmt: skip
             print(f"N = {n}: " + ", ".join(f"{d} {med[d]:.4f} s" for d in DTYPES)

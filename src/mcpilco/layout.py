@@ -12,7 +12,6 @@ environment without a declared start (``initial.mean`` empty) the Gaussian estim
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import logging
 from typing import Any
 
@@ -78,11 +77,11 @@ def check_config(cfg: ExperimentConfig) -> None:
 def _check_success_keys(name: str, params: dict) -> None:
     """``[success_params]`` keys a built-in criterion takes (its keyword parameters after
     ``(true_states, dt)``); a ``module:function`` criterion is checked when it is bound."""
-    from mcpilco.systems import SUCCESS
+    from mcpilco.systems import SUCCESS, criterion_keywords
 
     if name not in SUCCESS:  # "none" (checked above) or module:function
         return
-    takes = [k for k in inspect.signature(SUCCESS[name]).parameters if k != "spec"][2:]
+    takes = [k for k in criterion_keywords(SUCCESS[name]) if k != "spec"]
     for key in params:
         if key not in takes:
             raise ConfigError(

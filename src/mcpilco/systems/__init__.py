@@ -175,6 +175,11 @@ def system_from_config(sc: Any) -> System:
     return build_system(sc.name, sc.dt, sc.u_max, sc.noise_std, sc.params, layout)
 
 
+def criterion_keywords(fn: Any) -> list[str]:
+    """The keyword parameters of a success criterion ``fn(true_states, dt, ...)``."""
+    return list(inspect.signature(fn).parameters)[2:]
+
+
 def success_fn(
     name: str,
     params: Any = None,
@@ -209,7 +214,7 @@ def success_fn(
                 f"{', '.join(sorted(SUCCESS))}"
             )
         kw = dict(success_params or {})
-        keywords = list(inspect.signature(fn).parameters)[2:]  # after (true_states, dt)
+        keywords = criterion_keywords(fn)
         if params is not None and dataclasses.is_dataclass(params):
             fields = {f.name for f in dataclasses.fields(params)}
             kw.update({k: getattr(params, k) for k in keywords if k in fields and k not in kw})
@@ -231,7 +236,7 @@ def success_fn(
     if params is None or not dataclasses.is_dataclass(params):
         return fn
     fields = {f.name for f in dataclasses.fields(params)}
-    keywords = list(inspect.signature(fn).parameters)[2:]  # after (true_states, dt)
+    keywords = criterion_keywords(fn)
     bound = {k: getattr(params, k) for k in keywords if k in fields}
     return functools.partial(fn, **bound) if bound else fn
 
