@@ -275,3 +275,37 @@ def test_a_phase_without_steps_runs_resumes_and_reports(tmp_path, capsys):
     assert main(["status", str(run.path)]) == 0
     assert main(["report", str(run.path), "--out", str(tmp_path / "rep")]) == 0
     capsys.readouterr()
+
+
+def test_unsolved_stages_stops_at_the_end_of_a_stage_the_model_gives_no_chance(setup):
+    full = dataclasses.replace(CFG, solved_stop=0.5)
+    never = lambda s: False  # noqa: E731
+    a, _, _ = _run(setup, full, steps=400, success=never)
+    lrs = [e["lr"] for e in a.trace]
+    ends = [k for k in range(1, len(lrs)) if lrs[k] < lrs[k - 1]]  # first steps of a new stage
+    assert len(ends) >= 2, "the fixture's schedule should decay twice within 400 steps"
+    for k in (1, 2):
+        cut = dataclasses.replace(full, unsolved_stages=k)
+        b, _, _ = _run(setup, cut, steps=400, success=never)
+        assert b.stop_reason == "unsolved" and b.steps == ends[k - 1]
+        assert b.trace == a.trace[: ends[k - 1]]
+
+
+def test_unsolved_stages_leaves_a_trial_with_a_predicted_success_to_the_schedule(setup):
+    calls = []
+
+    def once(s):  # one particle of the starting policy's check succeeds, none afterwards
+        calls.append(1)
+        return len(calls) == 1
+
+    full = dataclasses.replace(CFG, solved_stop=0.5)
+    a, _, _ = _run(setup, full, steps=150, success=lambda s: False)
+    b, _, _ = _run(setup, dataclasses.replace(full, unsolved_stages=1), steps=150, success=once)
+    assert b.solved_checks[0] == [0, 1 / 8] and b.stop_reason == a.stop_reason
+    assert b.trace == a.trace
+
+
+def test_unsolved_stages_needs_the_solved_check():
+    with pytest.raises(ConfigError, match="optim.unsolved_stages.*solved_stop is 0"):
+        config.load("cartpole-paper", {"optim": {"unsolved_stages": 1}})
+    assert config.load("cartpole", {"optim": {"unsolved_stages": 1}}).optim.unsolved_stages == 1

@@ -29,6 +29,13 @@ schedule are spent after the policy already swings up in the model, and in 23 of
 after a first success of a 20-seed sweep the starting policy passed the check already (see
 docs/performance.md).
 
+``unsolved_stages = K > 0`` (off by default; needs ``solved_stop``) stops an optimisation in
+which no check so far has predicted a single particle to succeed at the end of the schedule's
+``K``-th stage (its ``K``-th learning-rate decay; ``stop_reason`` "unsolved"). Such a trial
+fails on the system in any case (on the cart-pole the model is not ready yet, see
+docs/algorithm.md), so what it is worth is the data its policy collects, while the later stages
+lower its cost by a few per cent in about half of its steps.
+
 A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries``
 times) and, when that does not help, by re-initialising the policy and Adam. Both are counted
 in the result. With ``grad_clip > 0`` the gradient is clipped to that global norm before each
@@ -110,6 +117,7 @@ class MonitoringSchedule:
         self.count = 0
         self.steps = 0
         self.signal = 0.0
+        self.decays = 0  # learning-rate decays so far (the stages ended)
         self.stop_reason = ""
         self.window = max(1, cfg.n_s // 4)  # steps per window of the floor stop
         self._floor_costs: deque[float] = deque(maxlen=cfg.n_s + self.window)
@@ -118,11 +126,16 @@ class MonitoringSchedule:
 
     def state(self) -> dict[str, Any]:
         """Everything :meth:`update` has changed, for :meth:`load_state`."""
-        return {**{k: getattr(self, k) for k in self._STATE}, "floor": list(self._floor_costs)}
+        return {
+            **{k: getattr(self, k) for k in self._STATE},
+            "decays": self.decays,
+            "floor": list(self._floor_costs),
+        }
 
     def load_state(self, state: dict[str, Any]) -> None:
         for k in self._STATE:
             setattr(self, k, state[k])
+        self.decays = state.get("decays", 0)  # checkpoints written before it was counted
         self._floor_costs.clear()
         self._floor_costs.extend(state["floor"])
 
@@ -154,6 +167,7 @@ class MonitoringSchedule:
             self.sigma_s = max(self.sigma_s / 2, self.cfg.sigma_s_min)
             self.dropout = max(self.dropout - self.cfg.dropout_step, 0.0)
             self.count = 0
+            self.decays += 1
             log.debug(
                 "schedule: lr %.4g, sigma_s %.4g, dropout %.3g", self.lr, self.sigma_s, self.dropout
             )
@@ -464,10 +478,21 @@ class _AdamSearch:
         res.trace.append(entry)
         if callback is not None:
             callback(entry)
+        decays = sched.decays
         if sched.update(cost):
             res.stop_reason = sched.stop_reason
             return True
+        if sched.decays > decays and self.unsolved():
+            res.stop_reason = "unsolved"
+            return True
         return False
+
+    def unsolved(self) -> bool:
+        """Whether ``optim.unsolved_stages`` stages have ended and no check of
+        ``optim.solved_stop`` so far predicted a single particle to succeed."""
+        k = self.cfg.unsolved_stages
+        checks = self.res.solved_checks
+        return bool(k and checks and self.sched.decays >= k and max(c[1] for c in checks) <= 0)
 
     def follow_schedule(self) -> None:
         """Give Adam the schedule's learning rate for the next step."""

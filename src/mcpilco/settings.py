@@ -179,6 +179,11 @@ class OptimConfig:
     default; the fixed check particles make the first pass an optimistic one).
     ``early_particles``: particles of the first ``early_trials`` learning trials, where the
     model has little data (0: ``particles`` in every trial; see docs/performance.md).
+    ``unsolved_stages``: with ``solved_stop``, a policy optimisation in which no check so far
+    has predicted a single particle to succeed stops at the end of this many stages of the
+    schedule (learning-rate decays; stop reason "unsolved"), since a trial the model gives no
+    chance is worth the data it collects more than the last per cent of its cost (0: off, the
+    full schedule; see :mod:`mcpilco.optimize`).
     """
 
     particles: int = 400
@@ -204,6 +209,7 @@ class OptimConfig:
     solved_confirm: bool = False
     early_particles: int = 0
     early_trials: int = 2
+    unsolved_stages: int = 0
 
 
 @dataclass
@@ -367,6 +373,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "optim.solved_stop": (0, 1, True),
     "optim.early_particles": (0, 10**7, True),
     "optim.early_trials": (0, 1000, True),
+    "optim.unsolved_stages": (0, 1000, True),
     "pilco.iterations": (1, 10**6, True),
     "pilco.restarts": (0, 1000, True),
     "pilco.history": (1, 10**4, True),
@@ -598,6 +605,11 @@ def _check_solved_stop(cfg: ExperimentConfig) -> None:
         if cfg.optim.solved_confirm:
             raise ConfigError(
                 "optim.solved_confirm: confirms the stop of optim.solved_stop, which is 0 (off)"
+            )
+        if cfg.optim.unsolved_stages:
+            raise ConfigError(
+                "optim.unsolved_stages: stops where the checks of optim.solved_stop predicted "
+                "no success, but optim.solved_stop is 0 (off)"
             )
         return
     if cfg.success == "none":
