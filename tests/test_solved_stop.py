@@ -306,6 +306,6 @@ def test_unsolved_stages_leaves_a_trial_with_a_predicted_success_to_the_schedule
 
 
 def test_unsolved_stages_needs_the_solved_check():
-    with pytest.raises(ConfigError, match="optim.unsolved_stages.*solved_stop is 0"):
+    with pytest.raises(ConfigError, match=r"optim.unsolved_stages.*solved_stop is 0"):
         config.load("cartpole-paper", {"optim": {"unsolved_stages": 1}})
     assert config.load("cartpole", {"optim": {"unsolved_stages": 1}}).optim.unsolved_stages == 1
