@@ -309,3 +309,11 @@ def test_unsolved_stages_needs_the_solved_check():
     with pytest.raises(ConfigError, match=r"optim.unsolved_stages.*solved_stop is 0"):
         config.load("cartpole-paper", {"optim": {"unsolved_stages": 1}})
     assert config.load("cartpole", {"optim": {"unsolved_stages": 1}}).optim.unsolved_stages == 1
+
+
+def test_unsolved_stages_applies_in_the_early_trials_only():
+    from mcpilco.settings import trial_optim
+
+    oc = config.load("cartpole", {"optim": {"unsolved_stages": 1, "early_trials": 2}}).optim
+    assert [trial_optim(oc, k).unsolved_stages for k in range(1, 6)] == [1, 1, 0, 0, 0]
+    assert [trial_optim(oc, k).particles for k in range(1, 6)] == [400] * 5

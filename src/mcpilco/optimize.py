@@ -31,10 +31,13 @@ docs/performance.md).
 
 ``unsolved_stages = K > 0`` (off by default; needs ``solved_stop``) stops an optimisation in
 which no check so far has predicted a single particle to succeed at the end of the schedule's
-``K``-th stage (its ``K``-th learning-rate decay; ``stop_reason`` "unsolved"). Such a trial
-fails on the system in any case (on the cart-pole the model is not ready yet, see
-docs/algorithm.md), so what it is worth is the data its policy collects, while the later stages
-lower its cost by a few per cent in about half of its steps.
+``K``-th stage (its ``K``-th learning-rate decay; ``stop_reason`` "unsolved"). In the first
+learning trials such a trial fails on the system in any case (on the cart-pole the model is not
+ready yet, see docs/algorithm.md), so what it is worth is the data its policy collects, while
+the later stages lower its cost by a few per cent in about half of its steps. Later, a model
+that is ready can need the later stages to find a swing-up the early ones do not predict, so
+the MC-PILCO loop applies the option in the first ``optim.early_trials`` learning trials only
+(:func:`mcpilco.settings.trial_optim`).
 
 A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries``
 times) and, when that does not help, by re-initialising the policy and Adam. Both are counted

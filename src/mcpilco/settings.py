@@ -179,11 +179,12 @@ class OptimConfig:
     default; the fixed check particles make the first pass an optimistic one).
     ``early_particles``: particles of the first ``early_trials`` learning trials, where the
     model has little data (0: ``particles`` in every trial; see docs/performance.md).
-    ``unsolved_stages``: with ``solved_stop``, a policy optimisation in which no check so far
-    has predicted a single particle to succeed stops at the end of this many stages of the
-    schedule (learning-rate decays; stop reason "unsolved"), since a trial the model gives no
-    chance is worth the data it collects more than the last per cent of its cost (0: off, the
-    full schedule; see :mod:`mcpilco.optimize`).
+    ``unsolved_stages``: with ``solved_stop``, in the first ``early_trials`` learning trials, a
+    policy optimisation in which no check so far has predicted a single particle to succeed
+    stops at the end of this many stages of the schedule (learning-rate decays; stop reason
+    "unsolved"): a trial the model gives no chance is worth the data it collects more than the
+    last per cent of its cost (0: off, the full schedule; see :mod:`mcpilco.optimize`).
+    ``early_trials``: the learning trials ``early_particles`` and ``unsolved_stages`` apply to.
     """
 
     particles: int = 400
@@ -583,10 +584,15 @@ def _check_policy(cfg: ExperimentConfig) -> None:
 
 def trial_optim(oc: OptimConfig, learning_trial: int) -> OptimConfig:
     """The optimisation settings of learning trial ``learning_trial`` (1 = the first after the
-    exploration): ``early_particles`` particles in the first ``early_trials``, else ``oc``."""
-    if oc.early_particles > 0 and learning_trial <= oc.early_trials:
-        return dataclasses.replace(oc, particles=oc.early_particles)
-    return oc
+    exploration): ``early_particles`` particles in the first ``early_trials``, and
+    ``unsolved_stages`` in those only (0 after them)."""
+    early = learning_trial <= oc.early_trials
+    changes: dict[str, int] = {}
+    if oc.early_particles > 0 and early:
+        changes["particles"] = oc.early_particles
+    if oc.unsolved_stages and not early:
+        changes["unsolved_stages"] = 0
+    return dataclasses.replace(oc, **changes) if changes else oc
 
 
 def _check_early_particles(cfg: ExperimentConfig) -> None:
