@@ -299,10 +299,11 @@ def test_unsolved_stages_leaves_a_trial_with_a_predicted_success_to_the_schedule
         return len(calls) == 1
 
     full = dataclasses.replace(CFG, solved_stop=0.5)
-    a, _, _ = _run(setup, full, steps=150, success=lambda s: False)
-    b, _, _ = _run(setup, dataclasses.replace(full, unsolved_stages=1), steps=150, success=once)
+    a, _, _ = _run(setup, full, steps=400, success=lambda s: False)
+    assert a.trace[-1]["lr"] < a.trace[0]["lr"]  # the schedule's stages ended, and
+    b, _, _ = _run(setup, dataclasses.replace(full, unsolved_stages=1), steps=400, success=once)
     assert b.solved_checks[0] == [0, 1 / 8] and b.stop_reason == a.stop_reason
-    assert b.trace == a.trace
+    assert b.trace == a.trace  # the option did not stop the optimisation at their end
 
 
 def test_unsolved_stages_needs_the_solved_check():
