@@ -318,3 +318,21 @@ def test_unsolved_stages_applies_in_the_early_trials_only():
     oc = config.load("cartpole", {"optim": {"unsolved_stages": 1, "early_trials": 2}}).optim
     assert [trial_optim(oc, k).unsolved_stages for k in range(1, 6)] == [1, 1, 0, 0, 0]
     assert [trial_optim(oc, k).particles for k in range(1, 6)] == [400] * 5
+
+
+def test_unsolved_stages_counts_the_stages_across_a_resume(setup):
+    cfg = dataclasses.replace(CFG, solved_stop=0.5, unsolved_stages=2)
+    never = lambda s: False  # noqa: E731
+    ref, ref_pol, _ = _run(setup, cfg, steps=400, success=never)
+    assert ref.stop_reason == "unsolved"
+    lrs = [e["lr"] for e in ref.trace]
+    first_decay = next(k for k in range(1, len(lrs)) if lrs[k] < lrs[k - 1])
+    states = []
+    _run(setup, cfg, steps=400, success=never, checkpoint=lambda s: states.append(_saved(s)),
+         checkpoint_every_s=0.0)  # fmt: skip
+    cut = next(s for s in states if len(s["trace"]) == first_decay + 1)  # after the first decay
+    assert cut["schedule"]["decays"] == 1
+    res, pol, _ = _run(setup, cfg, steps=400, success=never, resume=cut)
+    assert res.trace == ref.trace and res.stop_reason == "unsolved"
+    for k, v in pol.state_dict().items():
+        assert torch.equal(v, ref_pol.state_dict()[k]), k
