@@ -277,12 +277,16 @@ def test_a_phase_without_steps_runs_resumes_and_reports(tmp_path, capsys):
     capsys.readouterr()
 
 
+def _stage_ends(trace):
+    """The steps of a trace at which a new stage of the schedule began (lower learning rate)."""
+    return [k for k in range(1, len(trace)) if trace[k]["lr"] < trace[k - 1]["lr"]]
+
+
 def test_unsolved_stages_stops_at_the_end_of_a_stage_the_model_gives_no_chance(setup):
     full = dataclasses.replace(CFG, solved_stop=0.5)
     never = lambda s: False  # noqa: E731
     a, _, _ = _run(setup, full, steps=400, success=never)
-    lrs = [e["lr"] for e in a.trace]
-    ends = [k for k in range(1, len(lrs)) if lrs[k] < lrs[k - 1]]  # first steps of a new stage
+    ends = _stage_ends(a.trace)
     assert len(ends) >= 2, "the fixture's schedule should decay twice within 400 steps"
     for k in (1, 2):
         cut = dataclasses.replace(full, unsolved_stages=k)
@@ -325,8 +329,7 @@ def test_unsolved_stages_counts_the_stages_across_a_resume(setup):
     never = lambda s: False  # noqa: E731
     ref, ref_pol, _ = _run(setup, cfg, steps=400, success=never)
     assert ref.stop_reason == "unsolved"
-    lrs = [e["lr"] for e in ref.trace]
-    first_decay = next(k for k in range(1, len(lrs)) if lrs[k] < lrs[k - 1])
+    first_decay = _stage_ends(ref.trace)[0]
     states = []
     _run(setup, cfg, steps=400, success=never, checkpoint=lambda s: states.append(_saved(s)),
          checkpoint_every_s=0.0)  # fmt: skip

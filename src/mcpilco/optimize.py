@@ -481,11 +481,10 @@ class _AdamSearch:
         res.trace.append(entry)
         if callback is not None:
             callback(entry)
-        decays = sched.decays
         if sched.update(cost):
             res.stop_reason = sched.stop_reason
             return True
-        if sched.decays > decays and self.unsolved():
+        if self.unsolved():  # first true at the decay that ends stage K, or never
             res.stop_reason = "unsolved"
             return True
         return False
