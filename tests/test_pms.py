@@ -3,10 +3,10 @@ import pytest
 import torch
 
 from conftest import TINY_PMS, tiny_config
-from mcpilco import config
+from mcpilco import config, rollout_kernel
 from mcpilco.algorithms import ALGORITHMS, make_algorithm
 from mcpilco.algorithms.pms import MCPILCO4PMS
-from mcpilco.measurement import MeasuredSystem, offline_process
+from mcpilco.measurement import MeasuredSystem, MeasurementModel, offline_process
 from mcpilco.rollout import FusedStep, pms_rollout
 from mcpilco.runs import RunDir
 
@@ -26,6 +26,12 @@ def run_tiny(path, cfg):
 def pms_run(tmp_path_factory):
     torch.set_num_threads(1)
     return run_tiny(tmp_path_factory.mktemp("pms") / "run", tiny())
+
+
+@pytest.fixture(scope="module")
+def pms_run32(tmp_path_factory):
+    torch.set_num_threads(1)
+    return run_tiny(tmp_path_factory.mktemp("pms32") / "run", tiny(dtype="float32"))
 
 
 def test_registered_and_presets_load():
@@ -158,6 +164,44 @@ def test_fused_chain_equals_separate_calls(pms_run, dropout, sample):
         out.append([states.detach(), inputs.detach(), est.detach(), *grads])
     for a, b in zip(*out, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+
+
+@pytest.mark.skipif(not rollout_kernel.available(), reason="numba cannot be imported")
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("order, measured", [(1, ("p", "theta")), (3, ("p", "theta", "dp"))])
+@pytest.mark.parametrize("dropout, sample", [(0.25, True), (0.0, False)])
+def test_compiled_kernel_runs_the_chain_like_the_torch_path(
+    request, pms_run, dtype, order, measured, dropout, sample
+):
+    # the compiled rollout with the estimator in its loop: the torch path's states, inputs,
+    # estimates and gradients (policy and initial states, through the filter's memory), for a
+    # first- and a third-order filter, the second with a measured velocity beside an estimated one
+    algo, _ = pms_run if dtype == torch.float64 else request.getfixturevalue("pms_run32")
+    meas = MeasurementModel.build(
+        algo.spec, 1 / 30, measured, 3e-3, velocity_filter_order=order, velocity_cutoff_hz=7.5
+    )
+    model, policy = algo.model, algo.policy
+    out = {}
+    for kernel in ("torch", "auto"):
+        g = torch.Generator().manual_seed(5)
+        x0 = (0.05 * torch.randn(30, 4, generator=g, dtype=dtype)).requires_grad_()
+        policy.zero_grad()
+        states, inputs, est = pms_rollout(
+            model, policy, x0, 12, g, meas, dropout=dropout, sample=sample,
+            return_estimates=True, kernel=kernel,
+        )  # fmt: skip
+        compiled = states.grad_fn.name().startswith("_KernelFn")
+        assert compiled == (kernel == "auto")
+        w = torch.linspace(0.5, 1.5, 4, dtype=dtype)
+        (torch.sin(states * w).sum() + 0.1 * inputs.square().sum()).backward()
+        grads = [p.grad.clone() for p in policy.parameters()]
+        out[kernel] = [states.detach(), inputs.detach(), est, x0.grad.clone(), *grads]
+    # float32: the finite difference of noisy positions amplifies rounding (4e-4 seen)
+    tol = 1e-9 if dtype == torch.float64 else 2e-3
+    for a, b in zip(out["torch"], out["auto"], strict=True):
+        scale = float(a.detach().abs().max())
+        assert float((a - b).detach().abs().max()) <= tol * max(scale, 1e-30)
+    assert float(out["auto"][3].abs().max()) > 0  # the initial states' gradient is not empty
 
 
 def test_plain_mcpilco_on_the_position_only_system(tmp_path):

@@ -252,7 +252,7 @@ class ParticlePool:
             noise = (self.meas[:, a:b].contiguous(), (eps, masks))
             states, inputs = pms_rollout(
                 self.model, self.policy, x0, self.horizon, self._dummy, self.measurement,
-                noise=noise,
+                noise=noise, kernel=self.kernel,
             )  # fmt: skip
         return trajectory_costs(self.cost_fn, states, inputs).sum() / self.particles
 

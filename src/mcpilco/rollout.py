@@ -285,17 +285,33 @@ def rollout(
     Returns:
         ``states [T+1, M, dx]`` and ``inputs [T, M, du]``.
     """
-    if kernel != "auto":
-        check_kernel(kernel, "kernel")
+    step, compiled = _kernel_step(model, policy, x0, fused, kernel, observe)
     if noise is None:
         noise = draw_noise(model, policy, x0.shape[0], steps, generator, dropout, sample, x0)
     eps, masks = noise
-    timed = bool(getattr(policy, "time_varying", False))
-    step = FusedStep.build(model, policy, x0.dtype) if fused and not timed else None
-    if kernel != "torch" and RolloutKernel.reason(model, policy, x0, step, observe) is None:
+    if compiled:
         assert step is not None
         return RolloutKernel(step)(x0, steps, eps, masks)
+    timed = bool(getattr(policy, "time_varying", False))
     return _stepwise(model, policy, x0, steps, step, eps, masks, observe, timed)
+
+
+def _kernel_step(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    x0: Tensor,
+    fused: bool,
+    kernel: str,
+    observe: Callable[[int, Tensor], Tensor] | None = None,
+) -> tuple[FusedStep | None, bool]:
+    """The pair's :class:`FusedStep` (None where it does not apply or ``fused`` is false) and
+    whether the compiled kernel rolls it out (``kernel``, see :func:`rollout`)."""
+    if kernel != "auto":
+        check_kernel(kernel, "kernel")
+    timed = bool(getattr(policy, "time_varying", False))
+    step = FusedStep.build(model, policy, x0.dtype) if fused and not timed else None
+    compiled = kernel != "torch" and RolloutKernel.reason(model, policy, x0, step, observe) is None
+    return step, compiled
 
 
 def _stepwise(
@@ -368,6 +384,7 @@ def pms_rollout(
     return_estimates: bool = False,
     fused: bool = True,
     noise: tuple[torch.Tensor, Noise] | None = None,
+    kernel: str = "auto",
 ) -> tuple[torch.Tensor, ...]:
     """Propagate M particles with the online measurement chain in the loop.
 
@@ -392,6 +409,8 @@ def pms_rollout(
             qualify; same numbers as ``False``, which calls them separately.
         noise: The random numbers of :func:`pms_noise` for these particles (``generator``,
             ``dropout`` and ``sample`` are then not used; see :mod:`mcpilco.parallel`).
+        kernel: As for :func:`mcpilco.rollout.rollout`: where the compiled kernel applies,
+            it runs the measurement chain too (same numbers up to rounding).
 
     Returns:
         ``states [T+1, M, dx]`` (true particle states, for the cost), ``inputs [T, M, du]``
@@ -402,17 +421,39 @@ def pms_rollout(
             model, policy, measurement, x0.shape[0], steps, generator, dropout, sample, x0
         )
     meas_noise, model_noise = noise
+    step, compiled = _kernel_step(model, policy, x0, fused, kernel)
+    if compiled:  # the kernel runs the measurement chain itself
+        assert step is not None
+        out = RolloutKernel(step, measurement)(x0, steps, *model_noise, meas_noise)
+        return out if return_estimates else out[:2]
+    out = _observed_rollout(model, policy, x0, steps, generator, measurement, noise, fused)
+    return out if return_estimates else out[:2]
+
+
+def _observed_rollout(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    x0: Tensor,
+    steps: int,
+    generator: torch.Generator,
+    measurement: MeasurementModel,
+    noise: tuple[Tensor, Noise],
+    fused: bool,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`pms_rollout` on the torch path: states, inputs and the estimates the policy saw,
+    the estimator called by :func:`rollout` as its ``observe``."""
+    meas_noise, model_noise = noise
     meas = torch.tensor(measurement.measured, device=x0.device)
     est = measurement.estimator()
-    xhs: list[torch.Tensor] = []
+    xhs: list[Tensor] = []
 
-    def observe(t: int, x: torch.Tensor) -> torch.Tensor:
+    def observe(t: int, x: Tensor) -> Tensor:
         z = x.index_select(-1, meas) + meas_noise[t]
         xhs.append(est.reset(z) if t == 0 else est.update(z))
         return xhs[-1]
 
-    # the noise is given: rollout draws nothing, so generator, dropout and sample are unused
-    out = rollout(
+    # the noise is given: rollout draws nothing from the generator
+    states, inputs = rollout(
         model, policy, x0, steps, generator, fused=fused, observe=observe, noise=model_noise
     )
-    return (*out, torch.stack(xhs)) if return_estimates else out
+    return states, inputs, torch.stack(xhs)

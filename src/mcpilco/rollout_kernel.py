@@ -14,12 +14,14 @@ policy's parameter gradient ``g_E^T z`` of all steps is one product at the end.
 
 Same maths as the torch path, same numbers up to floating-point rounding, in the dtype of the
 tensors (float64 or float32). It applies where :class:`~mcpilco.rollout.FusedStep` does, with a
-SE, polynomial (MPK) or SE + MPK kernel, on the CPU, without ``observe`` (MC-PILCO4PMS) and
-when numba can be imported; ``optim.kernel`` chooses (``"auto"``: this kernel where it
-applies, ``"torch"``: never, ``"numba"``: like auto but numba must be importable). The
-compiled code is cached on disk (numba ``cache=True``); where no cache directory is writable it
-is compiled in every process instead (about as long as the first call of a cached one).
-``tests/test_rollout_kernel.py`` checks states, inputs and gradients against the torch paths.
+SE, polynomial (MPK) or SE + MPK kernel, on the CPU and when numba can be imported, without a
+generic ``observe``; MC-PILCO4PMS's measurement chain (:func:`mcpilco.rollout.pms_rollout`: noisy
+positions, filtered finite-difference velocities, the policy on the estimate) runs inside it.
+``optim.kernel`` chooses (``"auto"``: this kernel where it applies, ``"torch"``: never,
+``"numba"``: like auto but numba must be importable). The compiled code is cached on disk
+(numba ``cache=True``); where no cache directory is writable it is compiled in every process
+instead (about as long as the first call of a cached one). ``tests/test_rollout_kernel.py``
+and ``tests/test_pms.py`` check states, inputs and gradients against the torch paths.
 """
 
 from __future__ import annotations
@@ -375,6 +377,17 @@ def _gp_output(
 
 
 @_jit
+def _poly_diag(kp, coef, n, dpoly, zero):  # pragma: no cover - compiled
+    """``dpoly [M]`` = sum_s coef_s phi_s^2 of the monomials ``kp[:, n:]`` (one output)."""
+    for i in range(kp.shape[0]):
+        acc = zero
+        for s in range(coef.shape[0]):
+            v = kp[i, n + s]
+            acc += v * v * coef[s]
+        dpoly[i] = acc
+
+
+@_jit
 def _integrate(x, d, a_mat, b_mat, x_next, zero):  # pragma: no cover - compiled
     """``x_next`` = x A^T + d B^T."""
     dx, nout = x.shape[1], d.shape[1]
@@ -389,11 +402,85 @@ def _integrate(x, d, a_mat, b_mat, x_next, zero):  # pragma: no cover - compiled
 
 
 @_jit
+def _filter_state(chain, m_num, dx, dt):  # pragma: no cover - compiled
+    """Scratch for the estimator of ``chain`` (see :meth:`RolloutKernel.chain`): the filter
+    state ``prev [M, nv]``, ``zf [M, nv, order]`` (or their adjoints) and an estimate (or its
+    gradient) ``[M, dx]``; empty without a chain."""
+    pms, vel, fa = chain[0], chain[3], chain[6]
+    nv = vel.shape[0] if pms else 0
+    order = fa.shape[0] - 1 if pms else 0
+    return np.zeros((m_num, nv), dt), np.zeros((m_num, nv, order), dt), np.empty((m_num, dx), dt)
+
+
+@_jit
+def _estimate(t, x, chain, prev, zf, xh):  # pragma: no cover - compiled
+    """MC-PILCO4PMS's online estimate ``xh [M, dx]`` of the particles ``x`` at step ``t``
+    (:class:`mcpilco.measurement.OnlineEstimator`): the measured components ``meas`` plus their
+    noise ``noise[t]``; each estimated velocity ``vel[k]`` the low-pass filtered (``fb``,
+    ``fa``) finite difference of its measured source ``src[k]`` (``prev``, ``zf``: the filter
+    state)."""
+    noise, meas, vel, src, fb, fa, fdt = chain[1:]
+    nz = zf.shape[2]
+    for i in range(x.shape[0]):
+        for c in range(meas.shape[0]):
+            xh[i, meas[c]] = x[i, meas[c]] + noise[t, i, c]
+        for k in range(vel.shape[0]):
+            s = xh[i, src[k]]
+            if t == 0:
+                prev[i, k] = s
+                for j in range(nz):
+                    zf[i, k, j] = s * 0
+                xh[i, vel[k]] = s * 0
+                continue
+            v = (s - prev[i, k]) / fdt
+            prev[i, k] = s
+            out = fb[0] * v
+            if nz > 0:
+                out += zf[i, k, 0]
+            for j in range(nz):
+                zn = fb[j + 1] * v - fa[j + 1] * out
+                if j + 1 < nz:
+                    zn += zf[i, k, j + 1]
+                zf[i, k, j] = zn
+            xh[i, vel[k]] = out
+
+
+@_jit
+def _estimate_backward(t, gxh, gx, chain, lam_p, lam_z):  # pragma: no cover - compiled
+    """The gradient ``gxh [M, dx]`` on the estimate of step ``t`` onto the particles' state
+    ``gx`` (the measured components of step ``t``), and through the filter state onto earlier
+    steps (``lam_p``, ``lam_z``: the adjoints of the filter state after step ``t``, updated to
+    those after step ``t - 1``)."""
+    meas, vel, src, fb, fa, fdt = chain[2:]
+    nz = lam_z.shape[2]
+    for i in range(gx.shape[0]):
+        for c in range(meas.shape[0]):
+            gx[i, meas[c]] += gxh[i, meas[c]]
+        for k in range(vel.shape[0]):
+            if t == 0:  # the estimator starts at the first measurement, velocities zero
+                gx[i, src[k]] += lam_p[i, k]
+                continue
+            g_out = gxh[i, vel[k]]
+            for j in range(nz):
+                g_out -= lam_z[i, k, j] * fa[j + 1]
+            g_v = fb[0] * g_out
+            for j in range(nz):
+                g_v += lam_z[i, k, j] * fb[j + 1]
+            g_v = g_v / fdt
+            gx[i, src[k]] += g_v + lam_p[i, k]
+            lam_p[i, k] = -g_v
+            for j in range(nz - 1, 0, -1):
+                lam_z[i, k, j] = lam_z[i, k, j - 1]
+            if nz > 0:
+                lam_z[i, k, 0] = g_out
+
+
+@_jit
 def _forward(
     x0, a_mat, b_mat, lin, ang, inv, czt, czn, w_eff, umax,
     se, poly, il, ct, cbase, w12, c1, idx, coef, palpha, pkp, s2,
     ymean, ystd, yvar, nvar, vfloor, sample, eps, has_mask, mask, bounded, lo, hi, cst, save,
-    states, inputs, pp, su_s, q_s, s_s, g_s, keep_s, sd_s, ins_s, qq_s,
+    chain, states, inputs, pp, su_s, q_s, s_s, g_s, keep_s, sd_s, ins_s, qq_s, est, fq_s,
 ):  # fmt: skip  # pragma: no cover - compiled
     t_steps, m_num, dx = inputs.shape[0], x0.shape[0], x0.shape[1]
     du, nf = inputs.shape[2], czt.shape[0]
@@ -413,6 +500,8 @@ def _forward(
     aq = np.empty((m_num, dq), dt)
     dpoly = np.empty(m_num, dt)
     d = np.empty((m_num, nout), dt)
+    pms = chain[0]
+    prev, zf, _ = _filter_state(chain, m_num, dx, dt)
     for i in range(m_num):
         for j in range(dx):
             states[0, i, j] = x0[i, j]
@@ -420,7 +509,12 @@ def _forward(
         ts = t if save else 0
         _features(states[t], lin, ang, f)
         p = pp[ts]
-        _policy_forward(f, inv, czt, czn, z, p, has_mask, mask, t, cst)
+        if pms:  # the policy sees the online estimate, the model the particle
+            _estimate(t, states[t], chain, prev, zf, est[t])
+            _features(est[t], lin, ang, fq_s[ts])
+            _policy_forward(fq_s[ts], inv, czt, czn, z, p, has_mask, mask, t, cst)
+        else:
+            _policy_forward(f, inv, czt, czn, z, p, has_mask, mask, t, cst)
         np.dot(p, w_eff, act)
         q = qq_s[ts]
         _gp_queries(f, act, umax, su_s[ts], inputs[t], q)
@@ -428,12 +522,7 @@ def _forward(
             _monomials(q, idx, kp, n, one)
         for b in range(nout):
             if poly:
-                for i in range(m_num):
-                    acc = zero
-                    for s in range(ns):
-                        v = kp[i, n + s]
-                        acc += v * v * coef[b, s]
-                    dpoly[i] = acc
+                _poly_diag(kp, coef[b], n, dpoly, zero)
             if se:
                 _se_products(q, il[b], ct[b], cbase[b], w12[b], c1[b], aq, ka, kp, r, sb, cst)
             else:
@@ -444,6 +533,8 @@ def _forward(
                 ins_s, d,
             )  # fmt: skip
         _integrate(states[t], d, a_mat, b_mat, states[t + 1], zero)
+    if pms:
+        _estimate(t_steps, states[t_steps], chain, prev, zf, est[t_steps])
 
 
 @_jit
@@ -561,6 +652,31 @@ def _feature_backward(q, inv, lin, ang, gzc, rows, z_t, g_inv, gq, gx):  # pragm
 
 
 @_jit
+def _feature_backward_split(
+    q, fq, inv, lin, ang, gzc, rows, z_t, g_inv, gq, gx, gxh
+):  # pragma: no cover
+    """:func:`_feature_backward` where the policy saw other features ``fq`` (of the estimate)
+    than the model's ``q``: the model's gradient goes to ``gx``, the policy's to ``gxh`` (the
+    gradient on the estimate)."""
+    nf, nl, na = inv.shape[0], lin.shape[0], ang.shape[0]
+    for i in range(q.shape[0]):
+        for j in range(nf):
+            zj = fq[i, j] * inv[j]
+            z_t[i, j] = zj
+            gz = gzc[i, j] - zj * rows[i]
+            g_inv[j] += gz * fq[i, j]
+            gzc[i, j] = gz * inv[j]  # now the gradient on the policy's features
+        for j in range(nl):
+            gx[i, lin[j]] += gq[i, j]
+            gxh[i, lin[j]] = gzc[i, j]
+        for j in range(na):
+            gx[i, ang[j]] += gq[i, nl + j] * q[i, nl + na + j] - gq[i, nl + na + j] * q[i, nl + j]
+            gxh[i, ang[j]] = (
+                gzc[i, nl + j] * fq[i, nl + na + j] - gzc[i, nl + na + j] * fq[i, nl + j]
+            )
+
+
+@_jit
 def _centre_grads(pp, zall, cz, cols, g_cz, zero):  # pragma: no cover - compiled
     """g_c' = sum_t g_E^T z - c' colsum(g_E), one product over all steps (``pp``: g_E of every
     step, ``zall``: z of every step, ``cols``: g_E's column sums)."""
@@ -580,7 +696,7 @@ def _centre_grads(pp, zall, cz, cols, g_cz, zero):  # pragma: no cover - compile
 def _backward(
     g_states, g_inputs, a_mat, b_mat, lin, ang, inv, cz, w_eff,
     se, poly, il, idx, coef, palpha, ystd, yvar, sample, eps, bounded, cst,
-    pp, su_s, q_s, s_s, g_s, keep_s, sd_s, ins_s, qq_s,
+    pp, su_s, q_s, s_s, g_s, keep_s, sd_s, ins_s, qq_s, chain, fq_s,
     g_x0, g_inv, g_cz, g_w,
 ):  # fmt: skip  # pragma: no cover - compiled
     t_steps, m_num, dx = g_inputs.shape[0], g_states.shape[1], g_states.shape[2]
@@ -601,6 +717,7 @@ def _backward(
     xt = np.empty(dq + 1, dt)
     phi = np.empty(ns, dt)
     zall = np.empty((t_steps, m_num, nf), dt)
+    lam_p, lam_z, gxh = _filter_state(chain, m_num, dx, dt)
     g_inv[:] = zero
     g_w[:] = zero
     for t in range(t_steps - 1, -1, -1):
@@ -622,7 +739,12 @@ def _backward(
         p = pp[t]
         _policy_backward(p, ga, w_eff, g_w, rows, cols, zero)
         gzc = np.dot(p, cz)  # g_E c'
-        _feature_backward(q, inv, lin, ang, gzc, rows, zall[t], g_inv, gq, gx)
+        if chain[0]:
+            fq = fq_s[t]
+            _feature_backward_split(q, fq, inv, lin, ang, gzc, rows, zall[t], g_inv, gq, gx, gxh)
+            _estimate_backward(t, gxh, gx, chain, lam_p, lam_z)
+        else:
+            _feature_backward(q, inv, lin, ang, gzc, rows, zall[t], g_inv, gq, gx)
         for i in range(m_num):
             for j in range(dx):
                 carry[i, j] = gx[i, j]
@@ -738,7 +860,7 @@ def _gp_constants(fp: Any) -> dict[str, np.ndarray]:
 class RolloutKernel:
     """The compiled rollout of one (model, policy) pair; build with :meth:`build`."""
 
-    def __init__(self, step: Any) -> None:
+    def __init__(self, step: Any, measurement: Any = None) -> None:
         self.step = step
         fp = step.fp
         self.fp = fp
@@ -761,6 +883,21 @@ class RolloutKernel:
             self.lo = bounds[0].detach().contiguous().numpy()
             self.hi = bounds[1].detach().contiguous().numpy()
         self.umax = step.policy.u_max.detach().contiguous().numpy()
+        # MC-PILCO4PMS: the policy sees the online estimate of ``measurement``
+        self.pms = measurement is not None
+        m = measurement
+        meas, vel, src = (m.measured, m.estimated, m.sources) if self.pms else ((), (), ())
+        self._chain = (
+            *(np.asarray(v, dtype=np.int64) for v in (meas, vel, src)),
+            np.asarray(m.b if self.pms else [1.0], dtype=npdt),
+            np.asarray(m.a if self.pms else [1.0], dtype=npdt),
+            npdt.type(m.dt if self.pms else 1.0),
+        )
+
+    def chain(self, noise: np.ndarray) -> tuple:
+        """The estimator's constants as the compiled loops take them: ``(pms, noise [T+1, M,
+        n_measured], measured, estimated velocities, their sources, b, a, dt)``."""
+        return (self.pms, noise, *self._chain)
 
     @staticmethod
     def reason(model: Any, policy: Any, x0: Tensor, step: Any, observe: Any) -> str | None:
@@ -788,15 +925,24 @@ class RolloutKernel:
         steps: int,
         eps: Tensor | None,
         masks: tuple[Tensor, float] | None,
-    ) -> tuple[Tensor, Tensor]:
+        noise: Tensor | None = None,
+    ) -> tuple[Tensor, ...]:
+        """``states [T+1, M, dx]`` and ``inputs [T, M, du]``; built with a measurement model,
+        also the estimates ``[T+1, M, dx]`` the policy saw (no gradient) from the measurement
+        noise ``noise [T+1, M, n_measured]``."""
         k = self.step.constants(1.0 if masks is None else masks[1])
         keep = None if masks is None else masks[0]
-        return _KernelFn.apply(x0, k.inv, k.cz, k.w_eff, self, steps, eps, keep)
+        if self.pms != (noise is not None):
+            raise ValueError("the measurement noise goes with a kernel built on a measurement")
+        states, inputs, est = _KernelFn.apply(
+            x0, k.inv, k.cz, k.w_eff, self, steps, eps, keep, noise
+        )
+        return (states, inputs, est) if self.pms else (states, inputs)
 
 
 class _KernelFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x0, inv, cz, w_eff, kern: RolloutKernel, steps, eps, keep):  # type: ignore[override]
+    def forward(ctx, x0, inv, cz, w_eff, kern: RolloutKernel, steps, eps, keep, noise):  # type: ignore[override]
         gp = kern.gp
         dt = kern.dtype
         m, dx = x0.shape
@@ -819,7 +965,9 @@ class _KernelFn(torch.autograd.Function):
             "sd_s": np.empty((ts, m, nout) if eps is not None else (0, 0, 0), kern.cst.dtype),
             "ins_s": np.empty((ts, m, nout) if kern.bounded else (0, 0, 0), np.bool_),
             "qq_s": np.empty((ts, m, dq), kern.cst.dtype),
+            "fq_s": np.empty((ts, m, nf) if kern.pms else (0, 0, 0), kern.cst.dtype),
         }
+        est = torch.empty((steps + 1, m, dx) if kern.pms else (0, 0, 0), dtype=dt)
         czd = cz.detach()
         xn = _np(x0)
         invn, czn_, wn = _np(inv), _np(czd), _np(w_eff)
@@ -840,10 +988,10 @@ class _KernelFn(torch.autograd.Function):
                 gp["idx"], gp["coef"], gp["palpha"], gp["pkp"], gp["s2"],
                 gp["y_mean"], gp["y_std"], gp["y_var"], gp["noise_var"], kern.vfloor,
                 eps is not None, epsn, keep is not None, maskn, kern.bounded, kern.lo, kern.hi,
-                kern.cst, save,
+                kern.cst, save, kern.chain(_np(noise, xn, 3)),
                 states.numpy(), inputs.numpy(), bufs["pp"], bufs["su_s"], bufs["q_s"],
                 bufs["s_s"], bufs["g_s"], bufs["keep_s"], bufs["sd_s"], bufs["ins_s"],
-                bufs["qq_s"],
+                bufs["qq_s"], est.numpy(), bufs["fq_s"],
             )  # fmt: skip
         if save:
             ctx.kern, ctx.bufs, ctx.eps, ctx.sample = kern, bufs, epsn, eps is not None
@@ -851,11 +999,12 @@ class _KernelFn(torch.autograd.Function):
             ctx.x_grad = ctx.needs_input_grad[0]
         else:
             ctx.bufs = None
-        return states, inputs
+        ctx.mark_non_differentiable(est)
+        return states, inputs, est
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, g_states, g_inputs):  # type: ignore[override]
+    def backward(ctx, g_states, g_inputs, g_est):  # type: ignore[override]
         if ctx.bufs is None:
             raise RuntimeError("the rollout kernel ran without saving for the backward")
         kern: RolloutKernel = ctx.kern
@@ -875,7 +1024,9 @@ class _KernelFn(torch.autograd.Function):
                 kern.fp.se, kern.fp.poly, gp["il"], gp["idx"], gp["coef"], gp["palpha"],
                 gp["y_std"], gp["y_var"], ctx.sample, ctx.eps, kern.bounded, kern.cst,
                 b["pp"], b["su_s"], b["q_s"], b["s_s"], b["g_s"], b["keep_s"], b["sd_s"],
-                b["ins_s"], b["qq_s"], g_x0.numpy(), g_inv.numpy(), g_cz.numpy(), g_w.numpy(),
+                b["ins_s"], b["qq_s"],
+                kern.chain(_np(None, ctx.eps, 3)), b["fq_s"],
+                g_x0.numpy(), g_inv.numpy(), g_cz.numpy(), g_w.numpy(),
             )  # fmt: skip
         ctx.bufs = None  # the activations were overwritten: once differentiable
-        return (g_x0 if ctx.x_grad else None), g_inv, g_cz, g_w, None, None, None, None
+        return (g_x0 if ctx.x_grad else None), g_inv, g_cz, g_w, None, None, None, None, None

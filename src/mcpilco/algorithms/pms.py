@@ -46,7 +46,9 @@ class FilteredMeasurement:
                 "measurement.measured: algorithm 'mcpilco4pms' needs unmeasured velocities"
             )
         self.measurement: MeasurementModel = loop.system.measurement
-        self.rollout = functools.partial(pms_rollout, measurement=self.measurement)
+        self.rollout = functools.partial(
+            pms_rollout, measurement=self.measurement, kernel=loop.cfg.optim.kernel
+        )
 
     def process(
         self, trial: int, states: np.ndarray, inputs: np.ndarray
