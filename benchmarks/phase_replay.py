@@ -58,7 +58,7 @@ from common import commit, machine, read_results, write_labelled, write_results
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.cli import _overrides
-from mcpilco.runs import CONFIG, RunDir, model_file, particles_file, policy_file
+from mcpilco.runs import CONFIG, RunDir, data_file, model_file, particles_file, policy_file
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE / "results/phase_replay.json"
@@ -74,11 +74,14 @@ def row(rows: list[dict[str, Any]], trial: int, phase: str) -> dict[str, Any]:
     return next(r for r in rows if r["trial"] == trial and r["phase"] == phase)
 
 
-def replay(run_path: Path, overrides: dict[str, Any], scratch: Path) -> dict[str, Any] | None:
-    """Re-run the policy phase of the first successful trial of one run with ``overrides``."""
+def replay(
+    run_path: Path, overrides: dict[str, Any], scratch: Path, trial: int | None = None
+) -> dict[str, Any] | None:
+    """Re-run the policy phase of ``trial`` (default: the first successful trial) of one run
+    with ``overrides``."""
     src = RunDir.open(run_path)
     rows = src.metrics()
-    k = first_success(rows)
+    k = first_success(rows) if trial is None else trial
     if k is None:
         return None
     cfg = config.load(run_path / CONFIG, overrides)
@@ -113,7 +116,21 @@ def replay(run_path: Path, overrides: dict[str, Any], scratch: Path) -> dict[str
         "seconds_replayed": seconds,
         "s_per_step_replayed": seconds / max(pol["steps"], 1),
         "solved_checks": pol.get("solved_checks"),
+        "final_second_recorded": final_second(src, k, cfg.system.dt),
+        "final_second_replayed": final_second(run, k, cfg.system.dt),
     }
+
+
+def final_second(run: RunDir, trial: int, dt: float) -> dict[str, float] | None:
+    """Largest cart offset and pole angle from upright over the executed trial's last second
+    (cart-pole layout ``[p, theta, ...]``; the true states where the run stores them)."""
+    d = run.read_npz(data_file(trial))
+    x = d["true_states"] if "true_states" in d else d["states"]
+    if x.shape[1] < 2:
+        return None
+    tail = x[-(round(1.0 / dt) + 1) :]
+    angle = np.abs((tail[:, 1] - np.pi + np.pi) % (2 * np.pi) - np.pi)
+    return {"max_abs_p": float(np.abs(tail[:, 0]).max()), "max_angle": float(angle.max())}
 
 
 def summary(cases: list[dict[str, Any]]) -> dict[str, Any]:
@@ -124,6 +141,7 @@ def summary(cases: list[dict[str, Any]]) -> dict[str, Any]:
         "cases": len(cases),
         "success_kept": sum(c["success_recorded"] and c["success_replayed"] for c in cases),
         "success_lost": sum(c["success_recorded"] and not c["success_replayed"] for c in cases),
+        "success_gained": sum(c["success_replayed"] and not c["success_recorded"] for c in cases),
         "steps_recorded": sum(c["steps_recorded"] for c in cases),
         "steps_replayed": sum(c["steps_replayed"] for c in cases),
         "median_step_ratio": statistics.median(ratios),
@@ -225,6 +243,7 @@ def main() -> None:
     ap.add_argument("--stop-steps", type=int, default=200)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--seeds", type=int, nargs="*", help="default: every seed of the sweep")
+    ap.add_argument("--trial", type=int, help="replay this trial (default: the first success)")
     ap.add_argument(
         "--budget-s", type=float, default=None, help="start no new case after this many seconds"
     )
@@ -264,7 +283,7 @@ def main() -> None:
             if args.budget_s is not None and time.perf_counter() - start > args.budget_s:
                 print(f"budget of {args.budget_s:.0f} s spent: stopping before {r.name}")
                 break
-            case = replay(r, overrides, Path(scratch))
+            case = replay(r, overrides, Path(scratch), args.trial)
             if case is None:
                 print(f"{r.name}: no successful trial, skipped")
                 continue
