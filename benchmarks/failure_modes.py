@@ -55,12 +55,18 @@ CLASSES = ("narrow miss", "model wrong", "optimiser")
 ORACLE = ("solution existed", "model not ready")
 
 
-def margin(true_states: np.ndarray, dt: float, last_seconds: float = 1.0) -> float:
-    """Largest violation over the final window in units of the tolerances (<= 1: success)."""
+def final_second(true_states: np.ndarray, dt: float, last_seconds: float = 1.0) -> tuple:
+    """Largest pole angle from upright and cart offset over the final window, each in units of
+    its tolerance (<= 1: within it)."""
     tail = true_states[-(round(last_seconds / dt) + 1) :]
     ang = angular_distance(tail[:, 1], np.pi) / ANGLE_TOL
     pos = np.abs(tail[:, 0]) / POS_TOL
-    return float(np.maximum(ang, pos).max())
+    return float(ang.max()), float(pos.max())
+
+
+def margin(true_states: np.ndarray, dt: float, last_seconds: float = 1.0) -> float:
+    """Largest violation over the final window in units of the tolerances (<= 1: success)."""
+    return max(final_second(true_states, dt, last_seconds))
 
 
 def classify(margin_: float, predicted_success: float) -> str:
@@ -110,6 +116,7 @@ def run_trials(run_path: Path, scratch: Path) -> list[dict[str, Any]]:
         frac = sum(bool(crit(parts[:, i], cfg.system.dt)) for i in range(parts.shape[1]))
         ex = rows[(k, "execute")]
         m = margin(true, cfg.system.dt)
+        ang, pos = final_second(true, cfg.system.dt)
         row = {
             "seed": cfg.seed,
             "trial": k - cfg.exploration_trials + 1,
@@ -118,6 +125,8 @@ def run_trials(run_path: Path, scratch: Path) -> list[dict[str, Any]]:
             "predicted_cost": pred_cost,
             "predicted_success": frac / parts.shape[1],
             "margin": m,
+            "final_angle": ang * ANGLE_TOL,
+            "final_cart": pos * POS_TOL,
         }
         if not row["success"]:
             row["class"] = classify(m, row["predicted_success"])
@@ -158,6 +167,10 @@ def summarise(trials: list[dict[str, Any]]) -> dict[str, Any]:
         "classes": tally(failed),
         "optimiser_oracle": oracle(failed),
         "by_trial": by_trial,
+        # the pole held within its tolerance over the final second, the cart outside its own
+        "cart_off_centre": sum(
+            t["final_angle"] <= ANGLE_TOL < t["final_cart"] for t in failed if "final_angle" in t
+        ),
         "failed_median_predicted_success": med(failed, lambda t: t["predicted_success"]),
         "successful_median_predicted_success": med(ok, lambda t: t["predicted_success"]),
         "failed_median_cost_gap": med(failed, lambda t: t["real_cost"] - t["predicted_cost"]),
@@ -176,8 +189,9 @@ def markdown(results: dict[str, Any]) -> str:
         "| sweep | failed trials (of learning trials) | narrow miss | model wrong | optimiser "
         "| optimiser: solution existed / model not ready "
         "| trials 2 and 3: failed / narrow / model / optimiser | median predicted success, "
-        "failed vs successful | median real - predicted cost, failed vs successful |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "failed vs successful | median real - predicted cost, failed vs successful "
+        "| pole held, cart off centre |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, s in results["sweeps"].items():
         c = s["classes"]
@@ -189,7 +203,8 @@ def markdown(results: dict[str, Any]) -> str:
             f"{s['optimiser_oracle'][ORACLE[0]]} / {s['optimiser_oracle'][ORACLE[1]]} | {f23} | "
             f"{s['failed_median_predicted_success']:.2f} vs "
             f"{s['successful_median_predicted_success']:.2f} | "
-            f"{s['failed_median_cost_gap']:+.2f} vs {s['successful_median_cost_gap']:+.2f} |"
+            f"{s['failed_median_cost_gap']:+.2f} vs {s['successful_median_cost_gap']:+.2f} | "
+            f"{s.get('cart_off_centre', '-')} |"
         )
     return "\n".join(lines) + "\n"
 
