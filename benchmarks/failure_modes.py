@@ -64,6 +64,19 @@ def final_second(true_states: np.ndarray, dt: float, last_seconds: float = 1.0) 
     return float(ang.max()), float(pos.max())
 
 
+def predicted_cart(parts: np.ndarray, dt: float) -> dict[str, float]:
+    """Where the saved particles ``[T+1, M, dx]`` put the cart over the final second: the mean
+    and the spread (std over particles) of each particle's mean position, and the fraction of
+    particles within the cart tolerance all through it."""
+    tail = parts[-(round(1.0 / dt) + 1) :, :, 0]
+    mean = tail.mean(0)
+    return {
+        "predicted_cart_mean": float(mean.mean()),
+        "predicted_cart_spread": float(mean.std()),
+        "predicted_cart_within": float((np.abs(tail).max(0) <= POS_TOL).mean()),
+    }
+
+
 def margin(true_states: np.ndarray, dt: float, last_seconds: float = 1.0) -> float:
     """Largest violation over the final window in units of the tolerances (<= 1: success)."""
     return max(final_second(true_states, dt, last_seconds))
@@ -127,6 +140,7 @@ def run_trials(run_path: Path, scratch: Path) -> list[dict[str, Any]]:
             "margin": m,
             "final_angle": ang * ANGLE_TOL,
             "final_cart": pos * POS_TOL,
+            **predicted_cart(parts, cfg.system.dt),
         }
         if not row["success"]:
             row["class"] = classify(m, row["predicted_success"])
