@@ -425,8 +425,8 @@ def pms_rollout(
     if compiled:  # the kernel runs the measurement chain itself
         assert step is not None
         out = RolloutKernel(step, measurement)(x0, steps, *model_noise, meas_noise)
-        return out if return_estimates else out[:2]
-    out = _observed_rollout(model, policy, x0, steps, generator, measurement, noise, fused)
+    else:
+        out = _observed_rollout(model, policy, x0, steps, generator, measurement, noise, fused)
     return out if return_estimates else out[:2]
 
 
