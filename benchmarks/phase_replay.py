@@ -75,10 +75,15 @@ def row(rows: list[dict[str, Any]], trial: int, phase: str) -> dict[str, Any]:
 
 
 def replay(
-    run_path: Path, overrides: dict[str, Any], scratch: Path, trial: int | None = None
+    run_path: Path,
+    overrides: dict[str, Any],
+    scratch: Path,
+    trial: int | None = None,
+    refit: bool = False,
 ) -> dict[str, Any] | None:
     """Re-run the policy phase of ``trial`` (default: the first successful trial) of one run
-    with ``overrides``."""
+    with ``overrides``, on the model the run saved or (``refit``) on one fitted now to the same
+    data (warm-started from the run's previous model, as the loop fits it)."""
     src = RunDir.open(run_path)
     rows = src.metrics()
     k = first_success(rows) if trial is None else trial
@@ -88,11 +93,18 @@ def replay(
     run = RunDir.create(scratch / run_path.name, config.to_toml(cfg))
     algo = make_algorithm(cfg, run)
     torch.set_num_threads(cfg.threads)
-    run.write_torch(model_file(k), src.read_torch(model_file(k)))
     if k > cfg.exploration_trials:
         rel = policy_file(k - 1)
         run.write_torch(rel, src.read_torch(rel))
-    algo.load_model(k)
+    if refit:
+        for j in range(k):
+            run.write_npz(data_file(j), **dict(src.read_npz(data_file(j))))
+        if (src.path / model_file(k - 1)).exists():
+            run.write_torch(model_file(k - 1), src.read_torch(model_file(k - 1)))
+        algo._fit_model(k)
+    else:
+        run.write_torch(model_file(k), src.read_torch(model_file(k)))
+        algo.load_model(k)
     t0 = time.perf_counter()
     algo._optimise(k)
     seconds = time.perf_counter() - t0
@@ -244,6 +256,7 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--seeds", type=int, nargs="*", help="default: every seed of the sweep")
     ap.add_argument("--trial", type=int, help="replay this trial (default: the first success)")
+    ap.add_argument("--refit", action="store_true", help="fit the trial's model anew")
     ap.add_argument(
         "--budget-s", type=float, default=None, help="start no new case after this many seconds"
     )
@@ -271,6 +284,7 @@ def main() -> None:
     entry: dict[str, Any] = {
         "label": args.label,
         "set": args.set,
+        "refit": args.refit,
         "sweep": str(sweep.relative_to(HERE) if sweep.is_relative_to(HERE) else sweep),
         "machine": machine(),
         "commit": commit(),
@@ -283,7 +297,7 @@ def main() -> None:
             if args.budget_s is not None and time.perf_counter() - start > args.budget_s:
                 print(f"budget of {args.budget_s:.0f} s spent: stopping before {r.name}")
                 break
-            case = replay(r, overrides, Path(scratch), args.trial)
+            case = replay(r, overrides, Path(scratch), args.trial, args.refit)
             if case is None:
                 print(f"{r.name}: no successful trial, skipped")
                 continue
