@@ -9,8 +9,10 @@ the policy its optimisation started from (``trial_{K-1:03d}/policy.pt``, or the 
 policy for the first learning trial), and re-runs that trial's policy optimisation with the
 run's config changed by ``--set`` (the same generator seeds as the run). The resulting policy
 is then executed on the simulated system with the recorded episode seed, so the replayed and
-the recorded policy face the same initial state and the same noise. Per case it reports the
-steps replayed and recorded, the real cost and success of both, the stop reason and (for
+the recorded policy face the same initial state and the same noise (``--trial K`` replays
+trial K of each seed instead, ``--refit`` on a model fitted anew to the run's data). Per case
+it reports the steps replayed and recorded, the real cost and success of both, the largest
+cart offset and pole angle of both over the final second, the stop reason and (for
 ``optim.solved_stop``) the predicted success fraction at every check.
 
 What it reads of the sweep: ``config.toml``, ``metrics.jsonl``, ``model.pt`` and ``policy.pt``
