@@ -634,46 +634,50 @@ def _policy_backward(p, ga, w_eff, g_w, rows, cols, zero):  # pragma: no cover -
 
 
 @_jit
-def _feature_backward(q, inv, lin, ang, gzc, rows, z_t, g_inv, gq, gx):  # pragma: no cover
-    """From the policy's gradient ``gzc`` = g_E c' on its scaled features, through the
-    features to the state: adds to ``g_inv`` and ``gx``, keeps z = f * inv in ``z_t``."""
-    nf, nl, na = inv.shape[0], lin.shape[0], ang.shape[0]
-    for i in range(q.shape[0]):
-        for j in range(nf):
-            zj = q[i, j] * inv[j]
+def _policy_feature_grads(f, inv, gzc, rows, z_t, g_inv):  # pragma: no cover - compiled
+    """From the policy's gradient ``gzc`` = g_E c' on its scaled features of ``f``: adds to
+    ``g_inv``, keeps z = f * inv in ``z_t`` and leaves in ``gzc`` the gradient on ``f``."""
+    for i in range(f.shape[0]):
+        for j in range(inv.shape[0]):
+            zj = f[i, j] * inv[j]
             z_t[i, j] = zj
             gz = gzc[i, j] - zj * rows[i]
-            g_inv[j] += gz * q[i, j]
-            gq[i, j] += gz * inv[j]  # now the gradient on the features
-        for j in range(nl):
-            gx[i, lin[j]] += gq[i, j]
-        for j in range(na):
-            gx[i, ang[j]] += gq[i, nl + j] * q[i, nl + na + j] - gq[i, nl + na + j] * q[i, nl + j]
+            g_inv[j] += gz * f[i, j]
+            gzc[i, j] = gz * inv[j]
 
 
 @_jit
-def _feature_backward_split(
-    q, fq, inv, lin, ang, gzc, rows, z_t, g_inv, gq, gx, gxh
-):  # pragma: no cover
-    """:func:`_feature_backward` where the policy saw other features ``fq`` (of the estimate)
-    than the model's ``q``: the model's gradient goes to ``gx``, the policy's to ``gxh`` (the
-    gradient on the estimate)."""
-    nf, nl, na = inv.shape[0], lin.shape[0], ang.shape[0]
-    for i in range(q.shape[0]):
-        for j in range(nf):
-            zj = fq[i, j] * inv[j]
-            z_t[i, j] = zj
-            gz = gzc[i, j] - zj * rows[i]
-            g_inv[j] += gz * fq[i, j]
-            gzc[i, j] = gz * inv[j]  # now the gradient on the policy's features
+def _features_to_state(f, gf, lin, ang, gx):  # pragma: no cover - compiled
+    """Adds to ``gx`` the gradient ``gf`` on the features ``f`` (non-angle components, sines,
+    cosines; as :func:`_features` makes them) taken back to the state."""
+    nl, na = lin.shape[0], ang.shape[0]
+    for i in range(f.shape[0]):
         for j in range(nl):
-            gx[i, lin[j]] += gq[i, j]
-            gxh[i, lin[j]] = gzc[i, j]
+            gx[i, lin[j]] += gf[i, j]
         for j in range(na):
-            gx[i, ang[j]] += gq[i, nl + j] * q[i, nl + na + j] - gq[i, nl + na + j] * q[i, nl + j]
-            gxh[i, ang[j]] = (
-                gzc[i, nl + j] * fq[i, nl + na + j] - gzc[i, nl + na + j] * fq[i, nl + j]
-            )
+            gx[i, ang[j]] += gf[i, nl + j] * f[i, nl + na + j] - gf[i, nl + na + j] * f[i, nl + j]
+
+
+@_jit
+def _feature_backward(
+    t, q, fq_s, inv, lin, ang, gzc, rows, z_t, g_inv, gq, gx, chain, gxh, lam_p, lam_z
+):  # fmt: skip  # pragma: no cover - compiled
+    """Step ``t``'s gradients on the features back to the state ``gx``: the policy's ``gzc``
+    (g_E c', on its scaled features; adds to ``g_inv``, keeps z in ``z_t``) and the model's
+    ``gq`` on its queries ``q``. With a measurement ``chain`` the policy saw the estimate's
+    features ``fq_s[t]``: its gradient goes to the estimate (``gxh``) and through the estimator
+    to the state (:func:`_estimate_backward`)."""
+    if chain[0]:
+        fq = fq_s[t]
+        _policy_feature_grads(fq, inv, gzc, rows, z_t, g_inv)
+        gxh[:] = 0
+        _features_to_state(fq, gzc, lin, ang, gxh)
+        _features_to_state(q, gq, lin, ang, gx)
+        _estimate_backward(t, gxh, gx, chain, lam_p, lam_z)
+    else:  # the same features: one gradient on them
+        _policy_feature_grads(q, inv, gzc, rows, z_t, g_inv)
+        gq[:, : inv.shape[0]] += gzc
+        _features_to_state(q, gq, lin, ang, gx)
 
 
 @_jit
@@ -739,12 +743,8 @@ def _backward(
         p = pp[t]
         _policy_backward(p, ga, w_eff, g_w, rows, cols, zero)
         gzc = np.dot(p, cz)  # g_E c'
-        if chain[0]:
-            fq = fq_s[t]
-            _feature_backward_split(q, fq, inv, lin, ang, gzc, rows, zall[t], g_inv, gq, gx, gxh)
-            _estimate_backward(t, gxh, gx, chain, lam_p, lam_z)
-        else:
-            _feature_backward(q, inv, lin, ang, gzc, rows, zall[t], g_inv, gq, gx)
+        _feature_backward(t, q, fq_s, inv, lin, ang, gzc, rows, zall[t], g_inv, gq, gx,
+                          chain, gxh, lam_p, lam_z)  # fmt: skip
         for i in range(m_num):
             for j in range(dx):
                 carry[i, j] = gx[i, j]
