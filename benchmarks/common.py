@@ -64,6 +64,13 @@ def read_results(path: Path) -> dict[str, Any]:
     return json.loads(path.read_text()) if path.exists() else {"results": []}
 
 
+def copy_run_file(src: RunDir, dst: RunDir, rel: str, as_rel: str | None = None) -> None:
+    """Copy a recorded file of run ``src`` into run ``dst`` byte for byte, its checksum
+    verified (as ``as_rel``, default the same name)."""
+    src.verify(rel)
+    dst.write_bytes(as_rel or rel, (src.path / rel).read_bytes())
+
+
 def write_results(path: Path, data: dict[str, Any]) -> None:
     atomic_write_bytes(path, (json.dumps(data, indent=1) + "\n").encode())
 

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import commit, write_results
+from common import commit, copy_run_file, write_results
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.costs import cost_from_config
@@ -96,7 +96,7 @@ def oracle_success(run_path: Path, trial: int, policy_trial: int, scratch: Path)
     run = RunDir.create(scratch / f"{run_path.name}_{trial}", config.to_toml(cfg))
     algo = make_algorithm(cfg, run)
     for k, name in ((trial, "model.pt"), (policy_trial, "policy.pt")):
-        run.write_torch(trial_file(k, name), src.read_torch(trial_file(k, name)))
+        copy_run_file(src, run, trial_file(k, name))
     algo.load_model(trial)
     algo.load_policy(policy_trial)
     algo.policy.eval()

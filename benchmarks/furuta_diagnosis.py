@@ -59,7 +59,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import commit, machine
+from common import commit, copy_run_file, machine
 from furuta_feasibility import HandController, lqr_gain, simulate
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
@@ -481,7 +481,7 @@ def hand(run: RunDir, trial: int, tmp: Path, particles: int = 100) -> dict:
     sp_cfg = load_cfg(run, {"model": {"kernel": "se+features", "features": "furuta"}})
     sp, rd = scratch(sp_cfg, tmp, "hand-semiparametric")
     for k in range(trial):
-        rd.write_npz(data_file(k), **run.read_npz(data_file(k)))
+        copy_run_file(run, rd, data_file(k))
     for k in range(1, trial + 1):
         sp._fit_model(k)
     models["se+features (refitted)"] = sp

@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import commit, machine, read_results, write_labelled, write_results
+from common import commit, copy_run_file, machine, read_results, write_labelled, write_results
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.cli import _overrides
@@ -97,15 +97,15 @@ def replay(
     torch.set_num_threads(cfg.threads)
     if k > cfg.exploration_trials:
         rel = policy_file(k - 1)
-        run.write_torch(rel, src.read_torch(rel))
+        copy_run_file(src, run, rel)
     if refit:
         for j in range(k):
-            run.write_npz(data_file(j), **dict(src.read_npz(data_file(j))))
+            copy_run_file(src, run, data_file(j))
         if (src.path / model_file(k - 1)).exists():
-            run.write_torch(model_file(k - 1), src.read_torch(model_file(k - 1)))
+            copy_run_file(src, run, model_file(k - 1))
         algo._fit_model(k)
     else:
-        run.write_torch(model_file(k), src.read_torch(model_file(k)))
+        copy_run_file(src, run, model_file(k))
         algo.load_model(k)
     t0 = time.perf_counter()
     algo._optimise(k)

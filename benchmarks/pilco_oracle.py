@@ -30,7 +30,7 @@ from typing import Any
 
 import torch
 
-from common import commit, machine, write_results
+from common import commit, copy_run_file, machine, write_results
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.algorithms.pilco import MomentLBFGS
@@ -46,10 +46,9 @@ def loop_with(run_path: Path, trial: int, policy: tuple[Path, int], scratch: Pat
     run = RunDir.create(scratch / f"{run_path.name}_{trial}_{policy[0].name}_{policy[1]}",
                         config.to_toml(cfg))  # fmt: skip
     algo = make_algorithm(cfg, run)
-    model = RunDir.open(run_path).read_torch(trial_file(trial, "model.pt"))
-    run.write_torch(trial_file(trial, "model.pt"), model)
-    pol = RunDir.open(policy[0]).read_torch(trial_file(policy[1], "policy.pt"))
-    run.write_torch(trial_file(trial, "policy.pt"), pol)
+    copy_run_file(RunDir.open(run_path), run, trial_file(trial, "model.pt"))
+    pol = trial_file(policy[1], "policy.pt")
+    copy_run_file(RunDir.open(policy[0]), run, pol, trial_file(trial, "policy.pt"))
     algo.load_model(trial)
     algo.load_policy(trial)
     return algo

@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-from common import commit, machine, write_results
+from common import commit, copy_run_file, machine, write_results
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.cli import _overrides
@@ -39,13 +39,11 @@ def cart_end(run_path: Path, trial: int, sets: list[str] | None, scratch: Path) 
     cfg = config.load(run_path / "config.toml", _overrides(argparse.Namespace(set=sets or [])))
     run = RunDir.create(scratch / f"{run_path.name}_{len(list(scratch.iterdir()))}",
                         config.to_toml(cfg))  # fmt: skip
-    for j in range(trial):
-        run.write_npz(data_file(j), **dict(src.read_npz(data_file(j))))
-    for rel in (policy_file(trial), model_file(trial - 1)):
-        run.write_torch(rel, src.read_torch(rel))
+    for rel in [data_file(j) for j in range(trial)] + [policy_file(trial), model_file(trial - 1)]:
+        copy_run_file(src, run, rel)
     algo = make_algorithm(cfg, run)
     if sets is None:
-        run.write_torch(model_file(trial), src.read_torch(model_file(trial)))
+        copy_run_file(src, run, model_file(trial))
         algo.load_model(trial)
     else:
         algo._fit_model(trial)

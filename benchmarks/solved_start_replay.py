@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import commit, machine, write_results
+from common import commit, copy_run_file, machine, write_results
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.algorithms.mcpilco import phase_seed, torch_generator
@@ -50,7 +50,7 @@ def replay_run(run_path: Path, scratch: Path) -> list[dict[str, Any]]:
     out = []
     for k in (k for k in done if k > first):
         for t, name in ((k, "model.pt"), (k - 1, "policy.pt")):
-            run.write_torch(trial_file(t, name), src.read_torch(trial_file(t, name)))
+            copy_run_file(src, run, trial_file(t, name))
         algo.load_model(k)
         algo.load_policy(k - 1)
         g = torch_generator(phase_seed(cfg.seed, k, "policy"), algo.device)
