@@ -71,6 +71,19 @@ def copy_run_file(src: RunDir, dst: RunDir, rel: str, as_rel: str | None = None)
     dst.write_bytes(as_rel or rel, (src.path / rel).read_bytes())
 
 
+def predicted_success(algo: Any, trial: int, particles: int = 100) -> float:
+    """Fraction of ``particles`` model rollouts (no dropout; initial states and noise from
+    the seed ``trial``) of a loop's loaded policy on its loaded model that succeed."""
+    algo.policy.eval()
+    g = torch.Generator().manual_seed(trial)
+    with torch.no_grad():
+        x0 = algo.initial.sample(particles, g, dtype=algo.dtype)
+        states = algo.particle_rollout(algo.model, algo.policy, x0, algo.cfg.episode_steps, g)[0]
+    x = states.double().numpy()
+    dt = algo.cfg.system.dt
+    return sum(bool(algo.success(x[:, i], dt)) for i in range(particles)) / particles
+
+
 def write_results(path: Path, data: dict[str, Any]) -> None:
     atomic_write_bytes(path, (json.dumps(data, indent=1) + "\n").encode())
 

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import commit, copy_run_file, write_results
+from common import commit, copy_run_file, predicted_success, write_results
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.costs import cost_from_config
@@ -99,13 +99,7 @@ def oracle_success(run_path: Path, trial: int, policy_trial: int, scratch: Path)
         copy_run_file(src, run, trial_file(k, name))
     algo.load_model(trial)
     algo.load_policy(policy_trial)
-    algo.policy.eval()
-    g = torch.Generator().manual_seed(trial)
-    with torch.no_grad():
-        x0 = algo.initial.sample(50, g, dtype=algo.dtype)
-        states = algo.particle_rollout(algo.model, algo.policy, x0, cfg.episode_steps, g)[0]
-    x = states.double().numpy()
-    return sum(bool(algo.success(x[:, i], cfg.system.dt)) for i in range(50)) / 50
+    return predicted_success(algo, trial, 50)
 
 
 def run_trials(run_path: Path, scratch: Path) -> list[dict[str, Any]]:

@@ -30,7 +30,7 @@ from typing import Any
 
 import torch
 
-from common import commit, copy_run_file, machine, write_results
+from common import commit, copy_run_file, machine, predicted_success, write_results
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.algorithms.pilco import MomentLBFGS
@@ -52,18 +52,6 @@ def loop_with(run_path: Path, trial: int, policy: tuple[Path, int], scratch: Pat
     algo.load_model(trial)
     algo.load_policy(trial)
     return algo
-
-
-def predicted_success(algo: Any, trial: int, particles: int = 100) -> float:
-    """Fraction of ``particles`` model rollouts of the loaded policy that succeed."""
-    algo.policy.eval()
-    g = torch.Generator().manual_seed(trial)
-    with torch.no_grad():
-        x0 = algo.initial.sample(particles, g, dtype=algo.dtype)
-        states = algo.particle_rollout(algo.model, algo.policy, x0, algo.cfg.episode_steps, g)[0]
-    x = states.double().numpy()
-    dt = algo.cfg.system.dt
-    return sum(bool(algo.success(x[:, i], dt)) for i in range(particles)) / particles
 
 
 def score(algo: Any, trial: int) -> dict[str, float]:
