@@ -21,6 +21,7 @@ from mcpilco.experiments.sweep import seed_dir
 from mcpilco.policies.exploration import RandomPolicy
 from mcpilco.runs import RunDir, atomic_write_bytes, host_description
 from mcpilco.systems import run_episode
+from mcpilco.systems.cartpole import angular_distance
 
 
 def machine() -> str:
@@ -82,6 +83,13 @@ def predicted_success(algo: Any, trial: int, particles: int = 100) -> float:
     x = states.double().numpy()
     dt = algo.cfg.system.dt
     return sum(bool(algo.success(x[:, i], dt)) for i in range(particles)) / particles
+
+
+def final_second(states: np.ndarray, dt: float, last_seconds: float = 1.0) -> tuple[float, float]:
+    """Largest pole angle from upright (rad) and cart offset (m) of a cart-pole trajectory
+    ``[T+1, dx]`` (``[p, theta, ...]``) over its final ``last_seconds``."""
+    tail = states[-(round(last_seconds / dt) + 1) :]
+    return float(angular_distance(tail[:, 1], np.pi).max()), float(np.abs(tail[:, 0]).max())
 
 
 def write_results(path: Path, data: dict[str, Any]) -> None:

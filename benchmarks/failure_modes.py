@@ -41,27 +41,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import commit, copy_run_file, predicted_success, write_results
+from common import commit, copy_run_file, final_second, predicted_success, write_results
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.costs import cost_from_config
 from mcpilco.runs import RunDir, data_file, particles_file, trial_file
 from mcpilco.systems import success_fn, system_from_config
-from mcpilco.systems.cartpole import angular_distance
 
 NARROW = 2.0  # a narrow miss stays within this multiple of the tolerances
 ANGLE_TOL = POS_TOL = 0.1  # the cartpole criterion's defaults (systems/cartpole.py)
 CLASSES = ("narrow miss", "model wrong", "optimiser")
 ORACLE = ("solution existed", "model not ready")
-
-
-def final_second(true_states: np.ndarray, dt: float, last_seconds: float = 1.0) -> tuple:
-    """Largest pole angle from upright and cart offset over the final window, each in units of
-    its tolerance (<= 1: within it)."""
-    tail = true_states[-(round(last_seconds / dt) + 1) :]
-    ang = angular_distance(tail[:, 1], np.pi) / ANGLE_TOL
-    pos = np.abs(tail[:, 0]) / POS_TOL
-    return float(ang.max()), float(pos.max())
 
 
 def predicted_cart(parts: np.ndarray, dt: float) -> dict[str, float]:
@@ -79,7 +69,8 @@ def predicted_cart(parts: np.ndarray, dt: float) -> dict[str, float]:
 
 def margin(true_states: np.ndarray, dt: float, last_seconds: float = 1.0) -> float:
     """Largest violation over the final window in units of the tolerances (<= 1: success)."""
-    return max(final_second(true_states, dt, last_seconds))
+    ang, pos = final_second(true_states, dt, last_seconds)
+    return max(ang / ANGLE_TOL, pos / POS_TOL)
 
 
 def classify(margin_: float, predicted_success: float) -> str:
@@ -132,8 +123,8 @@ def run_trials(run_path: Path, scratch: Path) -> list[dict[str, Any]]:
             "predicted_cost": pred_cost,
             "predicted_success": frac / parts.shape[1],
             "margin": m,
-            "final_angle": ang * ANGLE_TOL,
-            "final_cart": pos * POS_TOL,
+            "final_angle": ang,
+            "final_cart": pos,
             **predicted_cart(parts, cfg.system.dt),
         }
         if not row["success"]:

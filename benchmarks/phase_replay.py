@@ -56,7 +56,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import commit, copy_run_file, machine, read_results, write_labelled, write_results
+from common import (
+    commit,
+    copy_run_file,
+    final_second,
+    machine,
+    read_results,
+    write_labelled,
+    write_results,
+)
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.cli import _overrides
@@ -130,21 +138,20 @@ def replay(
         "seconds_replayed": seconds,
         "s_per_step_replayed": seconds / max(pol["steps"], 1),
         "solved_checks": pol.get("solved_checks"),
-        "final_second_recorded": final_second(src, k, cfg.system.dt),
-        "final_second_replayed": final_second(run, k, cfg.system.dt),
+        "final_second_recorded": executed_final_second(src, k, cfg.system.dt),
+        "final_second_replayed": executed_final_second(run, k, cfg.system.dt),
     }
 
 
-def final_second(run: RunDir, trial: int, dt: float) -> dict[str, float] | None:
+def executed_final_second(run: RunDir, trial: int, dt: float) -> dict[str, float] | None:
     """Largest cart offset and pole angle from upright over the executed trial's last second
     (cart-pole layout ``[p, theta, ...]``; the true states where the run stores them)."""
     d = run.read_npz(data_file(trial))
     x = d["true_states"] if "true_states" in d else d["states"]
     if x.shape[1] < 2:
         return None
-    tail = x[-(round(1.0 / dt) + 1) :]
-    angle = np.abs((tail[:, 1] - np.pi + np.pi) % (2 * np.pi) - np.pi)
-    return {"max_abs_p": float(np.abs(tail[:, 0]).max()), "max_angle": float(angle.max())}
+    angle, cart = final_second(x, dt)
+    return {"max_abs_p": cart, "max_angle": angle}
 
 
 def summary(cases: list[dict[str, Any]]) -> dict[str, Any]:
