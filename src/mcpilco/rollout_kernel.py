@@ -76,14 +76,16 @@ def check_kernel(value: str, field: str = "optim.kernel") -> None:
         )
 
 
-def _jit(fn):
+def _jit(fn=None, **opts):
     """``numba.njit(cache=True)``, without the disk cache where numba finds no place for it."""
+    if fn is None:
+        return lambda f: _jit(f, **opts)
     if numba is None:  # pragma: no cover
         return fn
     try:
-        return numba.njit(cache=True, nogil=True)(fn)
+        return numba.njit(cache=True, nogil=True, **opts)(fn)
     except RuntimeError:  # "cannot cache function ...: no locator available"
-        return numba.njit(nogil=True)(fn)
+        return numba.njit(nogil=True, **opts)(fn)
 
 
 # --------------------------------------------------------------------------------------------
@@ -303,7 +305,7 @@ def _se_products(q, il, ct, cbase, w12, c1, aq, ka, kp, r, sb, cst):  # pragma: 
     np.dot(ka, c1, sb)
 
 
-@_jit
+@_jit(inline="always")
 def _mean_quad(
     i, b, ts, se, poly, n, ns, kp, r, sb, gb, palpha, g_s, q_s, s_s, cst
 ):  # fmt: skip  # pragma: no cover - compiled
@@ -579,68 +581,83 @@ def _se_query_grads(i, t, q, il, q_s, s_s, gm, gv, gq, two):  # pragma: no cover
 
 
 @_jit
-def _poly_query_grads(
-    i, t, q, idx, coef, palpha, g_s, gm, gv, xt, phi, gq, cst
-):  # fmt: skip  # pragma: no cover - compiled
-    """Add the polynomial terms' gradient on particle ``i``'s GP query to ``gq[i]`` (``xt``,
-    ``phi``: scratch for ``[q, 1]`` and its monomials)."""
+def _poly_query_grads(qt, idx, coef, palpha, gst, gmt, gvt, buf, gqt, cst):  # pragma: no cover
+    """The polynomial terms' gradient on every particle's GP query at one step into ``gqt
+    [dq, M]``, particles innermost so that the loops vectorise: ``qt [dq + 1, M]`` = [q, 1]^T,
+    ``gst [nout, ns, M]``: the saved K^-1-weighted monomial terms, ``gmt``, ``gvt [nout, M]``:
+    the gradients on the standardised means and variances;
+    ``buf [3, M]``: scratch (a monomial, its gradient, a partial product)."""
     one, zero, two = cst[2], cst[3], cst[4]
-    dq, ns, deg = q.shape[1], idx.shape[0], idx.shape[1]
-    for j in range(dq):
-        xt[j] = q[i, j]
-    xt[dq] = one
+    dq, m_num = gqt.shape[0], gqt.shape[1]
+    ns, deg, nout = idx.shape[0], idx.shape[1], gmt.shape[0]
+    phi, gphi, h = buf[0], buf[1], buf[2]
+    gqt[:] = zero
     for s in range(ns):
-        v = one
+        phi[:] = one
         for c in range(deg):
-            v = v * xt[idx[s, c]]
-        phi[s] = v
-    for s in range(ns):
-        g1 = zero
-        g2 = zero
-        g3 = zero
-        for b in range(gm.shape[0]):
-            g1 += gm[b] * palpha[b, s]
-            g2 += -two * gv[b] * g_s[t, b, i, s]
-            g3 += gv[b] * coef[b, s]
-        gphi = g1 + g2 + two * phi[s] * g3
+            row = qt[idx[s, c]]
+            for i in range(m_num):
+                phi[i] *= row[i]
+        gphi[:] = zero
+        for b in range(nout):
+            pa, cf, gsb, gmb, gvb = palpha[b, s], two * coef[b, s], gst[b, s], gmt[b], gvt[b]
+            for i in range(m_num):
+                gphi[i] += gmb[i] * pa + gvb[i] * (cf * phi[i] - two * gsb[i])
         for c in range(deg):
-            h = gphi
+            j = idx[s, c]
+            if j >= dq:  # the constant factor
+                continue
+            h[:] = gphi
             for c2 in range(deg):
                 if c2 != c:
-                    h = h * xt[idx[s, c2]]
-            j = idx[s, c]
-            if j < dq:
-                gq[i, j] += h
+                    row = qt[idx[s, c2]]
+                    for i in range(m_num):
+                        h[i] *= row[i]
+            out = gqt[j]
+            for i in range(m_num):
+                out[i] += h[i]
 
 
-@_jit
-def _policy_backward(p, ga, w_eff, g_w, rows, cols, zero):  # pragma: no cover - compiled
-    """The policy's backward at one step: ``p`` (its activations P) becomes g_E = P * (g_a
-    W'^T); adds P^T g_a to ``g_w``, g_E's column sums to ``cols``; ``rows``: its row sums."""
-    nb, du = w_eff.shape[0], w_eff.shape[1]
+@_jit(fastmath={"contract", "reassoc"})
+def _policy_backward(p, fz, inv, ga, wt, czt, g_wt, g_czt, rows, cols, gzc, ge):  # pragma: no cover
+    """The RBF policy's backward at one step, one pass over its activations ``p [M, nb]`` of
+    the features ``fz``: g_E = P * (g_a W'^T) (into the scratch ``ge [nb]``, particle by
+    particle); adds P^T g_a to ``g_wt [du, nb]``, g_E^T z (z = fz * inv) to ``g_czt [nf, nb]``
+    and g_E's column sums to ``cols``; sets its row sums ``rows`` and ``gzc`` = g_E c'. The
+    reductions over the basis functions may be reordered (``reassoc``) so that they vectorise."""
+    nb, du, nf = p.shape[1], wt.shape[0], czt.shape[0]
+    zero = ge.dtype.type(0)
     for i in range(p.shape[0]):
-        acc_r = zero
         for c in range(nb):
-            pic = p[i, c]
-            h = zero
-            for k in range(du):
-                g_w[c, k] += pic * ga[i, k]
-                h += ga[i, k] * w_eff[c, k]
-            ge = pic * h
-            p[i, c] = ge
-            acc_r += ge
-            cols[c] += ge
-        rows[i] = acc_r
+            ge[c] = zero
+        for k in range(du):
+            g = ga[i, k]
+            for c in range(nb):
+                ge[c] += g * wt[k, c]
+                g_wt[k, c] += p[i, c] * g
+        acc = zero
+        for c in range(nb):
+            e = p[i, c] * ge[c]
+            ge[c] = e
+            cols[c] += e
+            acc += e
+        rows[i] = acc
+        for j in range(nf):
+            zj = fz[i, j] * inv[j]
+            acc = zero
+            for c in range(nb):
+                g_czt[j, c] += ge[c] * zj
+                acc += ge[c] * czt[j, c]
+            gzc[i, j] = acc
 
 
 @_jit
-def _policy_feature_grads(f, inv, gzc, rows, z_t, g_inv):  # pragma: no cover - compiled
+def _policy_feature_grads(f, inv, gzc, rows, g_inv):  # pragma: no cover - compiled
     """From the policy's gradient ``gzc`` = g_E c' on its scaled features of ``f``: adds to
-    ``g_inv``, keeps z = f * inv in ``z_t`` and leaves in ``gzc`` the gradient on ``f``."""
+    ``g_inv`` and leaves in ``gzc`` the gradient on ``f``."""
     for i in range(f.shape[0]):
         for j in range(inv.shape[0]):
             zj = f[i, j] * inv[j]
-            z_t[i, j] = zj
             gz = gzc[i, j] - zj * rows[i]
             g_inv[j] += gz * f[i, j]
             gzc[i, j] = gz * inv[j]
@@ -660,40 +677,24 @@ def _features_to_state(f, gf, lin, ang, gx):  # pragma: no cover - compiled
 
 @_jit
 def _feature_backward(
-    t, q, fq_s, inv, lin, ang, gzc, rows, z_t, g_inv, gq, gx, chain, gxh, lam_p, lam_z
+    t, q, fq_s, inv, lin, ang, gzc, rows, g_inv, gq, gx, chain, gxh, lam_p, lam_z
 ):  # fmt: skip  # pragma: no cover - compiled
     """Step ``t``'s gradients on the features back to the state ``gx``: the policy's ``gzc``
-    (g_E c', on its scaled features; adds to ``g_inv``, keeps z in ``z_t``) and the model's
+    (g_E c', on its scaled features; adds to ``g_inv``) and the model's
     ``gq`` on its queries ``q``. With a measurement ``chain`` the policy saw the estimate's
     features ``fq_s[t]``: its gradient goes to the estimate (``gxh``) and through the estimator
     to the state (:func:`_estimate_backward`)."""
     if chain[0]:
         fq = fq_s[t]
-        _policy_feature_grads(fq, inv, gzc, rows, z_t, g_inv)
+        _policy_feature_grads(fq, inv, gzc, rows, g_inv)
         gxh[:] = 0
         _features_to_state(fq, gzc, lin, ang, gxh)
         _features_to_state(q, gq, lin, ang, gx)
         _estimate_backward(t, gxh, gx, chain, lam_p, lam_z)
     else:  # the same features: one gradient on them
-        _policy_feature_grads(q, inv, gzc, rows, z_t, g_inv)
+        _policy_feature_grads(q, inv, gzc, rows, g_inv)
         gq[:, : inv.shape[0]] += gzc
         _features_to_state(q, gq, lin, ang, gx)
-
-
-@_jit
-def _centre_grads(pp, zall, cz, cols, g_cz, zero):  # pragma: no cover - compiled
-    """g_c' = sum_t g_E^T z - c' colsum(g_E), one product over all steps (``pp``: g_E of every
-    step, ``zall``: z of every step, ``cols``: g_E's column sums)."""
-    t_steps, m_num, nb = pp.shape[0], pp.shape[1], pp.shape[2]
-    nf = cz.shape[1]
-    if t_steps > 0:
-        ge_all = pp.reshape(t_steps * m_num, nb)
-        np.dot(ge_all.T, zall.reshape(t_steps * m_num, nf), g_cz)
-    else:
-        g_cz[:] = zero
-    for c in range(nb):
-        for j in range(nf):
-            g_cz[c, j] -= cz[c, j] * cols[c]
 
 
 @_jit
@@ -718,12 +719,21 @@ def _backward(
     ga = np.empty((m_num, du), dt)
     rows = np.empty(m_num, dt)
     cols = np.zeros(nb, dt)
-    xt = np.empty(dq + 1, dt)
-    phi = np.empty(ns, dt)
-    zall = np.empty((t_steps, m_num, nf), dt)
+    qt = np.empty((dq + 1, m_num), dt)  # [q, 1]^T, gradients by particle: the polynomial's
+    qt[dq] = one
+    gmt = np.empty((nout, m_num), dt)
+    gvt = np.empty((nout, m_num), dt)
+    gqt = np.empty((dq, m_num), dt)
+    pbuf = np.empty((3, m_num), dt)
+    gst = np.empty((nout, ns, m_num), dt)
+    ge = np.empty(nb, dt)
+    gzc = np.empty((m_num, nf), dt)
+    g_wt = np.zeros((du, nb), dt)
+    g_czt = np.zeros((nf, nb), dt)
+    wt = np.ascontiguousarray(w_eff.T)
+    czt = np.ascontiguousarray(cz.T)
     lam_p, lam_z, gxh = _filter_state(chain, m_num, dx, dt)
     g_inv[:] = zero
-    g_w[:] = zero
     for t in range(t_steps - 1, -1, -1):
         q = qq_s[t]
         for i in range(m_num):
@@ -735,15 +745,27 @@ def _backward(
             )  # fmt: skip
             if se:
                 _se_query_grads(i, t, q, il, q_s, s_s, gm, gv, gq, two)
-            if poly:
-                _poly_query_grads(i, t, q, idx, coef, palpha, g_s, gm, gv, xt, phi, gq, cst)
+            for b in range(nout):
+                gmt[b, i] = gm[b]
+                gvt[b, i] = gv[b]
+        if poly:
+            for i in range(m_num):
+                for j in range(dq):
+                    qt[j, i] = q[i, j]
+                for b in range(nout):
+                    for k in range(ns):
+                        gst[b, k, i] = g_s[t, b, i, k]
+            _poly_query_grads(qt, idx, coef, palpha, gst, gmt, gvt, pbuf, gqt, cst)
+            for i in range(m_num):
+                for j in range(dq):
+                    gq[i, j] += gqt[j, i]
+        for i in range(m_num):
             for k in range(du):
                 sv = su_s[t, i, k]
                 ga[i, k] = (gq[i, nf + k] + g_inputs[t, i, k]) * (one - sv * sv)
-        p = pp[t]
-        _policy_backward(p, ga, w_eff, g_w, rows, cols, zero)
-        gzc = np.dot(p, cz)  # g_E c'
-        _feature_backward(t, q, fq_s, inv, lin, ang, gzc, rows, zall[t], g_inv, gq, gx,
+        fz = fq_s[t] if chain[0] else q  # the features the policy saw
+        _policy_backward(pp[t], fz, inv, ga, wt, czt, g_wt, g_czt, rows, cols, gzc, ge)
+        _feature_backward(t, q, fq_s, inv, lin, ang, gzc, rows, g_inv, gq, gx,
                           chain, gxh, lam_p, lam_z)  # fmt: skip
         for i in range(m_num):
             for j in range(dx):
@@ -751,7 +773,11 @@ def _backward(
     for i in range(m_num):
         for j in range(dx):
             g_x0[i, j] = g_states[0, i, j] + carry[i, j]
-    _centre_grads(pp, zall, cz, cols, g_cz, zero)
+    for c in range(nb):  # g_c' = sum_t g_E^T z - c' colsum(g_E)
+        for k in range(du):
+            g_w[c, k] = g_wt[k, c]
+        for j in range(nf):
+            g_cz[c, j] = g_czt[j, c] - cz[c, j] * cols[c]
 
 
 # --------------------------------------------------------------------------------------------
@@ -1028,5 +1054,5 @@ class _KernelFn(torch.autograd.Function):
                 kern.chain(_np(None, ctx.eps, 3)), b["fq_s"],
                 g_x0.numpy(), g_inv.numpy(), g_cz.numpy(), g_w.numpy(),
             )  # fmt: skip
-        ctx.bufs = None  # the activations were overwritten: once differentiable
+        ctx.bufs = None  # once differentiable: the saved buffers go
         return (g_x0 if ctx.x_grad else None), g_inv, g_cz, g_w, None, None, None, None, None
