@@ -306,37 +306,44 @@ def _se_products(q, il, ct, cbase, w12, c1, aq, ka, kp, r, sb, cst):  # pragma: 
 
 
 @_jit(inline="always")
-def _mean_quad(
-    i, b, ts, se, poly, n, ns, kp, r, sb, gb, palpha, g_s, q_s, s_s, cst
-):  # fmt: skip  # pragma: no cover - compiled
+def _mean_quad(i, b, se, poly, n, ns, kp, r, sb, gb, palpha, zero):  # pragma: no cover - compiled
     """Particle ``i``'s standardised posterior mean and quadratic variance term ``k^T K^-1 k``
-    of output ``b``, saving what the backward needs (at ``ts``)."""
-    zero = cst[3]
+    of output ``b``."""
     if not se:
         mean = zero
         quad = zero
         for s in range(ns):
             v = kp[i, s]
             mean += v * palpha[b, s]
-            g = gb[i, s]
-            g_s[ts, b, i, s] = g
-            quad += g * v
+            quad += gb[i, s] * v
         return mean, quad
-    dq = sb.shape[1] - 1
-    w = r.shape[1]
     mean = r[i, n]
-    quad = sb[i, dq]
-    for j in range(dq + 1):
-        q_s[ts, b, i, j] = r[i, w - dq - 1 + j]
-        s_s[ts, b, i, j] = sb[i, j]
+    quad = sb[i, sb.shape[1] - 1]
     if poly:
         acc = zero
         for s in range(ns):
-            g = r[i, n + 1 + s]
-            g_s[ts, b, i, s] = g
-            acc += g * kp[i, n + s]
+            acc += r[i, n + 1 + s] * kp[i, n + s]
         quad = quad + acc
     return mean, quad
+
+
+@_jit
+def _save_terms(ts, b, se, poly, n, ns, r, sb, gb, q_s, s_s, g_s):  # pragma: no cover - compiled
+    """What the backward needs of output ``b``, at ``ts``: the columns K_se (alpha [c, 1]) of
+    ``r`` (``q_s``) and ``sb`` (``s_s``) for the SE terms; the columns A Psi^T of ``r`` (or
+    ``gb`` without SE) by particle (``g_s [.., ns, M]``: particles innermost, as the backward's
+    loops take them)."""
+    if se:
+        dq1 = sb.shape[1]
+        w = r.shape[1]
+        q_s[ts, b] = r[:, w - dq1 :]
+        s_s[ts, b] = sb
+    if poly:
+        src = r[:, n + 1 : n + 1 + ns] if se else gb[:, :]
+        dst = g_s[ts, b]
+        for s in range(ns):
+            for i in range(src.shape[0]):
+                dst[s, i] = src[i, s]
 
 
 @_jit
@@ -347,10 +354,9 @@ def _gp_output(
     """Output ``b`` of every particle at step ``t`` into ``d[:, b]``: the posterior mean plus,
     when ``sample``, its standard deviation times ``eps``, clipped to ``[lo, hi]`` when
     ``bounded`` (saving the variance's keep mask, the deviation and the clip mask at ``ts``)."""
+    _save_terms(ts, b, se, poly, n, ns, r, sb, gb, q_s, s_s, g_s)
     for i in range(kp.shape[0]):
-        mean, quad = _mean_quad(
-            i, b, ts, se, poly, n, ns, kp, r, sb, gb, palpha, g_s, q_s, s_s, cst
-        )
+        mean, quad = _mean_quad(i, b, se, poly, n, ns, kp, r, sb, gb, palpha, cst[3])
         if se:
             diag = dpoly[i] + s2[b] if poly else s2[b]
         else:
@@ -707,7 +713,6 @@ def _backward(
     t_steps, m_num, dx = g_inputs.shape[0], g_states.shape[1], g_states.shape[2]
     du, nb, nf = g_inputs.shape[2], cz.shape[0], cz.shape[1]
     dq, nout = nf + du, ystd.shape[0]
-    ns = idx.shape[0] if poly else 0
     one, zero, two = cst[2], cst[3], cst[4]
     dt = g_states.dtype
     carry = np.zeros((m_num, dx), dt)
@@ -725,7 +730,6 @@ def _backward(
     gvt = np.empty((nout, m_num), dt)
     gqt = np.empty((dq, m_num), dt)
     pbuf = np.empty((3, m_num), dt)
-    gst = np.empty((nout, ns, m_num), dt)
     ge = np.empty(nb, dt)
     gzc = np.empty((m_num, nf), dt)
     g_wt = np.zeros((du, nb), dt)
@@ -752,10 +756,7 @@ def _backward(
             for i in range(m_num):
                 for j in range(dq):
                     qt[j, i] = q[i, j]
-                for b in range(nout):
-                    for k in range(ns):
-                        gst[b, k, i] = g_s[t, b, i, k]
-            _poly_query_grads(qt, idx, coef, palpha, gst, gmt, gvt, pbuf, gqt, cst)
+            _poly_query_grads(qt, idx, coef, palpha, g_s[t], gmt, gvt, pbuf, gqt, cst)
             for i in range(m_num):
                 for j in range(dq):
                     gq[i, j] += gqt[j, i]
@@ -986,7 +987,7 @@ class _KernelFn(torch.autograd.Function):
             "su_s": np.empty((ts, m, du), kern.cst.dtype),
             "q_s": np.empty((ts, nout, m, dq + 1) if kern.fp.se else (0, 0, 0, 0), kern.cst.dtype),
             "s_s": np.empty((ts, nout, m, dq + 1) if kern.fp.se else (0, 0, 0, 0), kern.cst.dtype),
-            "g_s": np.empty((ts, nout, m, ns), kern.cst.dtype),
+            "g_s": np.empty((ts, nout, ns, m), kern.cst.dtype),
             "keep_s": np.empty((ts, nout, m), np.bool_),
             "sd_s": np.empty((ts, m, nout) if eps is not None else (0, 0, 0), kern.cst.dtype),
             "ins_s": np.empty((ts, m, nout) if kern.bounded else (0, 0, 0), np.bool_),
