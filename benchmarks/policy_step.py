@@ -285,6 +285,7 @@ def kernels_main(args: argparse.Namespace) -> None:
         "device": "cpu",
         "threads": torch.get_num_threads(),
         "numba": getattr(rollout_kernel.numba, "__version__", None),
+        "openblas_core": rollout_kernel.blas_core(),
         "torch": torch.__version__,
         "first_numba_call_s": first_call,
         "note": args.note,

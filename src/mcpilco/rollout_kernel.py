@@ -7,10 +7,11 @@ same computation (features, RBF policy, fused GP prediction of :mod:`mcpilco.gp.
 reparameterised sample, output bounds, integration) as one :class:`torch.autograd.Function`
 whose forward and backward are numba-compiled loops over the particles, with BLAS (``np.dot``)
 for the products with ``N`` or ``nb`` columns: per step and GP ``[K_se, phi] @ [W1; W2]``,
-``(K_se * A) @ [c, 1]`` and the policy's ``z @ c'^T``, ``P @ W'``, ``g_E @ c'``. The backward
-keeps what :mod:`mcpilco.gp.fused` keeps (``B x M x (D + S)`` terms per step, no ``B x M x N``
-tensor) and, like the torch path, the policy's ``M x nb`` activations of every step; the
-policy's parameter gradient ``g_E^T z`` of all steps is one product at the end.
+``(K_se * A) @ [c, 1]`` and the policy's ``z @ c'^T``, ``P @ W'``. The backward keeps what
+:mod:`mcpilco.gp.fused` keeps (``B x M x (D + S)`` terms per step, no ``B x M x N`` tensor)
+and, like the torch path, the policy's ``M x nb`` activations of every step; it takes the
+policy's part of a step in one pass over its activations, and the polynomial terms with the
+particles innermost, so that both vectorise.
 
 Same maths as the torch path, same numbers up to floating-point rounding, in the dtype of the
 tensors (float64 or float32). It applies where :class:`~mcpilco.rollout.FusedStep` does, with a
@@ -551,7 +552,8 @@ def _output_grads(
     keep_s, sd_s, ins_s, gx, gd, gm, gv,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Particle ``i``'s gradients at step ``t`` on its state (``gx``), on the model outputs
-    (``gd``) and on each output's standardised mean (``gm``) and variance (``gv``)."""
+    (``gd``) and on each output's standardised mean (``gm[:, i]``) and variance
+    (``gv[:, i]``)."""
     half, zero = cst[1], cst[3]
     dx, nout = a_mat.shape[0], ystd.shape[0]
     for b in range(nout):
@@ -567,11 +569,11 @@ def _output_grads(
             acc += (g_states[t + 1, i, c] + carry[i, c]) * a_mat[c, j]
         gx[i, j] = acc
     for b in range(nout):
-        gm[b] = gd[i, b] * ystd[b]
+        gm[b, i] = gd[i, b] * ystd[b]
         if sample and keep_s[t, b, i]:
-            gv[b] = gd[i, b] * eps[t, i, b] * (half / sd_s[t, i, b]) * yvar[b]
+            gv[b, i] = gd[i, b] * eps[t, i, b] * (half / sd_s[t, i, b]) * yvar[b]
         else:
-            gv[b] = zero
+            gv[b, i] = zero
 
 
 @_jit
@@ -579,24 +581,30 @@ def _se_query_grads(i, t, q, il, q_s, s_s, gm, gv, gq, two):  # pragma: no cover
     """Add the SE terms' gradient on particle ``i``'s GP query to ``gq[i]``."""
     dq = q.shape[1]
     for b in range(gm.shape[0]):
-        q1, s1, g2 = q_s[t, b, i, dq], s_s[t, b, i, dq], -two * gv[b]
+        q1, s1, g2 = q_s[t, b, i, dq], s_s[t, b, i, dq], -two * gv[b, i]
         for j in range(dq):
             aj = q[i, j] * il[b, j]
-            gaj = gm[b] * (q_s[t, b, i, j] - aj * q1) + g2 * (s_s[t, b, i, j] - aj * s1)
+            gaj = gm[b, i] * (q_s[t, b, i, j] - aj * q1) + g2 * (s_s[t, b, i, j] - aj * s1)
             gq[i, j] += gaj * il[b, j]
 
 
 @_jit
-def _poly_query_grads(qt, idx, coef, palpha, gst, gmt, gvt, buf, gqt, cst):  # pragma: no cover
-    """The polynomial terms' gradient on every particle's GP query at one step into ``gqt
-    [dq, M]``, particles innermost so that the loops vectorise: ``qt [dq + 1, M]`` = [q, 1]^T,
-    ``gst [nout, ns, M]``: the saved K^-1-weighted monomial terms, ``gmt``, ``gvt [nout, M]``:
-    the gradients on the standardised means and variances;
-    ``buf [3, M]``: scratch (a monomial, its gradient, a partial product)."""
+def _poly_query_grads(
+    q, idx, coef, palpha, gst, gmt, gvt, qt, buf, gqt, gq, cst
+):  # pragma: no cover
+    """Add the polynomial terms' gradient on every particle's GP query ``q`` at one step to
+    ``gq``, computed with the particles innermost so that the loops vectorise: ``gst [nout, ns,
+    M]``: the saved columns A Psi^T, ``gmt``, ``gvt [nout, M]``: the gradients on the
+    standardised means and variances; ``qt [dq + 1, M]`` ([q, 1]^T), ``gqt [dq, M]`` and ``buf
+    [3, M]`` (a monomial, its gradient, a partial product): scratch."""
     one, zero, two = cst[2], cst[3], cst[4]
     dq, m_num = gqt.shape[0], gqt.shape[1]
     ns, deg, nout = idx.shape[0], idx.shape[1], gmt.shape[0]
     phi, gphi, h = buf[0], buf[1], buf[2]
+    for i in range(m_num):
+        for j in range(dq):
+            qt[j, i] = q[i, j]
+    qt[dq] = one
     gqt[:] = zero
     for s in range(ns):
         phi[:] = one
@@ -622,6 +630,9 @@ def _poly_query_grads(qt, idx, coef, palpha, gst, gmt, gvt, buf, gqt, cst):  # p
             out = gqt[j]
             for i in range(m_num):
                 out[i] += h[i]
+    for i in range(m_num):
+        for j in range(dq):
+            gq[i, j] += gqt[j, i]
 
 
 @_jit(fastmath={"contract", "reassoc"})
@@ -704,6 +715,34 @@ def _feature_backward(
 
 
 @_jit
+def _model_backward(
+    t, q, g_states, g_inputs, carry, a_mat, b_mat, se, poly, il, idx, coef, palpha,
+    ystd, yvar, sample, eps, bounded, cst, su_s, q_s, s_s, g_s, keep_s, sd_s, ins_s,
+    gx, gd, gq, gmt, gvt, qt, pbuf, gqt, ga,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Step ``t``'s gradients through the model and the integration: on the state (``gx``),
+    on the GP queries ``q`` (``gq``) and on the policy's unbounded actions (``ga``)."""
+    m_num, dq, du = q.shape[0], q.shape[1], ga.shape[1]
+    nf = dq - du
+    one, zero, two = cst[2], cst[3], cst[4]
+    for i in range(m_num):
+        for j in range(dq):
+            gq[i, j] = zero
+        _output_grads(
+            i, t, g_states, carry, a_mat, b_mat, ystd, yvar, sample, eps, bounded, cst,
+            keep_s, sd_s, ins_s, gx, gd, gmt, gvt,
+        )  # fmt: skip
+        if se:
+            _se_query_grads(i, t, q, il, q_s, s_s, gmt, gvt, gq, two)
+    if poly:
+        _poly_query_grads(q, idx, coef, palpha, g_s[t], gmt, gvt, qt, pbuf, gqt, gq, cst)
+    for i in range(m_num):
+        for k in range(du):
+            sv = su_s[t, i, k]
+            ga[i, k] = (gq[i, nf + k] + g_inputs[t, i, k]) * (one - sv * sv)
+
+
+@_jit
 def _backward(
     g_states, g_inputs, a_mat, b_mat, lin, ang, inv, cz, w_eff,
     se, poly, il, idx, coef, palpha, ystd, yvar, sample, eps, bounded, cst,
@@ -713,23 +752,22 @@ def _backward(
     t_steps, m_num, dx = g_inputs.shape[0], g_states.shape[1], g_states.shape[2]
     du, nb, nf = g_inputs.shape[2], cz.shape[0], cz.shape[1]
     dq, nout = nf + du, ystd.shape[0]
-    one, zero, two = cst[2], cst[3], cst[4]
+    zero = cst[3]
     dt = g_states.dtype
     carry = np.zeros((m_num, dx), dt)
     gx = np.empty((m_num, dx), dt)
     gd = np.empty((m_num, nout), dt)
-    gm = np.empty(nout, dt)
-    gv = np.empty(nout, dt)
     gq = np.empty((m_num, dq), dt)
     ga = np.empty((m_num, du), dt)
     rows = np.empty(m_num, dt)
     cols = np.zeros(nb, dt)
-    qt = np.empty((dq + 1, m_num), dt)  # [q, 1]^T, gradients by particle: the polynomial's
-    qt[dq] = one
-    gmt = np.empty((nout, m_num), dt)
+    gmt = np.empty((nout, m_num), dt)  # by particle: gradients on the means, variances
     gvt = np.empty((nout, m_num), dt)
-    gqt = np.empty((dq, m_num), dt)
-    pbuf = np.empty((3, m_num), dt)
+    qt, gqt, pbuf = (
+        np.empty((dq + 1, m_num), dt),
+        np.empty((dq, m_num), dt),
+        np.empty((3, m_num), dt),
+    )
     ge = np.empty(nb, dt)
     gzc = np.empty((m_num, nf), dt)
     g_wt = np.zeros((du, nb), dt)
@@ -740,30 +778,11 @@ def _backward(
     g_inv[:] = zero
     for t in range(t_steps - 1, -1, -1):
         q = qq_s[t]
-        for i in range(m_num):
-            for j in range(dq):
-                gq[i, j] = zero
-            _output_grads(
-                i, t, g_states, carry, a_mat, b_mat, ystd, yvar, sample, eps, bounded, cst,
-                keep_s, sd_s, ins_s, gx, gd, gm, gv,
-            )  # fmt: skip
-            if se:
-                _se_query_grads(i, t, q, il, q_s, s_s, gm, gv, gq, two)
-            for b in range(nout):
-                gmt[b, i] = gm[b]
-                gvt[b, i] = gv[b]
-        if poly:
-            for i in range(m_num):
-                for j in range(dq):
-                    qt[j, i] = q[i, j]
-            _poly_query_grads(qt, idx, coef, palpha, g_s[t], gmt, gvt, pbuf, gqt, cst)
-            for i in range(m_num):
-                for j in range(dq):
-                    gq[i, j] += gqt[j, i]
-        for i in range(m_num):
-            for k in range(du):
-                sv = su_s[t, i, k]
-                ga[i, k] = (gq[i, nf + k] + g_inputs[t, i, k]) * (one - sv * sv)
+        _model_backward(
+            t, q, g_states, g_inputs, carry, a_mat, b_mat, se, poly, il, idx, coef, palpha,
+            ystd, yvar, sample, eps, bounded, cst, su_s, q_s, s_s, g_s, keep_s, sd_s, ins_s,
+            gx, gd, gq, gmt, gvt, qt, pbuf, gqt, ga,
+        )  # fmt: skip
         fz = fq_s[t] if chain[0] else q  # the features the policy saw
         _policy_backward(pp[t], fz, inv, ga, wt, czt, g_wt, g_czt, rows, cols, gzc, ge)
         _feature_backward(t, q, fq_s, inv, lin, ang, gzc, rows, g_inv, gq, gx,
@@ -774,36 +793,92 @@ def _backward(
     for i in range(m_num):
         for j in range(dx):
             g_x0[i, j] = g_states[0, i, j] + carry[i, j]
-    for c in range(nb):  # g_c' = sum_t g_E^T z - c' colsum(g_E)
-        for k in range(du):
-            g_w[c, k] = g_wt[k, c]
+    g_w[:] = g_wt.T
+    g_cz[:] = g_czt.T  # g_c' = sum_t g_E^T z - c' colsum(g_E)
+    for c in range(nb):
         for j in range(nf):
-            g_cz[c, j] = g_czt[j, c] - cz[c, j] * cols[c]
+            g_cz[c, j] -= cz[c, j] * cols[c]
 
 
 # --------------------------------------------------------------------------------------------
 # BLAS threads: numba's np.dot calls scipy's OpenBLAS, which starts one thread per core by
 # default; the rollout runs on as many threads as torch (``threads`` in the config).
+#
+# BLAS kernels: OpenBLAS chooses its kernels by the CPU it recognises when it is loaded, and one
+# it does not know it takes for Haswell (AVX2). On the AMD EPYC (Zen 5) development machines
+# its AVX-512 kernels ("SkylakeX") run the rollout's products 1.7-2.9x faster (float32 and
+# float64, 400 x 88 x 96 to 400 x 328 x 336; docs/performance.md). So where the CPU has AVX-512
+# and ``OPENBLAS_CORETYPE`` is not set, importing this module sets it to SKYLAKEX for scipy's
+# OpenBLAS, which is loaded later, at the kernel's first call; a value the user set is kept.
+
+_AVX512 = frozenset({"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"})
+
+
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags from ``/proc/cpuinfo`` (empty where there is none)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    return frozenset(line.split(":", 1)[1].split())
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    return frozenset()
+
+
+def choose_openblas_core(
+    environ: Any = os.environ, flags: frozenset[str] | None = None
+) -> str | None:
+    """Set ``OPENBLAS_CORETYPE=SKYLAKEX`` in ``environ`` where the CPU (``flags``, default
+    :func:`cpu_flags`) has AVX-512 and no core type is set; return what was set, or None."""
+    if environ.get("OPENBLAS_CORETYPE"):
+        return None
+    if not _AVX512 <= (cpu_flags() if flags is None else flags):
+        return None
+    environ["OPENBLAS_CORETYPE"] = "SKYLAKEX"
+    return "SKYLAKEX"
+
+
+def blas_core() -> str | None:
+    """The kernel set of the OpenBLAS that numba's ``np.dot`` calls (scipy's), once loaded."""
+    for lib in _scipy_openblas():
+        for name in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename"):
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn.argtypes, fn.restype = [], ctypes.c_char_p
+                return fn().decode()
+    return None
+
+
+if numba is not None:
+    choose_openblas_core()
 
 _blas_lock = threading.Lock()
 _blas_setters: list[Any] | None = None
 _blas_threads: int | None = None
 
 
-def _find_blas_setters() -> list[Any]:
-    setters = []
+def _scipy_openblas() -> list[Any]:
+    """The loaded OpenBLAS libraries of scipy (Linux; empty elsewhere)."""
+    libs = []
     try:
         with open("/proc/self/maps") as fh:
             paths = {ln.split()[-1] for ln in fh if "openblas" in ln and "scipy" in ln}
     except OSError:  # pragma: no cover - not Linux
-        return setters
+        return libs
     for path in sorted(paths):
         if not os.path.isfile(path):
             continue
         try:
-            lib = ctypes.CDLL(path, mode=os.RTLD_NOLOAD | os.RTLD_GLOBAL)
+            libs.append(ctypes.CDLL(path, mode=os.RTLD_NOLOAD | os.RTLD_GLOBAL))
         except OSError:  # pragma: no cover
             continue
+    return libs
+
+
+def _find_blas_setters() -> list[Any]:
+    setters = []
+    for lib in _scipy_openblas():
         for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads"):
             fn = getattr(lib, name, None)
             if fn is not None:
@@ -822,6 +897,7 @@ def _set_blas_threads(n: int) -> None:
             import scipy.linalg.cython_blas  # noqa: F401  (what numba's np.dot calls)
 
             _blas_setters = _find_blas_setters()
+            log.debug("numba's BLAS: OpenBLAS with its %s kernels", blas_core())
         for fn in _blas_setters:
             fn(n)
         _blas_threads = n
