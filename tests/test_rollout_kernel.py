@@ -217,36 +217,18 @@ def test_optimisation_same_with_either_kernel():
     np.testing.assert_allclose(traces[0], traces[1], rtol=1e-8, atol=0)
 
 
-def test_openblas_core_chosen_only_for_avx512_and_never_over_the_users():
-    from mcpilco.rollout_kernel import choose_openblas_core
-
-    avx512 = frozenset({"fma", "avx2", "avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"})
-    env: dict = {}
-    assert choose_openblas_core(env, avx512) == "SKYLAKEX"
-    assert env == {"OPENBLAS_CORETYPE": "SKYLAKEX"}
-    env = {"OPENBLAS_CORETYPE": "Haswell"}
-    assert choose_openblas_core(env, avx512) is None
-    assert env == {"OPENBLAS_CORETYPE": "Haswell"}
-    env = {}
-    assert choose_openblas_core(env, frozenset({"fma", "avx2", "avx512f"})) is None
-    assert env == {}
-
-
 @pytest.mark.skipif(not available(), reason="numba not importable")
 def test_kernel_blas_core_reported_after_first_call():
     import subprocess
     import sys
 
-    from mcpilco.rollout_kernel import _AVX512, cpu_flags
-
     code = (
         "import torch, mcpilco.rollout_kernel as rk; rk._set_blas_threads(1); print(rk.blas_core())"
     )
-    env = {k: v for k, v in __import__("os").environ.items() if k != "OPENBLAS_CORETYPE"}
     core = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
     ).stdout.strip()
-    if _AVX512 <= cpu_flags():
-        assert core == "SkylakeX"
-    else:
-        assert core not in ("", "None")
+    wanted = __import__("os").environ.get("OPENBLAS_CORETYPE")
+    assert core not in ("", "None")
+    if wanted:  # the environment's choice, which the kernel keeps
+        assert core.lower() == wanted.lower()

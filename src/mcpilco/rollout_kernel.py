@@ -804,39 +804,11 @@ def _backward(
 # BLAS threads: numba's np.dot calls scipy's OpenBLAS, which starts one thread per core by
 # default; the rollout runs on as many threads as torch (``threads`` in the config).
 #
-# BLAS kernels: OpenBLAS chooses its kernels by the CPU it recognises when it is loaded, and one
-# it does not know it takes for Haswell (AVX2). On the AMD EPYC (Zen 5) development machines
-# its AVX-512 kernels ("SkylakeX") run the rollout's products 1.7-2.9x faster (float32 and
-# float64, 400 x 88 x 96 to 400 x 328 x 336; docs/performance.md). So where the CPU has AVX-512
-# and ``OPENBLAS_CORETYPE`` is not set, importing this module sets it to SKYLAKEX for scipy's
-# OpenBLAS, which is loaded later, at the kernel's first call; a value the user set is kept.
-
-_AVX512 = frozenset({"avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl"})
-
-
-def cpu_flags() -> frozenset[str]:
-    """The CPU's feature flags from ``/proc/cpuinfo`` (empty where there is none)."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("flags"):
-                    return frozenset(line.split(":", 1)[1].split())
-    except OSError:  # pragma: no cover - not Linux
-        pass
-    return frozenset()
-
-
-def choose_openblas_core(
-    environ: Any = os.environ, flags: frozenset[str] | None = None
-) -> str | None:
-    """Set ``OPENBLAS_CORETYPE=SKYLAKEX`` in ``environ`` where the CPU (``flags``, default
-    :func:`cpu_flags`) has AVX-512 and no core type is set; return what was set, or None."""
-    if environ.get("OPENBLAS_CORETYPE"):
-        return None
-    if not _AVX512 <= (cpu_flags() if flags is None else flags):
-        return None
-    environ["OPENBLAS_CORETYPE"] = "SKYLAKEX"
-    return "SKYLAKEX"
+# BLAS kernels: OpenBLAS picks its kernels for the CPU when it is loaded, unless
+# ``OPENBLAS_CORETYPE`` names them. On the development VMs that variable is set to Haswell (AVX2)
+# for older OpenBLAS builds' sake; OpenBLAS's own choice there, SkylakeX (AVX-512), runs the
+# rollout's products 1.7-2.9x faster (docs/performance.md). The kernel leaves the choice to
+# OpenBLAS and the environment and reports it (:func:`blas_core`).
 
 
 def blas_core() -> str | None:
@@ -849,9 +821,6 @@ def blas_core() -> str | None:
                 return fn().decode()
     return None
 
-
-if numba is not None:
-    choose_openblas_core()
 
 _blas_lock = threading.Lock()
 _blas_setters: list[Any] | None = None
