@@ -763,11 +763,9 @@ def _backward(
     cols = np.zeros(nb, dt)
     gmt = np.empty((nout, m_num), dt)  # by particle: gradients on the means, variances
     gvt = np.empty((nout, m_num), dt)
-    qt, gqt, pbuf = (
-        np.empty((dq + 1, m_num), dt),
-        np.empty((dq, m_num), dt),
-        np.empty((3, m_num), dt),
-    )
+    qt = np.empty((dq + 1, m_num), dt)  # scratch of the polynomial terms' gradient
+    gqt = np.empty((dq, m_num), dt)
+    pbuf = np.empty((3, m_num), dt)
     ge = np.empty(nb, dt)
     gzc = np.empty((m_num, nf), dt)
     g_wt = np.zeros((du, nb), dt)
@@ -807,7 +805,7 @@ def _backward(
 # BLAS kernels: OpenBLAS picks its kernels for the CPU when it is loaded, unless
 # ``OPENBLAS_CORETYPE`` names them. On the development VMs that variable is set to Haswell (AVX2)
 # for older OpenBLAS builds' sake; OpenBLAS's own choice there, SkylakeX (AVX-512), runs the
-# rollout's products 1.7-2.9x faster (docs/performance.md). The kernel leaves the choice to
+# GP's products 1.5-1.9x faster (docs/performance.md). The kernel leaves the choice to
 # OpenBLAS and the environment and reports it (:func:`blas_core`).
 
 
