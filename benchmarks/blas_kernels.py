@@ -25,7 +25,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from common import commit, machine
+from common import commit, machine, write_results
 
 POINTS = (60, 180, 300)
 STEPS = ("60:float32", "180:float32", "60:float64")
@@ -112,7 +112,7 @@ def main() -> None:
         return
     out = {"benchmark": "blas_kernels", "machine": machine(), "commit": commit(), "threads": 1}
     out.update(alternate(args.alternate))
-    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    write_results(Path(args.out), out)
 
 
 if __name__ == "__main__":

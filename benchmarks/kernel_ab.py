@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import os
 import sys
 import tempfile
@@ -25,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common import commit, machine, model_setup
+from common import commit, machine, model_setup, write_results
 from mcpilco import rollout_kernel
 from policy_step import stepper
 
@@ -94,7 +93,7 @@ def main() -> None:
         "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
         "results": rows,
     }
-    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    write_results(Path(args.out), out)
 
 
 if __name__ == "__main__":
