@@ -206,3 +206,30 @@ def test_a_run_that_ends_far_above_its_best_window_returns_the_best_policy(setup
         )  # fmt: skip
         assert res.restored_best is None and res.restored_cost is None
         assert not torch.equal(pol.centres.detach(), seen[29]["centres"])
+
+
+def test_optimism_averages_the_lowest_cost_particles_and_only_early():
+    from mcpilco import config
+    from mcpilco.optimize import expected_cost
+    from mcpilco.settings import OptimConfig, trial_optim
+
+    states = torch.tensor([[0.0], [1.0], [2.0], [3.0], [4.0]]).repeat(3, 1, 1).requires_grad_()
+
+    def cost_fn(x):  # particle costs 0, 3, 12, 27, 48
+        return x[..., 0] ** 2
+
+    assert expected_cost(states, cost_fn).item() == pytest.approx(18.0)
+    j = expected_cost(states, cost_fn, optimism=0.5)  # the best ceil(2.5) = 3 of 5
+    assert j.item() == pytest.approx(5.0)
+    j.backward()
+    kept = states.grad[:, :, 0].abs().sum(0) > 0
+    assert kept.tolist() == [False, True, True, False, False]  # particle 0's cost has no gradient
+    assert expected_cost(states, cost_fn, optimism=0.99).item() == pytest.approx(0.0)
+    oc = OptimConfig(optimism=0.5, early_trials=2)
+    assert [trial_optim(oc, k).optimism for k in (1, 2, 3)] == [0.5, 0.5, 0.0]
+    with pytest.raises(config.ConfigError, match=r"optim\.optimism: algorithm .pilco."):
+        config.load("cartpole-pilco", {"optim": {"optimism": 0.5}})
+    with pytest.raises(config.ConfigError, match=r"optim\.optimism: 1\.0 is out of range"):
+        config.load("cartpole", {"optim": {"optimism": 1.0}})
+    with pytest.raises(config.ConfigError, match=r"optim\.optimism: 0\.5 ranks the particles"):
+        config.load("pendulum", {"processes": 2, "optim": {"optimism": 0.5}})

@@ -199,12 +199,21 @@ def clip_gradient(params: Iterable[torch.Tensor], max_norm: float) -> bool:
 
 
 def expected_cost(
-    states: torch.Tensor, cost_fn: CostFn, inputs: torch.Tensor | None = None
+    states: torch.Tensor,
+    cost_fn: CostFn,
+    inputs: torch.Tensor | None = None,
+    optimism: float = 0.0,
 ) -> torch.Tensor:
     """J = sum over t of the particle mean of c(x_t) for ``states [T+1, M, dx]`` (and
     ``c(x_t, u_t)`` with ``inputs [T, M, du]`` for a cost that takes inputs, see
-    :func:`mcpilco.costs.trajectory_costs`)."""
-    return trajectory_costs(cost_fn, states, inputs).mean(dim=1).sum()
+    :func:`mcpilco.costs.trajectory_costs`). With ``optimism`` > 0 the mean is over the
+    ``ceil((1 - optimism) M)`` particles of lowest trajectory cost (``optim.optimism``)."""
+    costs = trajectory_costs(cost_fn, states, inputs)
+    if optimism <= 0:
+        return costs.mean(dim=1).sum()
+    per_particle = costs.sum(dim=0)
+    keep = max(1, math.ceil((1.0 - optimism) * per_particle.shape[0]))
+    return torch.topk(per_particle, keep, largest=False, sorted=False).values.mean()
 
 
 def optimize_policy(
@@ -259,8 +268,9 @@ def optimize_policy(
         t0 -= search.load(resume)
     if particle_cost is None:
         particle_cost = functools.partial(
-            _rollout_cost, model, policy, initial, cost_fn, horizon, cfg.particles, rollout_fn
-        )
+            _rollout_cost, model, policy, initial, cost_fn, horizon, cfg.particles, rollout_fn,
+            cfg.optimism,
+        )  # fmt: skip
     res = search.run(particle_cost, max_steps, callback, checkpoint, checkpoint_every_s, t0)
     res.seconds = time.perf_counter() - t0
     return res
@@ -296,14 +306,16 @@ def _rollout_cost(
     horizon: int,
     particles: int,
     rollout_fn: RolloutFn,
+    optimism: float,
     generator: torch.Generator,
     dropout: float,
 ) -> torch.Tensor:
-    """The Monte Carlo cost ``J`` of one step: fresh particles rolled out through the model."""
+    """The Monte Carlo cost ``J`` of one step: fresh particles rolled out through the model
+    (the best ``1 - optimism`` of them with ``optim.optimism``)."""
     p0 = next(policy.parameters())
     x0 = initial.sample(particles, generator, dtype=p0.dtype, device=p0.device)
     states, inputs = rollout_fn(model, policy, x0, horizon, generator, dropout=dropout)
-    return expected_cost(states, cost_fn, inputs)
+    return expected_cost(states, cost_fn, inputs, optimism)
 
 
 class _AdamSearch:

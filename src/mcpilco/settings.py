@@ -184,7 +184,13 @@ class OptimConfig:
     stops at the end of this many stages of the schedule (learning-rate decays; stop reason
     "unsolved"): a trial the model gives no chance is worth the data it collects more than the
     last per cent of its cost (0: off, the full schedule; see :mod:`mcpilco.optimize`).
-    ``early_trials``: the learning trials ``early_particles`` and ``unsolved_stages`` apply to.
+    ``optimism``: in the first ``early_trials`` learning trials, the fraction of the particles
+    with the highest trajectory cost left out of each step's cost: the policy is optimised for
+    the model's more favourable outcomes, which drives the early trials (and the data they
+    collect) toward where the model is unsure the task can be done (0: off, every particle
+    counts, the paper's Monte Carlo cost; see docs/algorithm.md).
+    ``early_trials``: the learning trials ``early_particles``, ``unsolved_stages`` and
+    ``optimism`` apply to.
     """
 
     particles: int = 400
@@ -211,6 +217,7 @@ class OptimConfig:
     early_particles: int = 0
     early_trials: int = 2
     unsolved_stages: int = 0
+    optimism: float = 0.0
 
 
 @dataclass
@@ -375,6 +382,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "optim.early_particles": (0, 10**7, True),
     "optim.early_trials": (0, 1000, True),
     "optim.unsolved_stages": (0, 1000, True),
+    "optim.optimism": (0, 0.99, True),
     "pilco.iterations": (1, 10**6, True),
     "pilco.restarts": (0, 1000, True),
     "pilco.history": (1, 10**4, True),
@@ -585,23 +593,29 @@ def _check_policy(cfg: ExperimentConfig) -> None:
 def trial_optim(oc: OptimConfig, learning_trial: int) -> OptimConfig:
     """The optimisation settings of learning trial ``learning_trial`` (1 = the first after the
     exploration): ``early_particles`` particles in the first ``early_trials``, and
-    ``unsolved_stages`` in those only (0 after them)."""
+    ``unsolved_stages`` and ``optimism`` in those only (0 after them)."""
     early = learning_trial <= oc.early_trials
-    changes: dict[str, int] = {}
+    changes: dict[str, Any] = {}
     if oc.early_particles > 0 and early:
         changes["particles"] = oc.early_particles
     if oc.unsolved_stages and not early:
         changes["unsolved_stages"] = 0
+    if oc.optimism and not early:
+        changes["optimism"] = 0.0
     return dataclasses.replace(oc, **changes) if changes else oc
 
 
 def _check_early_particles(cfg: ExperimentConfig) -> None:
-    """``optim.early_particles`` changes the Adam schedule's particles only."""
-    if cfg.optim.early_particles > 0 and cfg.algorithm in ("pilco", "blackdrops"):
-        raise ConfigError(
-            f"optim.early_particles: algorithm {cfg.algorithm!r} does not use the Adam "
-            "schedule's particles; set optim.early_particles = 0"
-        )
+    """``optim.early_particles`` and ``optim.optimism`` change the Adam schedule's particles
+    only."""
+    if cfg.algorithm not in ("pilco", "blackdrops"):
+        return
+    for name, value in (("early_particles", 0), ("optimism", 0.0)):
+        if getattr(cfg.optim, name) != value:
+            raise ConfigError(
+                f"optim.{name}: algorithm {cfg.algorithm!r} does not use the Adam "
+                f"schedule's particles; set optim.{name} = {value}"
+            )
 
 
 def _check_solved_stop(cfg: ExperimentConfig) -> None:
@@ -676,6 +690,12 @@ def _check_processes(cfg: ExperimentConfig) -> None:
         raise ConfigError(
             f"processes: {cfg.processes} processes need device 'cpu', not {cfg.device!r}; "
             "set processes = 1"
+        )
+    if cfg.optim.optimism > 0:
+        raise ConfigError(
+            f"optim.optimism: {cfg.optim.optimism} ranks the particles of a step by their cost, "
+            f"which {cfg.processes} processes each see a share of; set processes = 1 or "
+            "optim.optimism = 0"
         )
     if cfg.optim.early_particles > 0 and cfg.processes > cfg.optim.early_particles:
         raise ConfigError(
