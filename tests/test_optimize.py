@@ -213,18 +213,18 @@ def test_optimism_averages_the_lowest_cost_particles_and_only_early():
     from mcpilco.optimize import expected_cost
     from mcpilco.settings import OptimConfig, trial_optim
 
-    states = torch.tensor([[0.0], [1.0], [2.0], [3.0], [4.0]]).repeat(3, 1, 1).requires_grad_()
+    states = torch.tensor([[5.0], [1.0], [4.0], [2.0], [3.0]]).repeat(3, 1, 1).requires_grad_()
 
-    def cost_fn(x):  # particle costs 0, 3, 12, 27, 48
+    def cost_fn(x):  # trajectory costs 75, 3, 48, 12, 27
         return x[..., 0] ** 2
 
-    assert expected_cost(states, cost_fn).item() == pytest.approx(18.0)
+    assert expected_cost(states, cost_fn).item() == pytest.approx(33.0)
     j = expected_cost(states, cost_fn, optimism=0.5)  # the best ceil(2.5) = 3 of 5
-    assert j.item() == pytest.approx(5.0)
+    assert j.item() == pytest.approx(14.0)
     j.backward()
     kept = states.grad[:, :, 0].abs().sum(0) > 0
-    assert kept.tolist() == [False, True, True, False, False]  # particle 0's cost has no gradient
-    assert expected_cost(states, cost_fn, optimism=0.99).item() == pytest.approx(0.0)
+    assert kept.tolist() == [False, True, False, True, True]
+    assert expected_cost(states, cost_fn, optimism=0.99).item() == pytest.approx(3.0)
     oc = OptimConfig(optimism=0.5, early_trials=2)
     assert [trial_optim(oc, k).optimism for k in (1, 2, 3)] == [0.5, 0.5, 0.0]
     with pytest.raises(config.ConfigError, match=r"optim\.optimism: algorithm .pilco."):
