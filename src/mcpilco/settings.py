@@ -337,6 +337,8 @@ CHOICES: dict[str, tuple[str, ...]] = {
 }
 
 POLICY_REFERENCE_ALGORITHMS = ("mcpilco", "mcpilco4pms", "blackdrops")
+NO_ADAM_ALGORITHMS = ("pilco", "blackdrops")
+"""Algorithms that do not optimise particle rollouts with the Adam schedule of ``optim``."""
 """Algorithms that take a policy by reference (the others need the RBF network's structure)."""
 
 REFERENCE_FIELDS = ("system.name", "cost.name", "success", "policy.name")
@@ -550,7 +552,7 @@ def check(cfg: ExperimentConfig) -> None:
     if cfg.optim.sigma_s_min > cfg.optim.sigma_s:
         raise ConfigError("optim.sigma_s_min: must not exceed optim.sigma_s")
     _check_solved_stop(cfg)
-    _check_early_particles(cfg)
+    _check_adam_particle_options(cfg)
     if cfg.exploration == "pd" and cfg.algorithm != "mcpilco-tracking":
         raise ConfigError(
             "exploration: 'pd' follows the system's reference trajectory and needs "
@@ -605,10 +607,10 @@ def trial_optim(oc: OptimConfig, learning_trial: int) -> OptimConfig:
     return dataclasses.replace(oc, **changes) if changes else oc
 
 
-def _check_early_particles(cfg: ExperimentConfig) -> None:
+def _check_adam_particle_options(cfg: ExperimentConfig) -> None:
     """``optim.early_particles`` and ``optim.optimism`` change the Adam schedule's particles
     only."""
-    if cfg.algorithm not in ("pilco", "blackdrops"):
+    if cfg.algorithm not in NO_ADAM_ALGORITHMS:
         return
     for name, value in (("early_particles", 0), ("optimism", 0.0)):
         if getattr(cfg.optim, name) != value:
@@ -642,7 +644,7 @@ def _check_solved_stop(cfg: ExperimentConfig) -> None:
         raise ConfigError(
             "optim.solved_stop: the check rolls out optim.particles_saved particles, which is 0"
         )
-    if cfg.algorithm in ("pilco", "blackdrops"):
+    if cfg.algorithm in NO_ADAM_ALGORITHMS:
         raise ConfigError(
             f"optim.solved_stop: algorithm {cfg.algorithm!r} does not use the Adam schedule "
             "that optim.solved_stop stops; set optim.solved_stop = 0"
