@@ -233,3 +233,7 @@ def test_optimism_averages_the_lowest_cost_particles_and_only_early():
         config.load("cartpole", {"optim": {"optimism": 1.0}})
     with pytest.raises(config.ConfigError, match=r"optim\.optimism: 0\.5 ranks the particles"):
         config.load("pendulum", {"processes": 2, "optim": {"optimism": 0.5}})
+    with pytest.raises(ValueError, match=r"optim\.optimism: 0\.5 ranks the particles"):
+        optimize_policy(
+            None, None, None, None, 10, oc, 5, torch.Generator(), particle_cost=lambda g, d: 0
+        )

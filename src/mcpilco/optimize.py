@@ -252,13 +252,18 @@ def optimize_policy(
             seconds (for ``torch.save``; its tensors are the loop's own: serialise at once).
         resume: A state given to ``checkpoint`` by an earlier call with the same arguments.
         particle_cost: Replaces each step's sampling and rollout: ``(generator, dropout) ->
-            J`` drawing what they would draw (e.g. :meth:`mcpilco.parallel.ParticlePool.cost`).
+            J`` drawing what they would draw (e.g. :meth:`mcpilco.parallel.ParticlePool.cost`);
+            not with ``cfg.optimism`` (a ValueError), which ranks the particles this function
+            rolls out itself.
         success: One predicted trajectory's success criterion, which ``cfg.solved_stop > 0``
             needs (a ValueError without it).
     """
     t0 = time.perf_counter()
     if rollout_fn is rollout:
         rollout_fn = functools.partial(rollout, kernel=cfg.kernel)
+    particle_cost = _step_cost(
+        model, policy, initial, cost_fn, horizon, cfg, rollout_fn, particle_cost
+    )
     search = _AdamSearch(policy, cfg, generator)
     if cfg.solved_stop > 0:
         search.watch_success(
@@ -266,11 +271,6 @@ def optimize_policy(
         )
     if resume is not None:
         t0 -= search.load(resume)
-    if particle_cost is None:
-        particle_cost = functools.partial(
-            _rollout_cost, model, policy, initial, cost_fn, horizon, cfg.particles, rollout_fn,
-            cfg.optimism,
-        )  # fmt: skip
     res = search.run(particle_cost, max_steps, callback, checkpoint, checkpoint_every_s, t0)
     res.seconds = time.perf_counter() - t0
     return res
@@ -296,6 +296,32 @@ def _success_check(
         predicted_success, model, policy, initial, horizon, cfg.particles_saved,
         rollout_fn=rollout_fn, success=success,
     )  # fmt: skip
+
+
+def _step_cost(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    initial: InitialDistribution,
+    cost_fn: CostFn,
+    horizon: int,
+    cfg: OptimConfig,
+    rollout_fn: RolloutFn,
+    particle_cost: Callable[[torch.Generator, float], torch.Tensor] | None,
+) -> Callable[[torch.Generator, float], torch.Tensor]:
+    """A step's ``(generator, dropout) -> J``: the caller's ``particle_cost``, or
+    :func:`_rollout_cost` on this model and policy; ``cfg.optimism`` ranks the particles of the
+    latter and cannot apply to the former (a ValueError)."""
+    if particle_cost is None:
+        return functools.partial(
+            _rollout_cost, model, policy, initial, cost_fn, horizon, cfg.particles, rollout_fn,
+            cfg.optimism,
+        )  # fmt: skip
+    if cfg.optimism > 0:
+        raise ValueError(
+            f"optim.optimism: {cfg.optimism} ranks the particles of the rollout this function "
+            "makes; a particle_cost of its own cannot apply it"
+        )
+    return particle_cost
 
 
 def _rollout_cost(
