@@ -174,3 +174,47 @@ def test_measured_system_noise_std_is_the_applied_noise():
         plant, MeasurementModel.build(plant.spec, plant.dt, list(plant.spec.names), 0.003, 0.02)
     )
     np.testing.assert_array_equal(full.noise_std, [0.003, 0.003, 0.02, 0.02])
+
+
+# A camera's latency (delay_steps) and its own noise (noise_std by name).
+def test_delayed_measurements_lag_their_component_and_are_realigned_offline():
+    plant = CartPole(noise_std=0.0, dt=DT)
+    late = MeasurementModel.build(
+        plant.spec, DT, ["p", "theta"], 0.0, delay_steps={"p": 2}, noise_std={"theta": 0.0}
+    )
+    assert late.delay == (2, 0) and late.max_delay == 2
+    system = MeasuredSystem(plant, late)
+    traj = run_episode(
+        system, lambda x, t: np.array([4.0 * np.sin(t / 4.0)]), 40, np.random.default_rng(1),
+        x0=np.array([0.1, 0.5, 0.0, 0.0]),
+    )  # fmt: skip
+    true = traj.true_states
+    # p arrives two samples late (the initial state before that), theta on time
+    np.testing.assert_array_equal(traj.states[2:, 0], true[:-2, 0])
+    np.testing.assert_array_equal(traj.states[:2, 0], true[0, 0])
+    np.testing.assert_array_equal(traj.states[:, 1], true[:, 1])
+    # offline, the model learns from the components in line again: two samples fewer
+    s, u = offline_process(late, traj.states, traj.inputs)
+    ref = MeasurementModel.build(plant.spec, DT, ["p", "theta"], 0.0)
+    s_ref, u_ref = offline_process(ref, true[:-2], traj.inputs[:-2])
+    np.testing.assert_allclose(s, s_ref, atol=1e-12)
+    np.testing.assert_array_equal(u, u_ref)
+    # by name: the camera's noise beside the encoder's position_noise_std
+    cam = MeasurementModel.build(plant.spec, DT, ["p", "theta"], 1e-3, noise_std={"p": 4e-3})
+    np.testing.assert_array_equal(cam.noise_std, [4e-3, 1e-3])
+    assert cam.delay == () and cam.max_delay == 0
+
+
+def test_delay_and_noise_by_name_errors_name_the_field():
+    with pytest.raises(ConfigError, match=r"measurement\.delay_steps\.dp: not a measured"):
+        config.load("cartpole-pms", {"measurement": {"delay_steps": {"dp": 1}}})
+    with pytest.raises(ConfigError, match=r"delay_steps\.p: expected a non-negative integer"):
+        config.load("cartpole-pms", {"measurement": {"delay_steps": {"p": 0.5}}})
+    with pytest.raises(ConfigError, match=r"measurement\.noise_std\.theta: expected a non-neg"):
+        config.load("cartpole-pms", {"measurement": {"noise_std": {"theta": -1.0}}})
+    with pytest.raises(ValueError, match="too short for a delay of 5"):
+        offline_process(
+            MeasurementModel.build(CARTPOLE_SPEC, DT, ["p", "theta"], delay_steps={"p": 5}),
+            np.zeros((6, 4)),
+            np.zeros((5, 1)),
+        )

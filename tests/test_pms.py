@@ -84,9 +84,14 @@ def test_pms_resume_reaches_the_same_policy(pms_run, tmp_path):
         assert torch.equal(v, b[k]), k
 
 
-def test_particle_chain_equals_numpy_chain_for_one_particle(pms_run):
+@pytest.mark.parametrize("delay", [None, {"p": 2, "theta": 1}])
+def test_particle_chain_equals_numpy_chain_for_one_particle(pms_run, delay):
     algo, _ = pms_run
     m, policy, meas = algo.model, algo.policy, algo.chain.measurement
+    if delay:  # the same chain with late measurements
+        meas = MeasurementModel.build(
+            algo.spec, meas.dt, ["p", "theta"], 3e-3, velocity_cutoff_hz=7.5, delay_steps=delay
+        )
     T = 12
     x0 = torch.tensor([[0.01, -0.02, 0.0, 0.03]], dtype=torch.float64)
     g = torch.Generator().manual_seed(7)
@@ -99,6 +104,7 @@ def test_particle_chain_equals_numpy_chain_for_one_particle(pms_run):
     noise = noise * meas.noise_std
     ne = meas.estimator()
     x = x0[0].numpy()
+    history = [x]
     xh = ne.reset(x[:2] + noise[0])
     for t in range(T):
         np.testing.assert_allclose(est[t, 0].numpy(), xh, atol=1e-12)
@@ -108,7 +114,13 @@ def test_particle_chain_equals_numpy_chain_for_one_particle(pms_run):
             xt = m.step(torch.tensor(x)[None], torch.tensor(u)[None], eps[t])[0].numpy()
         x = xt
         np.testing.assert_allclose(states[t + 1, 0].numpy(), x, atol=1e-10)
-        xh = ne.update(x[:2] + noise[t + 1])
+        history.append(x)
+        late = [
+            history[max(t + 1 - (delay or {}).get(n, 0), 0)][j]
+            for j, n in enumerate(("p", "theta"))
+        ]
+        np.testing.assert_array_equal(meas.lagged(history)[:2], late)
+        xh = ne.update(meas.lagged(history)[:2] + noise[t + 1])
 
 
 def test_policy_sees_estimate_and_gradient_flows_through_filter(pms_run):
@@ -168,18 +180,28 @@ def test_fused_chain_equals_separate_calls(pms_run, dropout, sample):
 
 @pytest.mark.skipif(not rollout_kernel.available(), reason="numba cannot be imported")
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-@pytest.mark.parametrize("order, measured", [(1, ("p", "theta")), (3, ("p", "theta", "dp"))])
+@pytest.mark.parametrize(
+    "order, measured, delay",
+    [
+        (1, ("p", "theta"), None),
+        (3, ("p", "theta", "dp"), None),
+        (2, ("p", "theta"), {"p": 3, "theta": 1}),
+        (1, ("p", "theta", "dp"), {"theta": 2}),
+    ],
+)
 @pytest.mark.parametrize("dropout, sample", [(0.25, True), (0.0, False)])
 def test_compiled_kernel_runs_the_chain_like_the_torch_path(
-    request, pms_run, dtype, order, measured, dropout, sample
+    request, pms_run, dtype, order, measured, delay, dropout, sample
 ):
     # the compiled rollout with the estimator in its loop: the torch path's states, inputs,
     # estimates and gradients (policy and initial states, through the filter's memory), for a
-    # first- and a third-order filter, the second with a measured velocity beside an estimated one
+    # first- and a third-order filter, the second with a measured velocity beside an estimated
+    # one, and with measurements that arrive late (delay_steps)
     algo, _ = pms_run if dtype == torch.float64 else request.getfixturevalue("pms_run32")
     meas = MeasurementModel.build(
-        algo.spec, 1 / 30, measured, 3e-3, velocity_filter_order=order, velocity_cutoff_hz=7.5
-    )
+        algo.spec, 1 / 30, measured, 3e-3, velocity_filter_order=order, velocity_cutoff_hz=7.5,
+        delay_steps=delay,
+    )  # fmt: skip
     model, policy = algo.model, algo.policy
     out = {}
     for kernel in ("torch", "auto"):

@@ -16,7 +16,11 @@ and filters. This module holds the three parts of that chain used by MC-PILCO4PM
   first and last samples, which have no central difference, are dropped.
 
 The estimate has the width of the state: measured components are their measurement, each
-unmeasured velocity is the filtered finite difference of its measured position. At the first
+unmeasured velocity is the filtered finite difference of its measured position. A measured
+component may arrive ``delay`` samples late (a camera's latency): its measurement at step ``t``
+is the component at step ``t - delay`` (the initial state while ``t < delay``), so the policy
+acts on old positions; :func:`offline_process` shifts it back into line before the model learns
+from it. At the first
 sample of an episode the finite difference is taken as zero (the previous measurement is taken
 equal to the first one) and the filter starts at rest.
 
@@ -75,6 +79,8 @@ class MeasurementModel:
         a: Denominator coefficients (``a[0] == 1``).
         offline_b: Numerator of the offline (zero-phase) filter.
         offline_a: Denominator of the offline filter.
+        delay: ``[n_measured]`` samples by which each measurement lags its component (empty:
+            none lags).
     """
 
     spec: StateSpec
@@ -87,6 +93,7 @@ class MeasurementModel:
     a: np.ndarray
     offline_b: np.ndarray
     offline_a: np.ndarray
+    delay: tuple[int, ...] = ()
 
     @classmethod
     def build(
@@ -101,6 +108,8 @@ class MeasurementModel:
         offline_order: int = 2,
         offline_cutoff_hz: float = 5.0,
         field: str = "measurement",
+        noise_std: dict[str, float] | None = None,
+        delay_steps: dict[str, int] | None = None,
     ) -> MeasurementModel:
         """A measurement model from component names.
 
@@ -115,20 +124,28 @@ class MeasurementModel:
             offline_order: Order of the zero-phase offline Butterworth filter.
             offline_cutoff_hz: Its cut-off frequency (Hz).
             field: Name used in error messages (the config section).
+            noise_std: Noise std of single measured components by name (a camera's and an
+                encoder's differ), in place of the two defaults above.
+            delay_steps: Samples by which measured components arrive late, by name.
 
         Raises:
             ValueError: naming the field, for an unknown or repeated component name, an
-                unmeasured component that is not a velocity of a measured position, or a
-                cut-off outside ``(0, Nyquist)``.
+                unmeasured component that is not a velocity of a measured position, a
+                cut-off outside ``(0, Nyquist)``, a negative noise std or a delay that is not
+                a non-negative integer of a measured component.
         """
         idx = _measured_indices(spec, measured, field)
         estimated, sources = _estimated_velocities(spec, idx, field)
         other = np.broadcast_to(np.asarray(other_noise_std, dtype=np.float64), (spec.dim,))
+        named = _by_measured_name(spec, idx, noise_std or {}, f"{field}.noise_std", float)
         std = np.array(
-            [position_noise_std if j in spec.positions else other[j] for j in idx], np.float64
+            [named.get(j, position_noise_std if j in spec.positions else other[j]) for j in idx],
+            np.float64,
         )
         if (std < 0).any():
             raise ValueError(f"{field}: noise std must be non-negative, got {std}")
+        lags = _by_measured_name(spec, idx, delay_steps or {}, f"{field}.delay_steps", int)
+        delay = tuple(lags.get(j, 0) for j in idx) if any(lags.values()) else ()
         try:
             b, a = butterworth(velocity_filter_order, velocity_cutoff_hz, dt)
         except ValueError as e:
@@ -137,7 +154,7 @@ class MeasurementModel:
             ob, oa = butterworth(offline_order, offline_cutoff_hz, dt)
         except ValueError as e:
             raise ValueError(f"{field}.offline_cutoff_hz: {e}") from None
-        return cls(spec, float(dt), idx, std, tuple(estimated), tuple(sources), b, a, ob, oa)
+        return cls(spec, float(dt), idx, std, tuple(estimated), tuple(sources), b, a, ob, oa, delay)
 
     @classmethod
     def from_config(cls, cfg: Any, spec: StateSpec, dt: float, system_noise_std: Any = 0.0):
@@ -153,6 +170,8 @@ class MeasurementModel:
             cfg.velocity_cutoff_hz,
             cfg.offline_order,
             cfg.offline_cutoff_hz,
+            noise_std=cfg.noise_std,
+            delay_steps=cfg.delay_steps,
         )
 
     @property
@@ -164,8 +183,29 @@ class MeasurementModel:
     def measured_names(self) -> list[str]:
         return [self.spec.names[j] for j in self.measured]
 
+    @property
+    def max_delay(self) -> int:
+        """The largest delay of a measured component (samples; 0 when none lags)."""
+        return max(self.delay, default=0)
+
+    def lagged(self, history: Sequence[Any]) -> Any:
+        """The state ``[..., dx]`` as the sensors report it now, from the states so far
+        (``history``, oldest first, the current one last; numpy arrays or torch tensors): each
+        measured component from ``delay`` steps back (the oldest state where the history is
+        shorter), every other component current."""
+        if not self.delay:
+            return history[-1]
+        n, lag = len(history), dict(zip(self.measured, self.delay))
+        cols = [history[max(n - 1 - lag.get(j, 0), 0)][..., j] for j in range(self.spec.dim)]
+        if _is_torch(history[-1]):
+            import torch
+
+            return torch.stack(cols, dim=-1)
+        return np.stack(cols, axis=-1)
+
     def measure(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Noisy measurement ``[..., n_measured]`` of noiseless states ``x [..., dx]`` (numpy)."""
+        """Noisy measurement ``[..., n_measured]`` of noiseless states ``x [..., dx]`` (numpy;
+        with delays, ``x`` is :meth:`lagged`)."""
         x = np.asarray(x, dtype=np.float64)
         y = x[..., list(self.measured)]
         return y + self.noise_std * rng.standard_normal(y.shape)
@@ -185,6 +225,7 @@ class MeasurementModel:
             "sources": [self.spec.names[j] for j in self.sources],
             "filter_b": self.b.tolist(),
             "filter_a": self.a.tolist(),
+            "delay_steps": list(self.delay) or [0] * len(self.measured),
         }
 
 
@@ -206,6 +247,7 @@ def measurement_from_dict(d: dict[str, Any], spec: StateSpec) -> MeasurementMode
         np.asarray(d["filter_a"], dtype=np.float64),
         np.zeros(0),
         np.zeros(0),
+        tuple(int(v) for v in d.get("delay_steps", ())) if any(d.get("delay_steps", ())) else (),
     )
 
 
@@ -323,7 +365,9 @@ def offline_process(
     Measured positions that feed an estimated velocity are filtered forward and backward with the
     offline Butterworth filter (zero phase); each estimated velocity is the central difference
     ``(q[t+1] - q[t-1]) / (2 dt)`` of its filtered position. The first and last samples are
-    dropped, and with them the inputs applied at the first and at the last sample.
+    dropped, and with them the inputs applied at the first and at the last sample. Delayed
+    components are first shifted back by their delay (the sample of step ``t + delay`` is the
+    component at step ``t``), which leaves ``max_delay`` fewer samples.
 
     Args:
         model: The measurement model.
@@ -332,7 +376,7 @@ def offline_process(
         inputs: ``[T, du]`` applied inputs.
 
     Returns:
-        ``states [T-1, dx]`` and ``inputs [T-2, du]``.
+        ``states [T-1-D, dx]`` and ``inputs [T-2-D, du]``, ``D`` the largest delay.
 
     Raises:
         ValueError: when the trial is too short for the offline filter.
@@ -345,6 +389,7 @@ def offline_process(
         raise ValueError(f"states: shape {states.shape}, expected (T+1, {model.spec.dim})")
     if inputs.ndim != 2 or inputs.shape[0] != states.shape[0] - 1:
         raise ValueError(f"inputs: shape {inputs.shape}, expected ({states.shape[0] - 1}, du)")
+    states, inputs = _realign(model, states, inputs)
     out = states.copy()
     if model.partial:
         padlen = 3 * max(len(model.offline_a), len(model.offline_b))
@@ -358,6 +403,23 @@ def offline_process(
         for j, q in zip(model.estimated, model.sources):
             out[1:-1, j] = (out[2:, q] - out[:-2, q]) / (2.0 * model.dt)
     return out[1:-1], inputs[1:-1]
+
+
+def _realign(
+    model: MeasurementModel, states: np.ndarray, inputs: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``states`` with every delayed component shifted back into line with the others (the
+    last ``max_delay`` samples, which hold no complete state, dropped) and the inputs with them."""
+    lag = model.max_delay
+    if not lag:
+        return states, inputs
+    n = states.shape[0] - lag
+    if n < 2:
+        raise ValueError(f"trial of {states.shape[0]} samples is too short for a delay of {lag}")
+    out = states[:n].copy()
+    for j, d in zip(model.measured, model.delay):
+        out[:, j] = states[d : d + n, j]
+    return out, inputs[: n - 1]
 
 
 class MeasuredSystem:
@@ -379,10 +441,11 @@ class MeasuredSystem:
         self.measurement = model
         self._est: OnlineEstimator | None = None
         self._state: np.ndarray | None = None
+        self._history: list[np.ndarray] = []  # the last max_delay + 1 states, for the delays
         self.last_measurement: np.ndarray | None = None
 
     def __getattr__(self, name: str) -> Any:
-        if name in ("system", "measurement", "_state", "_est"):
+        if name in ("system", "measurement", "_state", "_est", "_history"):
             raise AttributeError(name)
         return getattr(self.system, name)
 
@@ -413,6 +476,7 @@ class MeasuredSystem:
                 f"initial state has shape {x.shape}, expected ({self.system.spec.dim},)"
             )
         self._state = x.copy()
+        self._history = [self._state]
         self._est = self.measurement.estimator()
         self.last_measurement = self.measurement.measure(self._state, rng)
         return self._est.reset(self.last_measurement)
@@ -423,7 +487,10 @@ class MeasuredSystem:
             raise RuntimeError("MeasuredSystem.step: call reset() first")
         u = self.system.clip_input(u)
         self._state = np.asarray(self.system.transition(self._state, u), dtype=np.float64)
-        self.last_measurement = self.measurement.measure(self._state, rng)
+        self._history = [*self._history, self._state][-(self.measurement.max_delay + 1) :]
+        self.last_measurement = self.measurement.measure(
+            self.measurement.lagged(self._history), rng
+        )
         return self._est.update(self.last_measurement)
 
 
@@ -483,6 +550,26 @@ def _measured_indices(spec: StateSpec, measured: Sequence[str], field: str) -> t
             raise ValueError(f"{field}.measured[{i}]: {n!r} is listed twice")
         idx.append(names.index(n))
     return tuple(sorted(idx))
+
+
+def _by_measured_name(
+    spec: StateSpec, idx: tuple[int, ...], values: dict[str, Any], field: str, kind: type
+) -> dict[int, Any]:
+    """``values`` by measured component name as ``{state index: value}``; a name that is not
+    measured, or a value that is not a non-negative ``kind``, is a ValueError naming it."""
+    out = {}
+    for name, v in values.items():
+        if name not in spec.names or spec.names.index(name) not in idx:
+            raise ValueError(f"{field}.{name}: not a measured component; measured: "
+                             f"{', '.join(spec.names[j] for j in idx)}")  # fmt: skip
+        ok = isinstance(v, int | float) and not isinstance(v, bool) and v >= 0
+        if kind is int:
+            ok = ok and isinstance(v, int)
+        if not ok or not np.isfinite(v):
+            what = "integer number of samples" if kind is int else "finite number"
+            raise ValueError(f"{field}.{name}: expected a non-negative {what}, got {v!r}")
+        out[spec.names.index(name)] = kind(v)
+    return out
 
 
 def _estimated_velocities(

@@ -388,7 +388,8 @@ def pms_rollout(
 ) -> tuple[torch.Tensor, ...]:
     """Propagate M particles with the online measurement chain in the loop.
 
-    This is :func:`mcpilco.rollout.rollout` with the policy seeing the estimate (``observe``).
+    This is :func:`mcpilco.rollout.rollout` with the policy seeing the estimate (``observe``),
+    each measured component taken ``measurement.delay`` steps back where it arrives late.
     Random numbers are drawn up front from ``generator``, in this order: the measurement noise
     ``[T+1, M, n_measured]`` (standard normal, scaled by ``measurement.noise_std``), the model
     noise ``[T, M, num_outputs]``, then the dropout masks. ``sample=False`` propagates
@@ -446,9 +447,11 @@ def _observed_rollout(
     meas = torch.tensor(measurement.measured, device=x0.device)
     est = measurement.estimator()
     xhs: list[Tensor] = []
+    history: list[Tensor] = []  # the particles' states so far, for the delays
 
     def observe(t: int, x: Tensor) -> Tensor:
-        z = x.index_select(-1, meas) + meas_noise[t]
+        history.append(x)
+        z = measurement.lagged(history).index_select(-1, meas) + meas_noise[t]
         xhs.append(est.reset(z) if t == 0 else est.update(z))
         return xhs[-1]
 

@@ -422,17 +422,20 @@ def _filter_state(chain, m_num, dx, dt):  # pragma: no cover - compiled
 
 
 @_jit
-def _estimate(t, x, chain, prev, zf, xh):  # pragma: no cover - compiled
-    """MC-PILCO4PMS's online estimate ``xh [M, dx]`` of the particles ``x`` at step ``t``
-    (:class:`mcpilco.measurement.OnlineEstimator`): the measured components ``meas`` plus their
+def _estimate(t, states, chain, prev, zf, xh):  # pragma: no cover - compiled
+    """MC-PILCO4PMS's online estimate ``xh [M, dx]`` of the particles at step ``t``
+    (:class:`mcpilco.measurement.OnlineEstimator`; ``states`` up to step ``t``): the measured
+    components ``meas`` (each from ``delay`` steps back, no earlier than step 0) plus their
     noise ``noise[t]``; each estimated velocity ``vel[k]`` the low-pass filtered (``fb``,
     ``fa``) finite difference of its measured source ``src[k]`` (``prev``, ``zf``: the filter
     state)."""
-    noise, meas, vel, src, fb, fa, fdt = chain[1:]
+    noise, meas, vel, src, fb, fa, fdt, delay = chain[1:9]
     nz = zf.shape[2]
-    for i in range(x.shape[0]):
+    lagged = delay.shape[0] > 0
+    for i in range(xh.shape[0]):
         for c in range(meas.shape[0]):
-            xh[i, meas[c]] = x[i, meas[c]] + noise[t, i, c]
+            tc = max(t - delay[c], 0) if lagged else t
+            xh[i, meas[c]] = states[tc, i, meas[c]] + noise[t, i, c]
         for k in range(vel.shape[0]):
             s = xh[i, src[k]]
             if t == 0:
@@ -455,19 +458,22 @@ def _estimate(t, x, chain, prev, zf, xh):  # pragma: no cover - compiled
 
 
 @_jit
-def _estimate_backward(t, gxh, gx, chain, lam_p, lam_z):  # pragma: no cover - compiled
-    """The gradient ``gxh [M, dx]`` on the estimate of step ``t`` onto the particles' state
-    ``gx`` (the measured components of step ``t``), and through the filter state onto earlier
-    steps (``lam_p``, ``lam_z``: the adjoints of the filter state after step ``t``, updated to
-    those after step ``t - 1``)."""
-    meas, vel, src, fb, fa, fdt = chain[2:]
+def _estimate_backward(t, gxh, gx, chain, lam_p, lam_z, gy, pend):  # pragma: no cover - compiled
+    """The gradient ``gxh [M, dx]`` on the estimate of step ``t`` onto the measurements
+    (``gy``, scratch) and from them onto the particles' state: ``gx`` (step ``t``) for an
+    undelayed component, ``pend[t - delay]`` (added to the gradient of that step when the
+    backward reaches it) for a delayed one; and through the filter state onto earlier steps
+    (``lam_p``, ``lam_z``: the adjoints of the filter state after step ``t``, updated to those
+    after step ``t - 1``)."""
+    meas, vel, src, fb, fa, fdt, delay = chain[2:9]
     nz = lam_z.shape[2]
+    lagged = delay.shape[0] > 0
     for i in range(gx.shape[0]):
         for c in range(meas.shape[0]):
-            gx[i, meas[c]] += gxh[i, meas[c]]
+            gy[i, meas[c]] = gxh[i, meas[c]]
         for k in range(vel.shape[0]):
             if t == 0:  # the estimator starts at the first measurement, velocities zero
-                gx[i, src[k]] += lam_p[i, k]
+                gy[i, src[k]] += lam_p[i, k]
                 continue
             g_out = gxh[i, vel[k]]
             for j in range(nz):
@@ -476,12 +482,17 @@ def _estimate_backward(t, gxh, gx, chain, lam_p, lam_z):  # pragma: no cover - c
             for j in range(nz):
                 g_v += lam_z[i, k, j] * fb[j + 1]
             g_v = g_v / fdt
-            gx[i, src[k]] += g_v + lam_p[i, k]
+            gy[i, src[k]] += g_v + lam_p[i, k]
             lam_p[i, k] = -g_v
             for j in range(nz - 1, 0, -1):
                 lam_z[i, k, j] = lam_z[i, k, j - 1]
             if nz > 0:
                 lam_z[i, k, 0] = g_out
+        for c in range(meas.shape[0]):
+            if lagged and delay[c] > 0:
+                pend[max(t - delay[c], 0), i, c] += gy[i, meas[c]]
+            else:
+                gx[i, meas[c]] += gy[i, meas[c]]
 
 
 @_jit
@@ -519,7 +530,7 @@ def _forward(
         _features(states[t], lin, ang, f)
         p = pp[ts]
         if pms:  # the policy sees the online estimate, the model the particle
-            _estimate(t, states[t], chain, prev, zf, est[t])
+            _estimate(t, states, chain, prev, zf, est[t])
             _features(est[t], lin, ang, fq_s[ts])
             _policy_forward(fq_s[ts], inv, czt, czn, z, p, has_mask, mask, t, cst)
         else:
@@ -543,7 +554,7 @@ def _forward(
             )  # fmt: skip
         _integrate(states[t], d, a_mat, b_mat, states[t + 1], zero)
     if pms:
-        _estimate(t_steps, states[t_steps], chain, prev, zf, est[t_steps])
+        _estimate(t_steps, states, chain, prev, zf, est[t_steps])
 
 
 @_jit
@@ -694,7 +705,7 @@ def _features_to_state(f, gf, lin, ang, gx):  # pragma: no cover - compiled
 
 @_jit
 def _feature_backward(
-    t, q, fq_s, inv, lin, ang, gzc, rows, g_inv, gq, gx, chain, gxh, lam_p, lam_z
+    t, q, fq_s, inv, lin, ang, gzc, rows, g_inv, gq, gx, chain, gxh, lam_p, lam_z, gy, pend
 ):  # fmt: skip  # pragma: no cover - compiled
     """Step ``t``'s gradients on the features back to the state ``gx``: the policy's ``gzc``
     (g_E c', on its scaled features; adds to ``g_inv``) and the model's
@@ -707,7 +718,7 @@ def _feature_backward(
         gxh[:] = 0
         _features_to_state(fq, gzc, lin, ang, gxh)
         _features_to_state(q, gq, lin, ang, gx)
-        _estimate_backward(t, gxh, gx, chain, lam_p, lam_z)
+        _estimate_backward(t, gxh, gx, chain, lam_p, lam_z, gy, pend)
     else:  # the same features: one gradient on them
         _policy_feature_grads(q, inv, gzc, rows, g_inv)
         gq[:, : inv.shape[0]] += gzc
@@ -773,6 +784,10 @@ def _backward(
     wt = np.ascontiguousarray(w_eff.T)
     czt = np.ascontiguousarray(cz.T)
     lam_p, lam_z, gxh = _filter_state(chain, m_num, dx, dt)
+    gy = np.empty_like(gxh)
+    # the gradient on the measurements of delayed components, by the step they were taken at
+    nm = chain[2].shape[0] if chain[0] and chain[8].shape[0] > 0 else 0
+    pend = np.zeros((t_steps + 1 if nm else 0, m_num, nm), dt)
     g_inv[:] = zero
     for t in range(t_steps - 1, -1, -1):
         q = qq_s[t]
@@ -784,8 +799,10 @@ def _backward(
         fz = fq_s[t] if chain[0] else q  # the features the policy saw
         _policy_backward(pp[t], fz, inv, ga, wt, czt, g_wt, g_czt, rows, cols, gzc, ge)
         _feature_backward(t, q, fq_s, inv, lin, ang, gzc, rows, g_inv, gq, gx,
-                          chain, gxh, lam_p, lam_z)  # fmt: skip
+                          chain, gxh, lam_p, lam_z, gy, pend)  # fmt: skip
         for i in range(m_num):
+            for c in range(nm):
+                gx[i, chain[2][c]] += pend[t, i, c]
             for j in range(dx):
                 carry[i, j] = gx[i, j]
     for i in range(m_num):
@@ -962,11 +979,13 @@ class RolloutKernel:
             np.asarray(m.b if self.pms else [1.0], dtype=npdt),
             np.asarray(m.a if self.pms else [1.0], dtype=npdt),
             npdt.type(m.dt if self.pms else 1.0),
+            np.asarray(m.delay if self.pms else (), dtype=np.int64),
         )
 
     def chain(self, noise: np.ndarray) -> tuple:
         """The estimator's constants as the compiled loops take them: ``(pms, noise [T+1, M,
-        n_measured], measured, estimated velocities, their sources, b, a, dt)``."""
+        n_measured], measured, estimated velocities, their sources, b, a, dt, delays)``
+        (delays empty where no component lags)."""
         return (self.pms, noise, *self._chain)
 
     @staticmethod

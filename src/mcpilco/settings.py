@@ -230,7 +230,12 @@ class MeasurementConfig:
     unmeasured velocity is estimated online by finite differences of its position followed by a
     Butterworth low-pass filter (``velocity_filter_order``, ``velocity_cutoff_hz``); the policy
     acts on that estimate. Training data of ``mcpilco4pms`` are filtered offline with a
-    zero-phase Butterworth filter (``offline_order``, ``offline_cutoff_hz``).
+    zero-phase Butterworth filter (``offline_order``, ``offline_cutoff_hz``). ``noise_std``: the
+    noise std of single measured components by name (``{ x = 1e-3 }``: a camera's beside an
+    encoder's), in place of ``position_noise_std``. ``delay_steps``: samples by which measured
+    components arrive late, by name (``{ x = 1 }``: a camera's latency); the policy acts on the
+    late values, in the rig's loop and in every particle, and the training data are shifted
+    back into line.
     """
 
     measured: list[str] = field(default_factory=list)
@@ -239,6 +244,8 @@ class MeasurementConfig:
     velocity_cutoff_hz: float = 5.0
     offline_order: int = 2
     offline_cutoff_hz: float = 5.0
+    noise_std: dict[str, float] = field(default_factory=dict)
+    delay_steps: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
