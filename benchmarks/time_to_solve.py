@@ -24,7 +24,9 @@ two-sided sign test on the seeds that differ.
 
 Writes (or updates, keyed by ``--label``) ``benchmarks/results/time_to_solve.json``: a list
 ``results`` of entries holding ``label, seeds, median_run_s, run_s_quartiles,
-median_first_success_s, first_success_s_quartiles, solved_by_trial, solved_by_trial_ci95,
+median_first_success_s, first_success_s_quartiles, median_interaction_to_success_s (seconds of
+system interaction, exploration included, up to the end of the first successful trial),
+interaction_to_success_s_quartiles, solved_by_trial, solved_by_trial_ci95,
 median_steps, steps_per_trial, s_per_step_per_trial, peak_rss_mb, machine, commit, per_seed``.
 """
 
@@ -70,9 +72,10 @@ def run_settings(sweep: Sweep, run: RunRecord) -> dict[str, Any]:
     if raw is None:
         raw = tomllib.loads((run.path / "config.toml").read_text())
     defaults = config.ExperimentConfig()
-    keys = ("name", "seed", "exploration_trials", "trials")
+    keys = ("name", "seed", "exploration_trials", "trials", "episode_steps")
     out = {k: raw.get(k, getattr(defaults, k)) for k in keys}
     out["seed"] = run.seed if run.seed is not None else out["seed"]
+    out["dt"] = raw.get("system", {}).get("dt", defaults.system.dt)
     return out
 
 
@@ -103,6 +106,10 @@ def seed_figures(sweep: Sweep, run: RunRecord) -> dict[str, Any]:
         "run_s": elapsed if finished else None,
         "first_success_s": first_s,
         "solved_by": solved_by,  # learning trial 1 .. trials, None: not solved
+        # seconds of interaction with the system up to the end of the first successful trial
+        "interaction_s": None
+        if solved_by is None
+        else (explore + solved_by) * int(cfg["episode_steps"]) * float(cfg["dt"]),
         "steps": sum(trials[k].get("steps", 0) for k in learning if k in trials),
         "trials": [trials.get(k) for k in learning],
         "hosts": sorted({r["host"] for r in rows if "host" in r and r["phase"] != "explore"}),
@@ -133,6 +140,7 @@ def collect(source: Path, label: str, peak_rss_mb: float | None = None) -> dict[
     n_trials = len(done[0]["trials"])
     run_q = quartiles([s["run_s"] for s in done])
     first_q = quartiles([s["first_success_s"] or math.inf for s in done])
+    touch_q = quartiles([s["interaction_s"] or math.inf for s in done])
     solved = [
         sum(s["solved_by"] is not None and s["solved_by"] <= k for s in done)
         for k in range(1, n_trials + 1)
@@ -149,6 +157,8 @@ def collect(source: Path, label: str, peak_rss_mb: float | None = None) -> dict[
         "run_s_quartiles": [run_q[0], run_q[2]],
         "median_first_success_s": first_q[1],
         "first_success_s_quartiles": [first_q[0], first_q[2]],
+        "median_interaction_to_success_s": touch_q[1],
+        "interaction_to_success_s_quartiles": [touch_q[0], touch_q[2]],
         "solved_by_trial": [k / len(done) for k in solved],
         "solved_by_trial_ci95": [wilson(k, len(done)) for k in solved],
         "median_steps": float(np.median([s["steps"] for s in done])),
@@ -161,7 +171,8 @@ def collect(source: Path, label: str, peak_rss_mb: float | None = None) -> dict[
         "collected_on": machine(),
         "commit": commit(),
         "per_seed": [
-            {k: s[k] for k in ("seed", "run_s", "first_success_s", "solved_by", "steps")}
+            {k: s[k] for k in ("seed", "run_s", "first_success_s", "solved_by", "interaction_s")}
+            | {"steps": s["steps"]}
             | {"steps_per_trial": [t["steps"] for t in s["trials"]]}
             for s in done
         ],
