@@ -44,6 +44,12 @@ from mcpilco.numerics import exp_floor
 log = logging.getLogger(__name__)
 
 KERNELS = ("auto", "numba", "torch")
+FEATURES = 2
+"""The GP's linear part in the compiled loops (their ``poly`` argument): 0 none, 1 a polynomial
+kernel (``idx``: the factors of its monomials), ``FEATURES`` the ``furuta`` feature map of
+:mod:`mcpilco.gp.features` (``idx[0]``: the query columns of u, dtheta, dalpha, sin alpha and
+cos alpha)."""
+FEATURE_COLUMNS = ("u0", "dtheta", "dalpha", "sin(alpha)", "cos(alpha)")
 """Values of ``optim.kernel`` (see the module docstring)."""
 
 try:  # numba is a dependency, but the torch path must keep working without it
@@ -277,6 +283,24 @@ def _monomials(q, idx, kp, n, one):  # pragma: no cover - compiled
 
 
 @_jit
+def _furuta_features(q, cols, kp, n, one):  # pragma: no cover - compiled
+    """The ``furuta`` feature map (:mod:`mcpilco.gp.features`) of the queries ``q`` into
+    ``kp[:, n:n + 10]``: with ``base = (u, dtheta, dalpha, s)`` (``cols``: their columns in
+    ``q``, then those of ``s = sin alpha`` and ``c = cos alpha``), ``[base, c base, s^2
+    base[2:]] / (1 + s^2)``."""
+    for i in range(q.shape[0]):
+        s, c = q[i, cols[3]], q[i, cols[4]]
+        s2 = s * s
+        r = one / (one + s2)
+        for j in range(4):
+            v = q[i, cols[j]] * r
+            kp[i, n + j] = v
+            kp[i, n + 4 + j] = c * v
+        for j in range(2):
+            kp[i, n + 8 + j] = s2 * q[i, cols[2 + j]] * r
+
+
+@_jit
 def _se_products(q, il, ct, cbase, w12, c1, aq, ka, kp, r, sb, cst):  # pragma: no cover - compiled
     """One output's SE terms: ``kp[:, :N]`` = K_se / s2 of the queries ``q`` (lengthscales
     ``1 / il``), ``r`` = kp [W1; W2] = [K_se A, K alpha, A Psi^T, K_se (alpha [c, 1])] and
@@ -506,7 +530,7 @@ def _forward(
     du, nf = inputs.shape[2], czt.shape[0]
     dq, nout = nf + du, ymean.shape[0]
     n = ct.shape[2] if se else 0
-    ns = idx.shape[0] if poly else 0
+    ns = coef.shape[1] if poly else 0
     one, zero = cst[2], cst[3]
     dt = x0.dtype
     f = np.empty((m_num, nf), dt)
@@ -538,7 +562,9 @@ def _forward(
         np.dot(p, w_eff, act)
         q = qq_s[ts]
         _gp_queries(f, act, umax, su_s[ts], inputs[t], q)
-        if poly:
+        if poly == FEATURES:
+            _furuta_features(q, idx[0], kp, n, one)
+        elif poly:
             _monomials(q, idx, kp, n, one)
         for b in range(nout):
             if poly:
@@ -646,6 +672,49 @@ def _poly_query_grads(
             gq[i, j] += gqt[j, i]
 
 
+@_jit
+def _furuta_query_grads(q, cols, coef, palpha, gst, gmt, gvt, gq, cst):  # pragma: no cover
+    """Add the ``furuta`` features' gradient on every particle's GP query ``q`` at one step to
+    ``gq`` (see :func:`_furuta_features`; ``gst [nout, 10, M]``: the saved columns A Psi^T,
+    ``gmt``, ``gvt [nout, M]``: the gradients on the standardised means and variances)."""
+    one, zero, two = cst[2], cst[3], cst[4]
+    nout = gmt.shape[0]
+    phi = np.empty(10, q.dtype)
+    g = np.empty(10, q.dtype)
+    for i in range(q.shape[0]):
+        s, c = q[i, cols[3]], q[i, cols[4]]
+        s2 = s * s
+        r = one / (one + s2)
+        base = (q[i, cols[0]], q[i, cols[1]], q[i, cols[2]], s)
+        for j in range(4):
+            phi[j] = base[j] * r
+            phi[4 + j] = c * phi[j]
+        for j in range(2):
+            phi[8 + j] = s2 * phi[2 + j]
+        for k in range(10):  # the gradient on the features, summed over the GPs
+            acc = zero
+            for b in range(nout):
+                acc += gmt[b, i] * palpha[b, k]
+                acc += gvt[b, i] * (two * coef[b, k] * phi[k] - two * gst[b, k, i])
+            g[k] = acc
+        # phi = r h with h = [base, c base, s^2 base[2:]]; g . phi through base, c and s
+        gh = zero  # g . h
+        for k in range(10):
+            gh += g[k] * phi[k]
+        gh = gh / r
+        g_c = zero
+        g_sq = zero  # through s^2 in h
+        for j in range(4):
+            gb = r * (g[j] + c * g[4 + j])
+            if j >= 2:
+                gb += r * s2 * g[6 + j]
+                g_sq += r * g[6 + j] * base[j]
+            gq[i, cols[j]] += gb
+            g_c += r * g[4 + j] * base[j]
+        gq[i, cols[4]] += g_c
+        gq[i, cols[3]] += two * s * (g_sq - r * r * gh)
+
+
 @_jit(fastmath={"contract", "reassoc"})
 def _policy_backward(p, fz, inv, ga, wt, czt, g_wt, g_czt, rows, cols, gzc, ge):  # pragma: no cover
     """The RBF policy's backward at one step, one pass over its activations ``p [M, nb]`` of
@@ -745,7 +814,9 @@ def _model_backward(
         )  # fmt: skip
         if se:
             _se_query_grads(i, t, q, il, q_s, s_s, gmt, gvt, gq, two)
-    if poly:
+    if poly == FEATURES:
+        _furuta_query_grads(q, idx[0], coef, palpha, g_s[t], gmt, gvt, gq, cst)
+    elif poly:
         _poly_query_grads(q, idx, coef, palpha, g_s[t], gmt, gvt, qt, pbuf, gqt, gq, cst)
     for i in range(m_num):
         for k in range(du):
@@ -919,9 +990,13 @@ def _gp_constants(fp: Any) -> dict[str, np.ndarray]:
             out["w12"] = w12.contiguous()
             out["c1"] = fp.c1t.transpose(1, 2).contiguous()  # [B, N, D+1] (times s2)
             out["s2"] = fp.s2.contiguous()
-        if fp.poly:
+        if fp.feature_fn is not None:
+            cols = [fp.feature_fn.columns[k] for k in FEATURE_COLUMNS]
+            out["idx"] = torch.tensor([cols], dtype=torch.int64)
+        elif fp.poly:
             idx = torch.stack([pk.argmax(0) for pk in fp.pick], 1)  # [S, degree]
             out["idx"] = idx.to(torch.int64).contiguous()
+        if fp.poly:
             out["coef"] = fp.coef.contiguous()
             out["palpha"] = fp.psi_alpha.contiguous()
             out["pkp"] = fp.psi_kinv_psi.contiguous()
@@ -970,6 +1045,7 @@ class RolloutKernel:
             self.lo = bounds[0].detach().contiguous().numpy()
             self.hi = bounds[1].detach().contiguous().numpy()
         self.umax = step.policy.u_max.detach().contiguous().numpy()
+        self.poly = 0 if not fp.poly else FEATURES if fp.feature_fn is not None else 1
         # MC-PILCO4PMS: the policy sees the online estimate of ``measurement``
         self.pms = measurement is not None
         m = measurement
@@ -998,8 +1074,8 @@ class RolloutKernel:
             return "policy and model are not a fused RBF / GP pair"
         if observe is not None:
             return "the policy observes another state (observe)"
-        if step.fp.feature_fn is not None:
-            return "the GP has a linear kernel on features"
+        if step.fp.feature_fn is not None and getattr(step.fp.feature_fn, "name", None) != "furuta":
+            return "the GP has a linear kernel on features other than the 'furuta' map"
         if not (step.fp.se or step.fp.poly):
             return "the GP kernel is neither SE nor polynomial"
         if x0.device.type != "cpu" or step.a.device.type != "cpu":
@@ -1039,7 +1115,7 @@ class _KernelFn(torch.autograd.Function):
         nb, nf = cz.shape
         nout = gp["y_mean"].shape[0]
         dq = nf + du
-        ns = gp["idx"].shape[0] if kern.fp.poly else 0
+        ns = gp["coef"].shape[1] if kern.fp.poly else 0
         save = any(ctx.needs_input_grad[:4])  # (grad mode is off inside forward)
         ts = steps if save else 1
         states = torch.empty(steps + 1, m, dx, dtype=dt)
@@ -1073,7 +1149,7 @@ class _KernelFn(torch.autograd.Function):
             warnings.filterwarnings("ignore", module="numba")
             _forward(
                 xn, kern.a, kern.b, kern.lin, kern.ang, invn, czt, czsq, wn, kern.umax,
-                kern.fp.se, kern.fp.poly, gp["il"], gp["ct"], gp["cbase"], gp["w12"], gp["c1"],
+                kern.fp.se, kern.poly, gp["il"], gp["ct"], gp["cbase"], gp["w12"], gp["c1"],
                 gp["idx"], gp["coef"], gp["palpha"], gp["pkp"], gp["s2"],
                 gp["y_mean"], gp["y_std"], gp["y_var"], gp["noise_var"], kern.vfloor,
                 eps is not None, epsn, keep is not None, maskn, kern.bounded, kern.lo, kern.hi,
@@ -1110,7 +1186,7 @@ class _KernelFn(torch.autograd.Function):
             warnings.filterwarnings("ignore", module="numba")
             _backward(
                 _np(g_states), _np(g_inputs), kern.a, kern.b, kern.lin, kern.ang, invn, czn_, wn,
-                kern.fp.se, kern.fp.poly, gp["il"], gp["idx"], gp["coef"], gp["palpha"],
+                kern.fp.se, kern.poly, gp["il"], gp["idx"], gp["coef"], gp["palpha"],
                 gp["y_std"], gp["y_var"], ctx.sample, ctx.eps, kern.bounded, kern.cst,
                 b["pp"], b["su_s"], b["q_s"], b["s_s"], b["g_s"], b["keep_s"], b["sd_s"],
                 b["ins_s"], b["qq_s"],
