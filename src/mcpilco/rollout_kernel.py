@@ -15,7 +15,8 @@ particles innermost, so that both vectorise.
 
 Same maths as the torch path, same numbers up to floating-point rounding, in the dtype of the
 tensors (float64 or float32). It applies where :class:`~mcpilco.rollout.FusedStep` does, with a
-SE, polynomial (MPK) or SE + MPK kernel, on the CPU and when numba can be imported, without a
+SE, polynomial (MPK), SE + MPK or SE + linear kernel on the ``furuta`` feature map of
+:mod:`mcpilco.gp.features`, on the CPU and when numba can be imported, without a
 generic ``observe``; MC-PILCO4PMS's measurement chain (:func:`mcpilco.rollout.pms_rollout`: noisy
 positions, filtered finite-difference velocities, the policy on the estimate) runs inside it.
 ``optim.kernel`` chooses (``"auto"``: this kernel where it applies, ``"torch"``: never,
