@@ -16,13 +16,12 @@ and filters. This module holds the three parts of that chain used by MC-PILCO4PM
   first and last samples, which have no central difference, are dropped.
 
 The estimate has the width of the state: measured components are their measurement, each
-unmeasured velocity is the filtered finite difference of its measured position. A measured
-component may arrive ``delay`` samples late (a camera's latency): its measurement at step ``t``
-is the component at step ``t - delay`` (the initial state while ``t < delay``), so the policy
-acts on old positions; :func:`offline_process` shifts it back into line before the model learns
-from it. At the first
+unmeasured velocity is the filtered finite difference of its measured position. At the first
 sample of an episode the finite difference is taken as zero (the previous measurement is taken
-equal to the first one) and the filter starts at rest.
+equal to the first one) and the filter starts at rest. A measured component may arrive
+``delay`` samples late (a camera's latency): its measurement at step ``t`` is the component at
+step ``t - delay`` (the initial state while ``t < delay``), so the policy acts on old positions;
+:func:`offline_process` shifts it back into line before the model learns from it.
 
 The numpy part imports neither torch nor the rest of mcpilco at import time, so a rig computer can
 use :class:`OnlineEstimator` next to :mod:`mcpilco.deploy`.
