@@ -302,6 +302,16 @@ def _furuta_features(q, cols, kp, n, one):  # pragma: no cover - compiled
 
 
 @_jit
+def _linear_terms(q, poly, idx, kp, n, one):  # pragma: no cover - compiled
+    """The linear part's terms of the queries into ``kp[:, n:]``: the ``furuta`` features or
+    the monomials (``poly``, ``idx``: see :data:`FEATURES`)."""
+    if poly == FEATURES:
+        _furuta_features(q, idx[0], kp, n, one)
+    else:
+        _monomials(q, idx, kp, n, one)
+
+
+@_jit
 def _se_products(q, il, ct, cbase, w12, c1, aq, ka, kp, r, sb, cst):  # pragma: no cover - compiled
     """One output's SE terms: ``kp[:, :N]`` = K_se / s2 of the queries ``q`` (lengthscales
     ``1 / il``), ``r`` = kp [W1; W2] = [K_se A, K alpha, A Psi^T, K_se (alpha [c, 1])] and
@@ -563,10 +573,8 @@ def _forward(
         np.dot(p, w_eff, act)
         q = qq_s[ts]
         _gp_queries(f, act, umax, su_s[ts], inputs[t], q)
-        if poly == FEATURES:
-            _furuta_features(q, idx[0], kp, n, one)
-        elif poly:
-            _monomials(q, idx, kp, n, one)
+        if poly:
+            _linear_terms(q, poly, idx, kp, n, one)
         for b in range(nout):
             if poly:
                 _poly_diag(kp, coef[b], n, dpoly, zero)
