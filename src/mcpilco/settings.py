@@ -344,9 +344,9 @@ CHOICES: dict[str, tuple[str, ...]] = {
 }
 
 POLICY_REFERENCE_ALGORITHMS = ("mcpilco", "mcpilco4pms", "blackdrops")
+"""Algorithms that take a policy by reference (the others need the RBF network's structure)."""
 NO_ADAM_ALGORITHMS = ("pilco", "blackdrops")
 """Algorithms that do not optimise particle rollouts with the Adam schedule of ``optim``."""
-"""Algorithms that take a policy by reference (the others need the RBF network's structure)."""
 
 REFERENCE_FIELDS = ("system.name", "cost.name", "success", "policy.name")
 """Fields that also take user code by import path, ``"module:attribute"``."""
