@@ -688,18 +688,15 @@ def _furuta_query_grads(q, cols, coef, palpha, gst, gmt, gvt, gq, cst):  # pragm
     ``gmt``, ``gvt [nout, M]``: the gradients on the standardised means and variances)."""
     one, zero, two = cst[2], cst[3], cst[4]
     nout = gmt.shape[0]
-    phi = np.empty(10, q.dtype)
+    feats = np.empty((q.shape[0], 10), q.dtype)
+    _furuta_features(q, cols, feats, 0, one)
     g = np.empty(10, q.dtype)
     for i in range(q.shape[0]):
+        phi = feats[i]
         s, c = q[i, cols[3]], q[i, cols[4]]
         s2 = s * s
         r = one / (one + s2)
         base = (q[i, cols[0]], q[i, cols[1]], q[i, cols[2]], s)
-        for j in range(4):
-            phi[j] = base[j] * r
-            phi[4 + j] = c * phi[j]
-        for j in range(2):
-            phi[8 + j] = s2 * phi[2 + j]
         for k in range(10):  # the gradient on the features, summed over the GPs
             acc = zero
             for b in range(nout):
