@@ -39,6 +39,17 @@ that is ready can need the later stages to find a swing-up the early ones do not
 the MC-PILCO loop applies the option in the first ``optim.early_trials`` learning trials only
 (:func:`mcpilco.settings.trial_optim`).
 
+``starts = K > 1`` (off by default) screens ``K`` starting policies before the phase goes on
+with one of them: the phase's own starting policy (the previous trial's, or the first trial's
+fresh one) and ``K - 1`` fresh draws (``policy.reinitialize``), each optimised for
+``start_steps`` steps of the schedule from its own generator. The one with the lowest cost on a
+common set of ``particles`` particles (a fixed seed, no dropout) goes on, with its Adam state,
+schedule and generator, to the phase's step budget; the others are dropped. A candidate whose
+screen ends in a stop of the schedule (or is predicted solved) keeps that stop; one the model
+predicts to succeed (``solved_stop``) ends the screen at once, so that a starting policy that
+already passes the check costs no screen. The screen costs ``(K - 1) * start_steps`` steps at
+most; ``OptimResult.starts`` records each candidate's steps, screen cost and stop.
+
 A non-finite cost (or gradient) is handled by drawing fresh particles (up to ``nan_retries``
 times) and, when that does not help, by re-initialising the policy and Adam. Both are counted
 in the result. With ``grad_clip > 0`` the gradient is clipped to that global norm before each
@@ -89,6 +100,9 @@ class OptimResult:
     ``solved_checks``: ``[step, fraction]`` per check of ``OptimConfig.solved_stop``: the
     number of steps taken and the fraction of the fixed particles predicted to succeed; with
     ``solved_confirm`` a passing check has a third entry, the fraction on fresh particles.
+    ``starts``: with ``OptimConfig.starts > 1``, one dict per screened starting policy
+    (``steps``, ``screen_cost``: None for one predicted solved, ``stop_reason``); ``start``:
+    the index of the one that went on (0: the phase's own starting policy).
     """
 
     trace: list[dict[str, float]] = field(default_factory=list)
@@ -100,6 +114,8 @@ class OptimResult:
     restored_best: int | None = None
     restored_cost: float | None = None
     solved_checks: list[list[float]] = field(default_factory=list)
+    starts: list[dict[str, Any]] = field(default_factory=list)
+    start: int | None = None
 
     @property
     def steps(self) -> int:
@@ -264,16 +280,101 @@ def optimize_policy(
     particle_cost = _step_cost(
         model, policy, initial, cost_fn, horizon, cfg, rollout_fn, particle_cost
     )
-    search = _AdamSearch(policy, cfg, generator)
+    watch = None
     if cfg.solved_stop > 0:
-        search.watch_success(
-            _success_check(model, policy, initial, horizon, cfg, rollout_fn, success)
+        watch = _success_check(model, policy, initial, horizon, cfg, rollout_fn, success)
+    if resume is None and cfg.starts > 1:
+        score = functools.partial(
+            _screen_cost, model, policy, initial, cost_fn, horizon, cfg.particles, rollout_fn
         )
-    if resume is not None:
-        t0 -= search.load(resume)
+        search = _screen_starts(
+            policy, cfg, generator, particle_cost, score, watch, callback, max_steps
+        )
+    else:
+        search = _AdamSearch(policy, cfg, generator)
+        if watch is not None:
+            search.watch_success(watch)
+        if resume is not None:
+            t0 -= search.load(resume)
     res = search.run(particle_cost, max_steps, callback, checkpoint, checkpoint_every_s, t0)
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def _screen_starts(
+    policy: torch.nn.Module,
+    cfg: OptimConfig,
+    generator: torch.Generator,
+    particle_cost: Callable[[torch.Generator, float], torch.Tensor],
+    score: Callable[[int], float],
+    watch: Callable[[int], float] | None,
+    callback: Callable[[dict[str, Any]], None] | None,
+    max_steps: int,
+) -> _AdamSearch:
+    """The screen of ``optim.starts`` (module docstring): every candidate's search after
+    ``start_steps`` steps (``max_steps`` at most), the best one's returned with ``policy`` set
+    to its parameters and ``generator`` as its generator, to go on from where its screen
+    ended."""
+    seeds = torch.randint(0, 2**62, (cfg.starts + 1,), generator=generator).tolist()
+    start_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+    found: list[tuple[float, _AdamSearch, dict[str, torch.Tensor]]] = []
+    infos: list[dict[str, Any]] = []
+    for k in range(cfg.starts):
+        g = torch.Generator(device=generator.device)
+        g.manual_seed(seeds[k])
+        policy.load_state_dict(start_state)
+        if k:
+            policy.reinitialize(g)
+        search = _AdamSearch(policy, cfg, g)
+        if watch is not None:
+            search.watch_success(watch)
+        step = None if callback is None else (lambda e, k=k: callback({**e, "start": k}))
+        steps = min(cfg.start_steps, max_steps)
+        res = search.run(particle_cost, steps, step, None, math.inf, 0.0, final=False)
+        cost = None if res.stop_reason == "solved" else score(seeds[-1])
+        infos.append({"steps": res.steps, "screen_cost": cost, "stop_reason": res.stop_reason})
+        log.debug("start %d: %d steps, screen cost %s (%s)", k, res.steps, cost, res.stop_reason)
+        state = {n: v.detach().clone() for n, v in policy.state_dict().items()}
+        found.append((-math.inf if cost is None else cost, search, state))
+        if res.stop_reason == "solved":
+            break
+    k = min(range(len(found)), key=lambda i: found[i][0])
+    _, search, state = found[k]
+    policy.load_state_dict(state)
+    generator.set_state(search.generator.get_state())
+    search.generator = generator
+    res = search.res
+    res.starts, res.start = infos, k
+    if res.stop_reason == "max_steps":  # the screen's budget, not the phase's
+        res.stop_reason = ""
+    return search
+
+
+def _screen_cost(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    initial: InitialDistribution,
+    cost_fn: CostFn,
+    horizon: int,
+    particles: int,
+    rollout_fn: RolloutFn,
+    seed: int,
+) -> float:
+    """The cost ``J`` of ``particles`` model rollouts of ``policy`` without dropout, their
+    initial states and noise from a generator seeded with ``seed`` (the same for every
+    candidate of a screen)."""
+    p = next(policy.parameters())
+    g = torch.Generator(device=p.device)
+    g.manual_seed(seed)
+    training = policy.training
+    policy.eval()
+    try:
+        with torch.no_grad():
+            x0 = initial.sample(particles, g, dtype=p.dtype, device=p.device)
+            states, inputs = rollout_fn(model, policy, x0, horizon, g, dropout=0.0)
+            return float(expected_cost(states, cost_fn, inputs))
+    finally:
+        policy.train(training)
 
 
 def _success_check(
@@ -368,16 +469,22 @@ class _AdamSearch:
         checkpoint: Callable[[dict[str, Any]], None] | None,
         checkpoint_every_s: float,
         t0: float,
+        final: bool = True,
     ) -> OptimResult:
         """Adam steps on ``particle_cost`` until a stop or ``max_steps``; the best window's
-        policy brought back where ``optim.restore_best`` asks (``t0``: the clock's start)."""
+        policy brought back where ``optim.restore_best`` asks (``t0``: the clock's start), not
+        when the search is to go on (not ``final``: a screened start). A search that has
+        stopped already (a screened start's stop) takes no step."""
         res = self.res
         saved = time.perf_counter()
         if not res.steps and not res.solved_checks and self.solved(start=True):
             self.policy.eval()  # the starting policy already solves the task on the model
             return res
         self.policy.train()
-        while res.steps < max_steps:
+        while not res.stop_reason:
+            if res.steps >= max_steps:
+                res.stop_reason = "max_steps"
+                break
             J = particle_cost(self.generator, self.sched.dropout)
             if not self.backward(J):
                 if self.non_finite():
@@ -389,9 +496,8 @@ class _AdamSearch:
             if checkpoint is not None and time.perf_counter() - saved >= checkpoint_every_s:
                 checkpoint(self.state(time.perf_counter() - t0))
                 saved = time.perf_counter()
-        else:
-            res.stop_reason = "max_steps"
-        self.restore_best()
+        if final:
+            self.restore_best()
         self.policy.eval()
         return res
 
@@ -443,6 +549,7 @@ class _AdamSearch:
         self.generator.set_state(resume["generator"])
         res.solved_checks = [list(c) for c in resume.get("solved_checks", [])]
         self.solved_seed = resume.get("solved_seed", self.solved_seed)
+        res.starts, res.start = list(resume.get("starts", [])), resume.get("start")
         return float(resume["seconds"])
 
     def state(self, seconds: float) -> dict[str, Any]:
@@ -462,6 +569,8 @@ class _AdamSearch:
             "seconds": seconds,
             "solved_seed": self.solved_seed,
             "solved_checks": [list(c) for c in res.solved_checks],
+            "starts": list(res.starts),
+            "start": res.start,
         }
 
     def backward(self, J: torch.Tensor) -> bool:

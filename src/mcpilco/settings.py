@@ -191,6 +191,9 @@ class OptimConfig:
     counts, the paper's Monte Carlo cost; see docs/algorithm.md).
     ``early_trials``: the learning trials ``early_particles``, ``unsolved_stages`` and
     ``optimism`` apply to.
+    ``starts``: starting policies screened in each policy optimisation, the phase's own and
+    ``starts - 1`` fresh draws, each optimised for ``start_steps`` steps; the one of lowest
+    predicted cost goes on (1: off, the paper's single start; see :mod:`mcpilco.optimize`).
     """
 
     particles: int = 400
@@ -218,6 +221,8 @@ class OptimConfig:
     early_trials: int = 2
     unsolved_stages: int = 0
     optimism: float = 0.0
+    starts: int = 1
+    start_steps: int = 200
 
 
 @dataclass
@@ -392,6 +397,8 @@ RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "optim.early_trials": (0, 1000, True),
     "optim.unsolved_stages": (0, 1000, True),
     "optim.optimism": (0, 0.99, True),
+    "optim.starts": (1, 1000, True),
+    "optim.start_steps": (1, 10**7, True),
     "pilco.iterations": (1, 10**6, True),
     "pilco.restarts": (0, 1000, True),
     "pilco.history": (1, 10**4, True),
@@ -615,15 +622,15 @@ def trial_optim(oc: OptimConfig, learning_trial: int) -> OptimConfig:
 
 
 def _check_adam_particle_options(cfg: ExperimentConfig) -> None:
-    """``optim.early_particles`` and ``optim.optimism`` change the Adam schedule's particles
-    only."""
+    """``optim.early_particles``, ``optim.optimism`` and ``optim.starts`` change the Adam
+    schedule's particles or starts only."""
     if cfg.algorithm not in NO_ADAM_ALGORITHMS:
         return
-    for name, value in (("early_particles", 0), ("optimism", 0.0)):
+    for name, value in (("early_particles", 0), ("optimism", 0.0), ("starts", 1)):
         if getattr(cfg.optim, name) != value:
             raise ConfigError(
                 f"optim.{name}: algorithm {cfg.algorithm!r} does not use the Adam "
-                f"schedule's particles; set optim.{name} = {value}"
+                f"schedule; set optim.{name} = {value}"
             )
 
 

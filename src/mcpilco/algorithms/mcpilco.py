@@ -232,6 +232,7 @@ class MonteCarloAdam:
             "restored_best": res.restored_best,
             **({"solved_checks": res.solved_checks} if oc.solved_stop > 0 else {}),
             **({"optimism": oc.optimism} if oc.optimism > 0 else {}),
+            **({"starts": res.starts, "start": res.start} if res.starts else {}),
             **({} if resume is None else {"resumed_at_step": len(resume["trace"])}),
         }
         before = 0.0 if resume is None else float(resume["seconds"])  # up to the checkpoint
