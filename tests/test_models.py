@@ -5,7 +5,7 @@ import torch
 from conftest import pendulum_data
 from mcpilco.config import ModelConfig
 from mcpilco.gp.sod import select_subset
-from mcpilco.models import DeltaStateModel, SpeedIntegrationModel, make_kernel_factory
+from mcpilco.models import DeltaStateModel, SpeedIntegrationModel, dynamics, make_kernel_factory
 from mcpilco.spec import StateSpec
 
 CARTPOLE = StateSpec(
@@ -185,6 +185,24 @@ def test_float32_rollouts_use_the_float64_fit():
     err = (mean32.double() - mean64).abs()
     assert (err <= bound).all(), (err / bound).max()
     torch.testing.assert_close(var32.double(), var64, rtol=1e-2, atol=1e-6)
+    # The rounding of the means at the kept points, in units of each output's noise std.
+    assert m64.rounding is None and len(m32.rounding) == 1  # one velocity
+    xk = post.train_x[0, : post.num_points[0]]
+    hi, _ = post.predict(xk)
+    lo, _ = m32.posterior.predict(xk.float())
+    noise = post.noise_var.sqrt() * post.y_std
+    assert m32.rounding == pytest.approx(((lo.double() - hi).abs().amax(0) / noise).tolist())
+    assert 0 < max(m32.rounding) < dynamics.ROUNDING_WARN  # the pendulum's is far below
+
+
+def test_a_float32_model_whose_rounding_is_large_warns(monkeypatch, caplog):
+    system, trajs = pendulum_data(1)
+    m32 = _model(SpeedIntegrationModel, system.spec, iterations=20, dtype=torch.float32)
+    monkeypatch.setattr(dynamics, "ROUNDING_WARN", 0.0)
+    with caplog.at_level("WARNING", logger="mcpilco.models.dynamics"):
+        m32.fit([(trajs[0].states, trajs[0].inputs)])
+    assert "float32 rollouts: the rounding of the GP means reaches" in caplog.text
+    assert 'dtype = "float64" avoids it' in caplog.text
 
 
 def test_bad_data_named():

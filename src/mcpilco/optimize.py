@@ -271,8 +271,7 @@ def optimize_policy(
             J`` drawing what they would draw (e.g. :meth:`mcpilco.parallel.ParticlePool.cost`);
             not with ``cfg.optimism`` (a ValueError), which ranks the particles this function
             rolls out itself.
-        success: One predicted trajectory's success criterion, which ``cfg.solved_stop > 0``
-            needs (a ValueError without it).
+        success: One predicted trajectory's success criterion (``cfg.solved_stop`` needs one).
     """
     t0 = time.perf_counter()
     if rollout_fn is rollout:
@@ -280,20 +279,14 @@ def optimize_policy(
     particle_cost = _step_cost(
         model, policy, initial, cost_fn, horizon, cfg, rollout_fn, particle_cost
     )
-    watch = None
-    if cfg.solved_stop > 0:
-        watch = _success_check(model, policy, initial, horizon, cfg, rollout_fn, success)
+    watch = _success_check(model, policy, initial, horizon, cfg, rollout_fn, success)
     if resume is None and cfg.starts > 1:
-        score = functools.partial(
-            _screen_cost, model, policy, initial, cost_fn, horizon, cfg.particles, rollout_fn
-        )
         search = _screen_starts(
-            policy, cfg, generator, particle_cost, score, watch, callback, max_steps
-        )
+            policy, cfg, generator, particle_cost, watch, callback, max_steps,
+            functools.partial(_screen_cost, model, policy, initial, cost_fn, horizon, rollout_fn),
+        )  # fmt: skip
     else:
-        search = _AdamSearch(policy, cfg, generator)
-        if watch is not None:
-            search.watch_success(watch)
+        search = _AdamSearch(policy, cfg, generator, watch)
         if resume is not None:
             t0 -= search.load(resume)
     res = search.run(particle_cost, max_steps, callback, checkpoint, checkpoint_every_s, t0)
@@ -306,10 +299,10 @@ def _screen_starts(
     cfg: OptimConfig,
     generator: torch.Generator,
     particle_cost: Callable[[torch.Generator, float], torch.Tensor],
-    score: Callable[[int], float],
     watch: Callable[[int], float] | None,
     callback: Callable[[dict[str, Any]], None] | None,
     max_steps: int,
+    score: Callable[[int, int], float],
 ) -> _AdamSearch:
     """The screen of ``optim.starts`` (module docstring): every candidate's search after
     ``start_steps`` steps (``max_steps`` at most), the best one's returned with ``policy`` set
@@ -325,13 +318,11 @@ def _screen_starts(
         policy.load_state_dict(start_state)
         if k:
             policy.reinitialize(g)
-        search = _AdamSearch(policy, cfg, g)
-        if watch is not None:
-            search.watch_success(watch)
+        search = _AdamSearch(policy, cfg, g, watch)
         step = None if callback is None else (lambda e, k=k: callback({**e, "start": k}))
         steps = min(cfg.start_steps, max_steps)
         res = search.run(particle_cost, steps, step, None, math.inf, 0.0, final=False)
-        cost = None if res.stop_reason == "solved" else score(seeds[-1])
+        cost = None if res.stop_reason == "solved" else score(cfg.particles, seeds[-1])
         infos.append({"steps": res.steps, "screen_cost": cost, "stop_reason": res.stop_reason})
         log.debug("start %d: %d steps, screen cost %s (%s)", k, res.steps, cost, res.stop_reason)
         state = {n: v.detach().clone() for n, v in policy.state_dict().items()}
@@ -356,8 +347,8 @@ def _screen_cost(
     initial: InitialDistribution,
     cost_fn: CostFn,
     horizon: int,
-    particles: int,
     rollout_fn: RolloutFn,
+    particles: int,
     seed: int,
 ) -> float:
     """The cost ``J`` of ``particles`` model rollouts of ``policy`` without dropout, their
@@ -385,9 +376,11 @@ def _success_check(
     cfg: OptimConfig,
     rollout_fn: RolloutFn,
     success: SuccessFn | None,
-) -> Callable[[int], float]:
+) -> Callable[[int], float] | None:
     """``seed -> fraction`` of :func:`predicted_success` for ``optim.solved_stop``, which
-    needs a success criterion (a ValueError without one)."""
+    needs a success criterion (a ValueError without one); None when the stop is off."""
+    if cfg.solved_stop <= 0:
+        return None
     if success is None:
         raise ValueError(
             "optim.solved_stop: stopping when the model predicts success needs a success "
@@ -450,7 +443,13 @@ class _AdamSearch:
     steps: Adam on the policy, the monitoring schedule, the non-finite streak and the best
     window of ``optim.restore_best``."""
 
-    def __init__(self, policy: torch.nn.Module, cfg: OptimConfig, generator: torch.Generator):
+    def __init__(
+        self,
+        policy: torch.nn.Module,
+        cfg: OptimConfig,
+        generator: torch.Generator,
+        watch: Callable[[int], float] | None = None,
+    ) -> None:
         self.policy, self.cfg, self.generator = policy, cfg, generator
         self.sched = MonitoringSchedule(cfg)
         self.opt = torch.optim.Adam(policy.parameters(), lr=self.sched.lr)
@@ -460,6 +459,8 @@ class _AdamSearch:
         self.best_state: dict[str, torch.Tensor] | None = None  # the policy at its end
         self.solved_seed: int | None = None
         self.predicted: Callable[[int], float] | None = None  # the solved check's fraction
+        if watch is not None:
+            self.watch_success(watch)
 
     def run(
         self,

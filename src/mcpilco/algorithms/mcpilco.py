@@ -671,6 +671,7 @@ class MCPILCO:
                 "loss": trace[-1] if trace else None,
                 "jitter_retries": recovered["jitter_retries"],
                 "fit_restarts": recovered["fit_restarts"],
+                **({} if self.model.rounding is None else {"rounding": self.model.rounding}),
             }
         )
 

@@ -84,6 +84,26 @@ def _check_array(name: str, a: np.ndarray, width: int, trial: int) -> None:
         )
 
 
+ROUNDING_WARN = 0.05
+"""Above this :func:`rounding_to_noise`, a lower-precision model warns. Measured in float32 on
+saved float64 models: the ``cartpole`` default's up to 0.0035, the full-state ``furuta`` rig's
+0.17-0.63 from trial 2 on, where float32 rollouts learned neither of two seeds that float64
+solved (docs/performance.md, "float32 and the model's noise")."""
+
+
+def rounding_to_noise(exact: Posterior, low: Posterior) -> list[float]:
+    """Per output, the largest difference between the predictive means of ``exact`` and of
+    ``low`` (the same posterior in a lower precision) at the first GP's kept points, over the
+    output's noise std: how far the rounding alone moves one step's prediction, in units of
+    the noise the model itself adds."""
+    xq = exact.train_x[0, : exact.num_points[0]]
+    with torch.no_grad():
+        hi, _ = exact.predict(xq)
+        lo, _ = low.predict(xq.to(low.dtype))
+    err = (lo.to(hi.dtype) - hi).abs().amax(dim=0)
+    return (err / (exact.noise_var.sqrt() * exact.y_std)).tolist()
+
+
 class DynamicsModel:
     """Base class: GP inputs and data handling shared by both model kinds.
 
@@ -128,6 +148,7 @@ class DynamicsModel:
         self.Y: torch.Tensor | None = None
         self.fit_points = 0  # transitions the last fit's marginal likelihood used
         self.output_bounds: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.rounding: list[float] | None = None  # of a lower-precision prediction cache
 
     # -- what the GPs predict -------------------------------------------------------------
     @property
@@ -261,9 +282,25 @@ class DynamicsModel:
         return int(((mean < lo) | (mean > hi)).any(-1).sum())
 
     def _prediction_cache(self) -> Posterior:
+        """The posterior in the rollouts' dtype; converted to a lower precision, its rounding
+        is measured (:attr:`rounding`) and a warning given where it is large."""
         assert self.gp is not None
         post = self.gp.posterior(self.indices)
-        return post if self.dtype == self.fit_dtype else post.to(dtype=self.dtype)
+        if self.dtype == self.fit_dtype:
+            self.rounding = None
+            return post
+        low = post.to(dtype=self.dtype)
+        self.rounding = rounding_to_noise(post, low)
+        if max(self.rounding) > ROUNDING_WARN:
+            log.warning(
+                "%s rollouts: the rounding of the GP means reaches %s of the model's noise std "
+                "(at the kept points; outputs in order): above %g, the particles follow the "
+                'rounding more than the model; dtype = "float64" avoids it',
+                str(self.dtype).removeprefix("torch."),
+                ", ".join(f"{r:.3g}" for r in self.rounding),
+                ROUNDING_WARN,
+            )
+        return low
 
     @property
     def num_points(self) -> list[int]:
