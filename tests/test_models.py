@@ -191,7 +191,8 @@ def test_float32_rollouts_use_the_float64_fit():
     hi, _ = post.predict(xk)
     lo, _ = m32.posterior.predict(xk.float())
     noise = post.noise_var.sqrt() * post.y_std
-    assert m32.rounding == pytest.approx(((lo.double() - hi).abs().amax(0) / noise).tolist())
+    err = (lo.double() - hi).abs() / noise
+    assert m32.rounding == pytest.approx(torch.quantile(err, 0.9, dim=0).tolist())
     assert 0 < max(m32.rounding) < dynamics.ROUNDING_WARN  # the pendulum's is far below
 
 

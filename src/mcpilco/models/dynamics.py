@@ -86,22 +86,28 @@ def _check_array(name: str, a: np.ndarray, width: int, trial: int) -> None:
 
 ROUNDING_WARN = 0.05
 """Above this :func:`rounding_to_noise`, a lower-precision model warns. Measured in float32 on
-saved float64 models: the ``cartpole`` default's up to 0.0035, the full-state ``furuta`` rig's
-0.17-0.63 from trial 2 on, where float32 rollouts learned neither of two seeds that float64
-solved (docs/performance.md, "float32 and the model's noise")."""
+saved float64 models: the ``cartpole`` default's up to 0.0014, ``cartpole-pms``'s 0.017; the
+full-state ``furuta`` rig's 0.03-0.09 in trial 2 and up to 0.76 by trial 10, where float32
+rollouts learned neither of two seeds that float64 solved (docs/performance.md, "float32 and
+the model's noise")."""
+
+ROUNDING_QUANTILE = 0.9
+"""The quantile over the kept points that :func:`rounding_to_noise` reports: a few points that
+round badly (the largest difference on a ``cartpole-pms`` model was 12 times its 90th
+percentile) say less about the particles than how broadly the rounding reaches."""
 
 
 def rounding_to_noise(exact: Posterior, low: Posterior) -> list[float]:
-    """Per output, the largest difference between the predictive means of ``exact`` and of
-    ``low`` (the same posterior in a lower precision) at the first GP's kept points, over the
-    output's noise std: how far the rounding alone moves one step's prediction, in units of
-    the noise the model itself adds."""
+    """Per output, the :data:`ROUNDING_QUANTILE` quantile over the first GP's kept points of the
+    difference between the predictive means of ``exact`` and of ``low`` (the same posterior in a
+    lower precision), over the output's noise std: how far the rounding alone moves one step's
+    prediction, in units of the noise the model itself adds."""
     xq = exact.train_x[0, : exact.num_points[0]]
     with torch.no_grad():
         hi, _ = exact.predict(xq)
         lo, _ = low.predict(xq.to(low.dtype))
-    err = (lo.to(hi.dtype) - hi).abs().amax(dim=0)
-    return (err / (exact.noise_var.sqrt() * exact.y_std)).tolist()
+    err = (lo.to(hi.dtype) - hi).abs() / (exact.noise_var.sqrt() * exact.y_std)
+    return torch.quantile(err, ROUNDING_QUANTILE, dim=0).tolist()
 
 
 class DynamicsModel:
@@ -294,8 +300,8 @@ class DynamicsModel:
         if max(self.rounding) > ROUNDING_WARN:
             log.warning(
                 "%s rollouts: the rounding of the GP means reaches %s of the model's noise std "
-                "(at the kept points; outputs in order): above %g, the particles follow the "
-                'rounding more than the model; dtype = "float64" avoids it',
+                "at 10 %% of the kept points (outputs in order); above %g the particles follow "
+                'the rounding more than the model, and dtype = "float64" avoids it',
                 str(self.dtype).removeprefix("torch."),
                 ", ".join(f"{r:.3g}" for r in self.rounding),
                 ROUNDING_WARN,
