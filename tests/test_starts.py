@@ -104,6 +104,14 @@ def test_resume_after_the_screen_gives_the_same_result(setup):
         assert torch.equal(v, ref_pol.state_dict()[k]), k
 
 
+def test_a_start_whose_cost_is_not_finite_is_ranked_last():
+    from mcpilco.optimize import _screen_rank
+
+    assert _screen_rank(None, "solved") < _screen_rank(3.0, "max_steps") < _screen_rank(4.0, "")
+    assert _screen_rank(float("nan"), "max_steps") == float("inf")
+    assert _screen_rank(1.0, "non-finite cost after re-initialisation") == float("inf")
+
+
 def test_a_start_predicted_solved_ends_the_screen(setup):
     cfg = dataclasses.replace(CFG, starts=4, start_steps=5, solved_stop=0.5)
     res, _, _ = _run(setup, cfg, success=lambda s: True)

@@ -326,7 +326,7 @@ def _screen_starts(
         infos.append({"steps": res.steps, "screen_cost": cost, "stop_reason": res.stop_reason})
         log.debug("start %d: %d steps, screen cost %s (%s)", k, res.steps, cost, res.stop_reason)
         state = {n: v.detach().clone() for n, v in policy.state_dict().items()}
-        found.append((-math.inf if cost is None else cost, search, state))
+        found.append((_screen_rank(cost, res.stop_reason), search, state))
         if res.stop_reason == "solved":
             break
     k = min(range(len(found)), key=lambda i: found[i][0])
@@ -339,6 +339,16 @@ def _screen_starts(
     if res.stop_reason == "max_steps":  # the screen's budget, not the phase's
         res.stop_reason = ""
     return search
+
+
+def _screen_rank(cost: float | None, stop_reason: str) -> float:
+    """What a screened start is ranked by: first a start predicted solved (``cost`` None),
+    last one that gave up on non-finite costs or scored a non-finite cost."""
+    if cost is None:
+        return -math.inf
+    if stop_reason.startswith("non-finite") or not math.isfinite(cost):
+        return math.inf
+    return cost
 
 
 def _screen_cost(
