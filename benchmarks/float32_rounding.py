@@ -4,11 +4,12 @@
 
 For each learning trial of each run (a float64 run's ``trial_K/model.pt`` and ``policy.pt``) it
 loads the model twice, in float64 and in float32, and reports the model's
-:attr:`mcpilco.models.dynamics.DynamicsModel.rounding` (the largest difference of the GP means
-at the kept points per output, in units of its noise std) and the deviation of the float32
-rollout of the predictive mean path (no sampling noise, no dropout, the trial's policy, the same
-initial states, the torch path) from the float64 one: median and largest absolute difference
-per state component after 1, 10 and the horizon's steps. Results go to
+:attr:`mcpilco.models.dynamics.DynamicsModel.rounding` (per output, the 90th percentile over
+the kept points of the difference of the GP means, in units of the output's noise std) and the
+deviation of the float32 rollout of the predictive mean path (no sampling noise, no dropout,
+the trial's policy, the same initial states, the torch path) from the float64 one: median and
+largest absolute difference per state component after 1, 10 and the horizon's steps.
+Results go to
 ``benchmarks/results/float32_rounding.json`` (one entry per run and trial, replaced when run
 again).
 """

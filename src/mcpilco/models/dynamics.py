@@ -300,10 +300,11 @@ class DynamicsModel:
         if max(self.rounding) > ROUNDING_WARN:
             log.warning(
                 "%s rollouts: the rounding of the GP means reaches %s of the model's noise std "
-                "at 10 %% of the kept points (outputs in order); above %g the particles follow "
+                "at %.0f %% of the kept points (outputs in order); above %g the particles follow "
                 'the rounding more than the model, and dtype = "float64" avoids it',
                 str(self.dtype).removeprefix("torch."),
                 ", ".join(f"{r:.3g}" for r in self.rounding),
+                100 * (1 - ROUNDING_QUANTILE),
                 ROUNDING_WARN,
             )
         return low
