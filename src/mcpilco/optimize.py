@@ -361,21 +361,10 @@ def _screen_cost(
     particles: int,
     seed: int,
 ) -> float:
-    """The cost ``J`` of ``particles`` model rollouts of ``policy`` without dropout, their
-    initial states and noise from a generator seeded with ``seed`` (the same for every
+    """The cost ``J`` of :func:`fixed_rollout`'s particles (the same ``seed`` for every
     candidate of a screen)."""
-    p = next(policy.parameters())
-    g = torch.Generator(device=p.device)
-    g.manual_seed(seed)
-    training = policy.training
-    policy.eval()
-    try:
-        with torch.no_grad():
-            x0 = initial.sample(particles, g, dtype=p.dtype, device=p.device)
-            states, inputs = rollout_fn(model, policy, x0, horizon, g, dropout=0.0)
-            return float(expected_cost(states, cost_fn, inputs))
-    finally:
-        policy.train(training)
+    states, inputs = fixed_rollout(model, policy, initial, horizon, particles, seed, rollout_fn)
+    return float(expected_cost(states, cost_fn, inputs))
 
 
 def _success_check(
@@ -694,9 +683,23 @@ def predicted_success(
     rollout_fn: RolloutFn,
     success: SuccessFn,
 ) -> float:
-    """Fraction of ``particles`` model rollouts of ``policy`` (no dropout) that ``success``
-    accepts; initial states and sampling noise come from a generator seeded with ``seed``, so
-    equal seeds roll out the same particles. Leaves the policy's mode as it found it."""
+    """Fraction of :func:`fixed_rollout`'s particles that ``success`` accepts."""
+    states, _ = fixed_rollout(model, policy, initial, horizon, particles, seed, rollout_fn)
+    return success_fraction(states.detach().cpu().numpy(), success)
+
+
+def fixed_rollout(
+    model: DynamicsModel,
+    policy: torch.nn.Module,
+    initial: InitialDistribution,
+    horizon: int,
+    particles: int,
+    seed: int,
+    rollout_fn: RolloutFn,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``particles`` model rollouts of ``policy`` in eval mode, without dropout or gradients;
+    initial states and sampling noise come from a generator seeded with ``seed``, so equal
+    seeds roll out the same particles. Leaves the policy's mode as it found it."""
     p = next(policy.parameters())
     g = torch.Generator(device=p.device)
     g.manual_seed(seed)
@@ -705,10 +708,9 @@ def predicted_success(
     try:
         with torch.no_grad():
             x0 = initial.sample(particles, g, dtype=p.dtype, device=p.device)
-            states, _ = rollout_fn(model, policy, x0, horizon, g, dropout=0.0)
+            return rollout_fn(model, policy, x0, horizon, g, dropout=0.0)
     finally:
         policy.train(training)
-    return success_fraction(states.detach().cpu().numpy(), success)
 
 
 def success_fraction(states: np.ndarray, success: SuccessFn) -> float:
