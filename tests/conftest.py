@@ -86,6 +86,24 @@ def fitted_pendulum_model(fit_iterations: int, steps: int = 60):
     return system, model, InitialDistribution.from_config(InitialConfig(), 2)
 
 
+def pendulum_policy(system, seed: int = 0):
+    """The 10-basis RBF policy of the policy-optimisation tests, drawn from ``seed``."""
+    from mcpilco.policies.rbf import RBFPolicy
+
+    g = torch.Generator().manual_seed(seed)
+    return RBFPolicy(system.spec, 1, system.u_max, num_basis=10, generator=g)
+
+
+def torch_roundtrip(state):
+    """``state`` written by ``torch.save`` and read back, as a checkpoint would be."""
+    import io
+
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    buf.seek(0)
+    return torch.load(buf, weights_only=False)
+
+
 def reference_trajectory(system, x0, inputs, rtol: float, atol: float) -> np.ndarray:
     """Tight-tolerance DOP853 solution of an ODE plant, restarted at every zero-order-hold
     interval: ``[T+1, dx]``."""

@@ -5,11 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import fitted_pendulum_model
+from conftest import fitted_pendulum_model, pendulum_policy
 from mcpilco.config import OptimConfig
 from mcpilco.costs import make_cost
 from mcpilco.optimize import MonitoringSchedule, optimize_policy
-from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.rollout import dropout_keep, rollout
 
 
@@ -95,15 +94,9 @@ def setup():
     return fitted_pendulum_model(100)
 
 
-def _policy(system, seed=0):
-    return RBFPolicy(
-        system.spec, 1, system.u_max, num_basis=10, generator=torch.Generator().manual_seed(seed)
-    )
-
-
 def test_rollout_shapes_and_determinism(setup):
     system, model, init = setup
-    pol = _policy(system)
+    pol = pendulum_policy(system)
     x0 = init.sample(7, torch.Generator().manual_seed(0))
     a, ua = rollout(model, pol, x0, 5, torch.Generator().manual_seed(1), dropout=0.25)
     b, _ = rollout(model, pol, x0, 5, torch.Generator().manual_seed(1), dropout=0.25)
@@ -115,7 +108,7 @@ def test_rollout_shapes_and_determinism(setup):
 
 def test_optimisation_lowers_the_predicted_cost(setup):
     system, model, init = setup
-    pol = _policy(system)
+    pol = pendulum_policy(system)
     cfg = OptimConfig(particles=30, lr=0.05, min_steps=1000)
     res = optimize_policy(
         model, pol, init, make_cost("pendulum"), 30, cfg, 40, torch.Generator().manual_seed(0)
@@ -128,7 +121,7 @@ def test_optimisation_lowers_the_predicted_cost(setup):
 
 def test_nan_cost_is_resampled_then_policy_reinitialised(setup):
     system, model, init = setup
-    pol = _policy(system)
+    pol = pendulum_policy(system)
     calls = {"n": 0}
     base = make_cost("pendulum")
 
@@ -183,7 +176,7 @@ def test_a_run_that_ends_far_above_its_best_window_returns_the_best_policy(setup
         return base(x) + (1.0 if len(seen) > 30 else 0.0)
 
     cfg = OptimConfig(particles=10, lr=0.05, min_steps=1000, n_s=40)  # windows of 10 steps
-    pol = _policy(system)
+    pol = pendulum_policy(system)
     res = optimize_policy(
         model, pol, init, jumps, 10, cfg, 50, torch.Generator().manual_seed(0), rollout_fn=tracked
     )
@@ -199,7 +192,7 @@ def test_a_run_that_ends_far_above_its_best_window_returns_the_best_policy(setup
         dataclasses.replace(cfg, restore_best=100.0),
     ):
         seen.clear()
-        pol = _policy(system)
+        pol = pendulum_policy(system)
         res = optimize_policy(
             model, pol, init, jumps, 10, cfg_off, 50, torch.Generator().manual_seed(0),
             rollout_fn=tracked,

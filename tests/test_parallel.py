@@ -12,14 +12,13 @@ import time
 import pytest
 import torch
 
-from conftest import TINY, fitted_pendulum_model
+from conftest import TINY, fitted_pendulum_model, pendulum_policy
 from mcpilco import config
 from mcpilco.algorithms import make_algorithm
 from mcpilco.config import ConfigError, OptimConfig
 from mcpilco.costs import make_cost
 from mcpilco.optimize import optimize_policy
 from mcpilco.parallel import ParticlePool, WorkerError, slices
-from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.rollout import FusedStep
 from mcpilco.runs import RunDir, read_jsonl, trace_file
 
@@ -34,15 +33,9 @@ def setup():
 TRACE = {"save_trace": True}  # the per-step costs compared below
 
 
-def _policy(system):
-    return RBFPolicy(
-        system.spec, 1, system.u_max, num_basis=10, generator=torch.Generator().manual_seed(0)
-    )
-
-
 def _optimise(setup, processes, steps=10, particles=21):
     system, model, init = setup
-    pol, cost = _policy(system), make_cost("pendulum")
+    pol, cost = pendulum_policy(system), make_cost("pendulum")
     # lr halves (and dropout falls from 0.25 to 0.125 to 0) within the 10 steps
     cfg = OptimConfig(particles=particles, lr=0.05, min_steps=2, n_s=2, sigma_s=10.0)
     g = torch.Generator().manual_seed(3)
@@ -81,13 +74,13 @@ def test_split_optimisation_equals_one_process(setup, processes, fused, monkeypa
 def test_one_process_pool_is_the_plain_step(setup):
     # a pool of one forks nothing and sums nothing: the very numbers of the plain loop
     system, model, init = setup
-    pol, cost = _policy(system), make_cost("pendulum")
+    pol, cost = pendulum_policy(system), make_cost("pendulum")
     with ParticlePool(1, model, pol, init, cost, HORIZON, 9) as pool:
         assert pool.workers == []
         j = pool.cost(torch.Generator().manual_seed(1), 0.25)
         j.backward()
     g1 = [p.grad.clone() for p in pol.parameters()]
-    pol2 = _policy(system)
+    pol2 = pendulum_policy(system)
     from mcpilco.optimize import expected_cost
     from mcpilco.rollout import rollout
 
@@ -103,7 +96,7 @@ def test_one_process_pool_is_the_plain_step(setup):
 
 def test_a_killed_worker_is_a_clear_error(setup):
     system, model, init = setup
-    pol = _policy(system)
+    pol = pendulum_policy(system)
     pool = ParticlePool(3, model, pol, init, make_cost("pendulum"), HORIZON, 12)
     try:
         pool.cost(torch.Generator().manual_seed(0), 0.0).backward()  # works
@@ -121,7 +114,7 @@ def test_a_killed_worker_is_a_clear_error(setup):
 
 def test_a_failing_worker_names_its_error(setup, monkeypatch):
     system, model, init = setup
-    pol = _policy(system)
+    pol = pendulum_policy(system)
     calls = []
 
     def bad_cost(states):
@@ -266,7 +259,8 @@ def test_a_stuck_worker_times_out(setup):
             time.sleep(30)
         return make_cost("pendulum")(states)
 
-    pool = ParticlePool(2, model, _policy(system), init, slow_cost, HORIZON, 6, timeout_s=0.5)
+    pol = pendulum_policy(system)
+    pool = ParticlePool(2, model, pol, init, slow_cost, HORIZON, 6, timeout_s=0.5)
     t0 = time.monotonic()
     with pytest.raises(WorkerError, match=r"worker process 1 of 2 .* did not answer within 0.5 s"):
         pool.cost(torch.Generator().manual_seed(0), 0.0)

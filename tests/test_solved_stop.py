@@ -1,19 +1,17 @@
 """optim.solved_stop: stop the policy optimisation once the model predicts success."""
 
 import dataclasses
-import io
 
 import numpy as np
 import pytest
 import torch
 
-from conftest import fitted_pendulum_model
+from conftest import fitted_pendulum_model, pendulum_policy, torch_roundtrip
 from mcpilco import config
 from mcpilco.algorithms.mcpilco import MCPILCO
 from mcpilco.config import ConfigError, OptimConfig
 from mcpilco.costs import make_cost
 from mcpilco.optimize import optimize_policy, predicted_success
-from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.rollout import rollout
 from mcpilco.runs import RunDir
 
@@ -23,12 +21,6 @@ def setup():
     return fitted_pendulum_model(60)
 
 
-def _policy(system):
-    return RBFPolicy(
-        system.spec, 1, system.u_max, num_basis=10, generator=torch.Generator().manual_seed(0)
-    )
-
-
 # checks every 2 steps (n_s // 4) from step 6 on
 CFG = OptimConfig(particles=10, lr=0.05, min_steps=6, n_s=8, particles_saved=8)
 COST = make_cost("pendulum")
@@ -36,7 +28,7 @@ COST = make_cost("pendulum")
 
 def _run(setup, cfg, steps=20, success=None, **kw):
     system, model, init = setup
-    pol = _policy(system)
+    pol = pendulum_policy(system)
     g = torch.Generator().manual_seed(3)
     res = optimize_policy(model, pol, init, COST, 10, cfg, steps, g, success=success, **kw)
     return res, pol, g
@@ -62,7 +54,7 @@ def test_off_changes_nothing(setup):
 def test_a_starting_policy_predicted_to_succeed_takes_no_step(setup):
     cfg = dataclasses.replace(CFG, solved_stop=0.9)
     system, *_ = setup
-    start = _policy(system).state_dict()
+    start = pendulum_policy(system).state_dict()
     res, pol, _ = _run(setup, cfg, success=lambda s: True)
     assert res.stop_reason == "solved" and res.steps == 0 and res.trace == []
     assert res.solved_checks == [[0, 1.0]]
@@ -109,7 +101,7 @@ def test_keeps_going_while_not_predicted_solved(setup):
 
 def test_fraction_is_that_of_fixed_particles_without_dropout(setup):
     system, model, init = setup
-    pol = _policy(system)
+    pol = pendulum_policy(system)
     seen = []
 
     def recording(model, policy, x0, steps, generator, dropout=0.0):
@@ -129,18 +121,11 @@ def test_fraction_is_that_of_fixed_particles_without_dropout(setup):
     assert pol.training and not torch.equal(seen[2][0], seen[0][0]) and 0.0 <= c <= 1.0
 
 
-def _saved(state):
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    buf.seek(0)
-    return torch.load(buf, weights_only=False)
-
-
 def test_resume_across_a_check_gives_the_same_result(setup):
     system, model, init = setup
     # particles starting with a negative velocity never count, so the check never stops it
     x0 = init.sample(8, torch.Generator().manual_seed(5))
-    states, _ = rollout(model, _policy(system), x0, 10, torch.Generator().manual_seed(6))
+    states, _ = rollout(model, pendulum_policy(system), x0, 10, torch.Generator().manual_seed(6))
     above = _angle_above(float(states[-1, :, 0].median().detach()))
     crit = lambda s: bool(s[0, 1] > 0) and above(s)  # noqa: E731
     cfg = dataclasses.replace(CFG, solved_stop=1.0)
@@ -149,7 +134,7 @@ def test_resume_across_a_check_gives_the_same_result(setup):
     assert any(0.0 < c[1] < 1.0 for c in ref.solved_checks)
 
     states = []
-    _run(setup, cfg, steps=16, success=crit, checkpoint=lambda s: states.append(_saved(s)),
+    _run(setup, cfg, steps=16, success=crit, checkpoint=lambda s: states.append(torch_roundtrip(s)),
          checkpoint_every_s=0.0)  # fmt: skip
     cut = next(s for s in states if len(s["trace"]) == 7)  # after the check at step 6
     assert cut["solved_checks"] == ref.solved_checks[:2]
@@ -331,8 +316,8 @@ def test_unsolved_stages_counts_the_stages_across_a_resume(setup):
     assert ref.stop_reason == "unsolved"
     first_decay = _stage_ends(ref.trace)[0]
     states = []
-    _run(setup, cfg, steps=400, success=never, checkpoint=lambda s: states.append(_saved(s)),
-         checkpoint_every_s=0.0)  # fmt: skip
+    keep = lambda s: states.append(torch_roundtrip(s))  # noqa: E731
+    _run(setup, cfg, steps=400, success=never, checkpoint=keep, checkpoint_every_s=0.0)
     cut = next(s for s in states if len(s["trace"]) == first_decay + 1)  # after the first decay
     assert cut["schedule"]["decays"] == 1
     res, pol, _ = _run(setup, cfg, steps=400, success=never, resume=cut)

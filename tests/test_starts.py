@@ -1,18 +1,16 @@
 """optim.starts: several starting policies screened, the one of lowest predicted cost goes on."""
 
 import dataclasses
-import io
 
 import pytest
 import torch
 
-from conftest import fitted_pendulum_model
+from conftest import fitted_pendulum_model, pendulum_policy, torch_roundtrip
 from mcpilco import config
 from mcpilco.algorithms.mcpilco import MCPILCO
 from mcpilco.config import ConfigError, OptimConfig
 from mcpilco.costs import make_cost
 from mcpilco.optimize import optimize_policy
-from mcpilco.policies.rbf import RBFPolicy
 from mcpilco.runs import RunDir
 
 CFG = OptimConfig(particles=10, lr=0.05, min_steps=100, n_s=8, particles_saved=8)
@@ -24,15 +22,9 @@ def setup():
     return fitted_pendulum_model(60)
 
 
-def _policy(system):
-    return RBFPolicy(
-        system.spec, 1, system.u_max, num_basis=10, generator=torch.Generator().manual_seed(0)
-    )
-
-
 def _run(setup, cfg, steps=12, **kw):
     system, model, init = setup
-    pol = _policy(system)
+    pol = pendulum_policy(system)
     g = torch.Generator().manual_seed(3)
     res = optimize_policy(model, pol, init, COST, 10, cfg, steps, g, **kw)
     return res, pol, g
@@ -50,7 +42,7 @@ def test_the_start_of_lowest_screen_cost_goes_on_as_a_single_start_would(setup):
     # The winner alone: its start (a fresh draw from its generator unless it is start 0) and
     # its generator, optimised with one start for the whole budget.
     seeds = torch.randint(0, 2**62, (4,), generator=torch.Generator().manual_seed(3)).tolist()
-    alone = _policy(system)
+    alone = pendulum_policy(system)
     ga = torch.Generator().manual_seed(seeds[res.start])
     if res.start:
         alone.reinitialize(ga)
@@ -83,18 +75,11 @@ def test_a_start_stopped_by_the_schedule_keeps_its_stop(setup):
     assert res.steps == len(res.trace) < 10 and res.stop_reason == "converged"
 
 
-def _saved(state):
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    buf.seek(0)
-    return torch.load(buf, weights_only=False)
-
-
 def test_resume_after_the_screen_gives_the_same_result(setup):
     cfg = dataclasses.replace(CFG, starts=3, start_steps=4)
     ref, ref_pol, ref_g = _run(setup, cfg)
     states = []
-    _run(setup, cfg, checkpoint=lambda s: states.append(_saved(s)), checkpoint_every_s=0.0)
+    _run(setup, cfg, checkpoint=lambda s: states.append(torch_roundtrip(s)), checkpoint_every_s=0.0)
     assert states and all(len(s["trace"]) > 4 for s in states)  # none within the screen
     cut = next(s for s in states if len(s["trace"]) == 8)
     res, pol, g = _run(setup, cfg, resume=cut)
