@@ -312,6 +312,7 @@ def _screen_starts(
     start_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
     found: list[tuple[float, _AdamSearch, dict[str, torch.Tensor]]] = []
     infos: list[dict[str, Any]] = []
+    steps = min(cfg.start_steps, max_steps)
     for k in range(cfg.starts):
         g = torch.Generator(device=generator.device)
         g.manual_seed(seeds[k])
@@ -320,7 +321,6 @@ def _screen_starts(
             policy.reinitialize(g)
         search = _AdamSearch(policy, cfg, g, watch)
         step = None if callback is None else (lambda e, k=k: callback({**e, "start": k}))
-        steps = min(cfg.start_steps, max_steps)
         res = search.run(particle_cost, steps, step, None, math.inf, 0.0, final=False)
         cost = None if res.stop_reason == "solved" else score(cfg.particles, seeds[-1])
         infos.append({"steps": res.steps, "screen_cost": cost, "stop_reason": res.stop_reason})
