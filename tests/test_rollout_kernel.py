@@ -39,8 +39,15 @@ CASES = {
     "delta-poly-no-angles": (DeltaStateModel, NO_ANGLES, "poly", 1, 10.0),
     "speed-se+poly-2-inputs-unbounded": (SpeedIntegrationModel, CARTPOLE, "se+poly", 2, 0.0),
     "delta-se-angles-unbounded": (DeltaStateModel, CARTPOLE, "se", 1, 0.0),
-    # the semi-parametric kernel: SE + a linear kernel on the furuta feature map
-    "speed-se+furuta-features": (SpeedIntegrationModel, FURUTA_SPEC, "se+features", 1, 10.0),
+    # the semi-parametric kernel: SE + a linear kernel on a feature map (kernel:map)
+    "speed-se+furuta-features": (SpeedIntegrationModel, FURUTA_SPEC, "se+features:furuta", 1, 10.0),
+    "speed-se+cartpole-features": (
+        SpeedIntegrationModel,
+        CARTPOLE,
+        "se+features:cartpole",
+        1,
+        10.0,
+    ),
 }
 # bounds 2 % of the targets' range beyond it: many samples are clipped
 TIGHT = {"speed-se+poly-tight": (SpeedIntegrationModel, CARTPOLE, "se+poly", 1, 0.02)}
@@ -56,7 +63,8 @@ def _setup(case: str, dtype: torch.dtype):
         for _ in range(2)
     ]
     settings = ModelConfig(fit_iterations=15, fit_lr=0.05, sod=False, output_bound=bound)
-    feats = make_feature_map("furuta", spec, du) if kernel == "se+features" else None
+    kernel, _, fmap = kernel.partition(":")
+    feats = make_feature_map(fmap, spec, du) if fmap else None
     factory = make_kernel_factory(kernel, features=feats)
     model = model_cls(spec, du, 0.05, factory, settings, dtype=dtype)
     model.fit(data)
@@ -109,7 +117,7 @@ def test_kernel_equals_torch_paths(case, dtype, dropout, sample):
     fused, node = _run(model, policy, dtype, dropout, sample, "torch")
     assert node == "StackBackward0"
     plain, _ = _run(model, policy, dtype, dropout, sample, "auto", fused=False)
-    # float32: the kernel and torch round the furuta features' model differently, up to 1.6e-4
+    # float32: the kernel and torch round the features' models differently, up to 1.6e-4
     # of the largest gradient seen (2e-5 between the two torch paths; float64 agrees to 1e-10)
     f32_tol = 4e-4 if "features" in case else 1e-4
     rtol = 1e-10 if dtype == torch.float64 else f32_tol
@@ -181,7 +189,9 @@ def test_kernel_applies_only_where_it_covers():
     )  # fmt: skip
     sp.fit(data)
     step = FusedStep.build(sp, policy, torch.float64)
-    assert step is not None and "'furuta' map" in RolloutKernel.reason(sp, policy, x0, step, None)
+    assert step is not None and "another form than TrigForm" in RolloutKernel.reason(
+        sp, policy, x0, step, None
+    )
     states, _ = rollout(sp, policy, x0.requires_grad_(), 3, torch.Generator(), kernel="numba")
     assert states.grad_fn.name() == "StackBackward0"
 

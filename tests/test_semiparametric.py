@@ -18,6 +18,7 @@ from mcpilco.gp.kernels import LinearFeatureKernel, SumKernel
 from mcpilco.models.dynamics import SpeedIntegrationModel, make_kernel_factory
 from mcpilco.spec import StateSpec
 from mcpilco.systems import CARTPOLE_SPEC, FURUTA_SPEC, FurutaParams, furuta_dynamics
+from mcpilco.systems.cartpole import CartPoleParams, cartpole_dynamics
 
 TINY = {
     "trials": 1,
@@ -86,23 +87,50 @@ def test_feature_map_reads_columns_by_name():
     torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match=r"needs the GP input\(s\) \['dalpha', 'sin\(alpha\)'"):
         make_feature_map("furuta", CARTPOLE_SPEC, 1)
-    with pytest.raises(ValueError, match="unknown feature map 'cartpole'"):
-        make_feature_map("cartpole", CARTPOLE_SPEC, 1)
-    assert set(FEATURE_MAPS) >= {"furuta", "furuta-full"}
+    with pytest.raises(ValueError, match=r"'cartpole' needs the GP input\(s\) \['dp'\]"):
+        make_feature_map("cartpole", FURUTA_SPEC, 1)
+    with pytest.raises(ValueError, match="unknown feature map 'pendulum'"):
+        make_feature_map("pendulum", CARTPOLE_SPEC, 1)
+    assert set(FEATURE_MAPS) >= {"furuta", "furuta-full", "cartpole"}
+
+
+def test_cartpole_features_span_the_accelerations_but_the_centripetal_terms():
+    """det(M) * acceleration of the cart-pole is a linear combination of (1 + 0.6 s^2) *
+    ``cartpole`` features exactly when the pole does not turn (dtheta = 0), not otherwise."""
+    p = CartPoleParams()
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(300, 4)) * np.array([1.0, 3.0, 2.0, 0.0])
+    u = rng.uniform(-10, 10, size=(300, 1))
+    fm = make_feature_map("cartpole", CARTPOLE_SPEC, 1)
+    assert fm.num_features == 8 == len(fm.feature_names) and fm.trig is not None
+
+    def residual(x):
+        s = np.sin(x[:, 1])
+        det = 4 * p.m_cart + p.m_pole + 3 * p.m_pole * s**2
+        phi = fm(_gp_inputs(CARTPOLE_SPEC, x, u)).numpy() * (1.0 + 0.6 * s**2)[:, None]
+        y = det[:, None] * cartpole_dynamics(x, u, p)[:, 2:]
+        coef, *_ = np.linalg.lstsq(phi, y, rcond=None)
+        return np.max(np.abs(phi @ coef - y)) / np.max(np.abs(y))
+
+    assert residual(x) < 1e-9
+    x[:, 3] = rng.normal(size=300) * 5.0
+    assert residual(x) > 1e-3
 
 
 @pytest.mark.parametrize("name", list(FEATURE_MAPS))
 def test_feature_vjp_equals_autograd(name):
-    """The gradient the fused GP prediction takes through a feature map (hand-written for
-    ``furuta``, autograd for the others) equals autograd's, at states with any angles."""
-    fm = make_feature_map(name, FURUTA_SPEC, 1)
+    """The gradient the fused GP prediction takes through a feature map (hand-written for the
+    maps of :class:`TrigForm`, autograd for the others) equals autograd's, at states with any
+    angles."""
+    spec = CARTPOLE_SPEC if name.startswith("cartpole") else FURUTA_SPEC
+    fm = make_feature_map(name, spec, 1)
     g = torch.Generator().manual_seed(4)
-    z = torch.randn(50, 7, generator=g, dtype=torch.float64) * 3.0
+    z = torch.randn(50, spec.feature_dim + 1, generator=g, dtype=torch.float64) * 3.0
     gphi = torch.randn(50, fm.num_features, generator=g, dtype=torch.float64)
     zl = z.clone().requires_grad_()
     (want,) = torch.autograd.grad(fm(zl), zl, gphi)
     torch.testing.assert_close(feature_vjp(fm, z, gphi), want, rtol=1e-12, atol=1e-12)
-    assert (fm.vjp_fn is not None) == (name == "furuta")
+    assert (fm.vjp_fn is not None) == (fm.trig is not None) == (name != "furuta-full")
 
 
 def test_semiparametric_kernel_and_model_fit():

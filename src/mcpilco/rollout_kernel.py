@@ -15,10 +15,11 @@ particles innermost, so that both vectorise.
 
 Same maths as the torch path, same numbers up to floating-point rounding, in the dtype of the
 tensors (float64 or float32). It applies where :class:`~mcpilco.rollout.FusedStep` does, with a
-SE, polynomial (MPK), SE + MPK or SE + linear kernel on the ``furuta`` feature map of
-:mod:`mcpilco.gp.features`, on the CPU and when numba can be imported, without a
-generic ``observe``; MC-PILCO4PMS's measurement chain (:func:`mcpilco.rollout.pms_rollout`: noisy
-positions, filtered finite-difference velocities, the policy on the estimate) runs inside it.
+SE, polynomial (MPK), SE + MPK or SE + linear kernel on a feature map of the form
+:class:`~mcpilco.gp.features.TrigForm` (``furuta``, ``cartpole``), on the CPU and when numba can
+be imported, without a generic ``observe``; MC-PILCO4PMS's measurement chain
+(:func:`mcpilco.rollout.pms_rollout`: noisy positions, filtered finite-difference velocities,
+the policy on the estimate) runs inside it.
 ``optim.kernel`` chooses (``"auto"``: this kernel where it applies, ``"torch"``: never,
 ``"numba"``: like auto but numba must be importable). The compiled code is cached on disk
 (numba ``cache=True``); where no cache directory is writable it is compiled in every process
@@ -47,10 +48,9 @@ log = logging.getLogger(__name__)
 KERNELS = ("auto", "numba", "torch")
 FEATURES = 2
 """The GP's linear part in the compiled loops (their ``poly`` argument): 0 none, 1 a polynomial
-kernel (``idx``: the factors of its monomials), ``FEATURES`` the ``furuta`` feature map of
-:mod:`mcpilco.gp.features` (``idx[0]``: the query columns of u, dtheta, dalpha, sin alpha and
-cos alpha)."""
-FEATURE_COLUMNS = ("u0", "dtheta", "dalpha", "sin(alpha)", "cos(alpha)")
+kernel (``idx``: the factors of its monomials), ``FEATURES`` a feature map of
+:class:`~mcpilco.gp.features.TrigForm` (``idx[0]``: the query columns of the input, the two
+velocities, sin and cos, then ``n_sq``; its ``ratio`` is the constants' ``cst[5]``)."""
 """Values of ``optim.kernel`` (see the module docstring)."""
 
 try:  # numba is a dependency, but the torch path must keep working without it
@@ -213,7 +213,8 @@ if numba is not None:
 
 # --------------------------------------------------------------------------------------------
 # The compiled loops. Every scalar constant comes in the tensors' dtype through ``cst`` (a
-# float64 literal would promote float32 arithmetic): cst = [exp floor, 0.5, 1, 0, 2].
+# float64 literal would promote float32 arithmetic): cst = [exp floor, 0.5, 1, 0, 2, the ratio
+# of a TrigForm feature map].
 
 
 @_jit
@@ -284,31 +285,32 @@ def _monomials(q, idx, kp, n, one):  # pragma: no cover - compiled
 
 
 @_jit
-def _furuta_features(q, cols, kp, n, one):  # pragma: no cover - compiled
-    """The ``furuta`` feature map (:mod:`mcpilco.gp.features`) of the queries ``q`` into
-    ``kp[:, n:n + 10]``: with ``base = (u, dtheta, dalpha, s)`` (``cols``: their columns in
-    ``q``, then those of ``s = sin alpha`` and ``c = cos alpha``), ``[base, c base, s^2
-    base[2:]] / (1 + s^2)``."""
+def _trig_features(q, cols, kp, n, one, ratio):  # pragma: no cover - compiled
+    """A feature map of :class:`~mcpilco.gp.features.TrigForm` (``furuta``, ``cartpole``) of
+    the queries ``q`` into ``kp[:, n:n + 8 + n_sq]``: with ``base = (u, v1, v2, s)`` (``cols``:
+    their columns in ``q``, then that of ``c``, then ``n_sq``), ``[base, c base, s^2 base[4 -
+    n_sq:]] / (1 + ratio s^2)``."""
+    n_sq = cols[5]
     for i in range(q.shape[0]):
         s, c = q[i, cols[3]], q[i, cols[4]]
         s2 = s * s
-        r = one / (one + s2)
+        r = one / (one + ratio * s2)
         for j in range(4):
             v = q[i, cols[j]] * r
             kp[i, n + j] = v
             kp[i, n + 4 + j] = c * v
-        for j in range(2):
-            kp[i, n + 8 + j] = s2 * q[i, cols[2 + j]] * r
+        for j in range(n_sq):
+            kp[i, n + 8 + j] = s2 * q[i, cols[4 - n_sq + j]] * r
 
 
 @_jit
-def _linear_terms(q, poly, idx, kp, n, one):  # pragma: no cover - compiled
-    """The linear part's terms of the queries into ``kp[:, n:]``: the ``furuta`` features or
-    the monomials (``poly``, ``idx``: see :data:`FEATURES`)."""
+def _linear_terms(q, poly, idx, kp, n, cst):  # pragma: no cover - compiled
+    """The linear part's terms of the queries into ``kp[:, n:]``: the features of a
+    ``TrigForm`` map or the monomials (``poly``, ``idx``: see :data:`FEATURES`)."""
     if poly == FEATURES:
-        _furuta_features(q, idx[0], kp, n, one)
+        _trig_features(q, idx[0], kp, n, cst[2], cst[5])
     else:
-        _monomials(q, idx, kp, n, one)
+        _monomials(q, idx, kp, n, cst[2])
 
 
 @_jit
@@ -542,7 +544,7 @@ def _forward(
     dq, nout = nf + du, ymean.shape[0]
     n = ct.shape[2] if se else 0
     ns = coef.shape[1] if poly else 0
-    one, zero = cst[2], cst[3]
+    zero = cst[3]
     dt = x0.dtype
     f = np.empty((m_num, nf), dt)
     z = np.empty((m_num, nf), dt)
@@ -574,7 +576,7 @@ def _forward(
         q = qq_s[ts]
         _gp_queries(f, act, umax, su_s[ts], inputs[t], q)
         if poly:
-            _linear_terms(q, poly, idx, kp, n, one)
+            _linear_terms(q, poly, idx, kp, n, cst)
         for b in range(nout):
             if poly:
                 _poly_diag(kp, coef[b], n, dpoly, zero)
@@ -682,43 +684,44 @@ def _poly_query_grads(
 
 
 @_jit
-def _furuta_query_grads(q, cols, coef, palpha, gst, gmt, gvt, gq, cst):  # pragma: no cover
-    """Add the ``furuta`` features' gradient on every particle's GP query ``q`` at one step to
-    ``gq`` (see :func:`_furuta_features`; ``gst [nout, 10, M]``: the saved columns A Psi^T,
+def _trig_query_grads(q, cols, coef, palpha, gst, gmt, gvt, gq, cst):  # pragma: no cover
+    """Add the ``TrigForm`` features' gradient on every particle's GP query ``q`` at one step
+    to ``gq`` (see :func:`_trig_features`; ``gst [nout, F, M]``: the saved columns A Psi^T,
     ``gmt``, ``gvt [nout, M]``: the gradients on the standardised means and variances)."""
-    one, zero, two = cst[2], cst[3], cst[4]
-    nout = gmt.shape[0]
-    feats = np.empty((q.shape[0], 10), q.dtype)
-    _furuta_features(q, cols, feats, 0, one)
-    g = np.empty(10, q.dtype)
+    one, zero, two, ratio = cst[2], cst[3], cst[4], cst[5]
+    nout, n_sq = gmt.shape[0], cols[5]
+    nfeat, n0 = 8 + n_sq, 4 - n_sq
+    feats = np.empty((q.shape[0], nfeat), q.dtype)
+    _trig_features(q, cols, feats, 0, one, ratio)
+    g = np.empty(nfeat, q.dtype)
     for i in range(q.shape[0]):
         phi = feats[i]
         s, c = q[i, cols[3]], q[i, cols[4]]
         s2 = s * s
-        r = one / (one + s2)
-        base = (q[i, cols[0]], q[i, cols[1]], q[i, cols[2]], s)
-        for k in range(10):  # the gradient on the features, summed over the GPs
+        r = one / (one + ratio * s2)
+        for k in range(nfeat):  # the gradient on the features, summed over the GPs
             acc = zero
             for b in range(nout):
                 acc += gmt[b, i] * palpha[b, k]
                 acc += gvt[b, i] * (two * coef[b, k] * phi[k] - two * gst[b, k, i])
             g[k] = acc
-        # phi = r h with h = [base, c base, s^2 base[2:]]; g . phi through base, c and s
+        # phi = r h with h = [base, c base, s^2 base[n0:]]; g . phi through base, c and s
         gh = zero  # g . h
-        for k in range(10):
+        for k in range(nfeat):
             gh += g[k] * phi[k]
         gh = gh / r
         g_c = zero
         g_sq = zero  # through s^2 in h
         for j in range(4):
+            v = q[i, cols[j]]
             gb = r * (g[j] + c * g[4 + j])
-            if j >= 2:
-                gb += r * s2 * g[6 + j]
-                g_sq += r * g[6 + j] * base[j]
+            if j >= n0:
+                gb += r * s2 * g[4 + n_sq + j]
+                g_sq += r * g[4 + n_sq + j] * v
             gq[i, cols[j]] += gb
-            g_c += r * g[4 + j] * base[j]
+            g_c += r * g[4 + j] * v
         gq[i, cols[4]] += g_c
-        gq[i, cols[3]] += two * s * (g_sq - r * r * gh)
+        gq[i, cols[3]] += two * s * (g_sq - ratio * r * r * gh)
 
 
 @_jit(fastmath={"contract", "reassoc"})
@@ -821,7 +824,7 @@ def _model_backward(
         if se:
             _se_query_grads(i, t, q, il, q_s, s_s, gmt, gvt, gq, two)
     if poly == FEATURES:
-        _furuta_query_grads(q, idx[0], coef, palpha, g_s[t], gmt, gvt, gq, cst)
+        _trig_query_grads(q, idx[0], coef, palpha, g_s[t], gmt, gvt, gq, cst)
     elif poly:
         _poly_query_grads(q, idx, coef, palpha, g_s[t], gmt, gvt, qt, pbuf, gqt, gq, cst)
     for i in range(m_num):
@@ -997,7 +1000,7 @@ def _gp_constants(fp: Any) -> dict[str, np.ndarray]:
             out["c1"] = fp.c1t.transpose(1, 2).contiguous()  # [B, N, D+1] (times s2)
             out["s2"] = fp.s2.contiguous()
         if fp.feature_fn is not None:
-            cols = [fp.feature_fn.columns[k] for k in FEATURE_COLUMNS]
+            cols = [*fp.feature_fn.columns.values(), fp.feature_fn.trig.n_sq]
             out["idx"] = torch.tensor([cols], dtype=torch.int64)
         elif fp.poly:
             idx = torch.stack([pk.argmax(0) for pk in fp.pick], 1)  # [S, degree]
@@ -1041,7 +1044,9 @@ class RolloutKernel:
         dt = fp.y_std.dtype
         self.dtype = dt
         npdt = torch.empty(0, dtype=dt).numpy().dtype
-        self.cst = np.array([exp_floor(dt), 0.5, 1.0, 0.0, 2.0], dtype=npdt)
+        trig = getattr(fp.feature_fn, "trig", None)
+        ratio = trig.ratio if trig is not None else 1.0
+        self.cst = np.array([exp_floor(dt), 0.5, 1.0, 0.0, 2.0, ratio], dtype=npdt)
         self.vfloor = npdt.type(fp.var_floor)
         bounds = step.bounds
         self.bounded = bounds is not None
@@ -1080,8 +1085,8 @@ class RolloutKernel:
             return "policy and model are not a fused RBF / GP pair"
         if observe is not None:
             return "the policy observes another state (observe)"
-        if step.fp.feature_fn is not None and getattr(step.fp.feature_fn, "name", None) != "furuta":
-            return "the GP has a linear kernel on features other than the 'furuta' map"
+        if step.fp.feature_fn is not None and getattr(step.fp.feature_fn, "trig", None) is None:
+            return "the GP has a linear kernel on features of another form than TrigForm"
         if not (step.fp.se or step.fp.poly):
             return "the GP kernel is neither SE nor polynomial"
         if x0.device.type != "cpu" or step.a.device.type != "cpu":

@@ -31,7 +31,14 @@ from torch import Tensor
 from mcpilco.settings import FEATURE_KERNEL
 from mcpilco.spec import StateSpec
 
-__all__ = ["FEATURE_MAPS", "FeatureMap", "feature_vjp", "make_feature_map", "model_feature_map"]
+__all__ = [
+    "FEATURE_MAPS",
+    "FeatureMap",
+    "TrigForm",
+    "feature_vjp",
+    "make_feature_map",
+    "model_feature_map",
+]
 
 
 @dataclass(frozen=True)
@@ -48,6 +55,8 @@ class FeatureMap:
             gradient that ``g`` on the features sends to ``z``; the fused GP prediction uses it
             instead of autograd (:func:`feature_vjp`; ``tests/test_semiparametric.py``
             compares the two).
+        trig: The map's :class:`TrigForm` where it has that form (``columns`` then hold, in
+            order, the input, the two velocities, sin and cos), else None.
     """
 
     name: str
@@ -56,6 +65,7 @@ class FeatureMap:
     fn: Callable[[dict[str, int], Tensor], Tensor]
     feature_names: tuple[str, ...]
     vjp_fn: Callable[[dict[str, int], Tensor, Tensor], Tensor] | None = None
+    trig: TrigForm | None = None
 
     def __call__(self, z: Tensor) -> Tensor:
         return self.fn(self.columns, z)
@@ -85,94 +95,129 @@ def _columns(spec: StateSpec, input_dim: int, needed: Sequence[str], name: str) 
     return {n: cols[n] for n in needed}
 
 
+# -- Maps linear in the velocities: [base, c base, s^2 base[4 - n_sq:]] / (1 + k s^2) --------
+@dataclass(frozen=True)
+class TrigForm:
+    """The shape shared by the maps that are linear in the velocities (the ``furuta`` and
+    ``cartpole`` maps; the compiled rollout kernel evaluates any map of this form).
+
+    With ``base = (u, v1, v2, s)`` (the input, two velocities and ``s = sin`` of the pendulum
+    angle, ``c`` its cosine; the map's ``columns`` in that order, then ``c``), the features are
+    ``[base, c base, s^2 base[4 - n_sq:]] / (1 + ratio s^2)``: ``8 + n_sq`` of them.
+    """
+
+    n_sq: int
+    ratio: float
+
+
+def _trig_fn(form: TrigForm) -> Callable[[dict[str, int], Tensor], Tensor]:
+    def fn(c: dict[str, int], z: Tensor) -> Tensor:
+        idx = _index(tuple(c.values()), z.device)
+        q = z.index_select(-1, idx)  # one gather: (u, v1, v2, s, c)
+        base, s, co = q[..., :4], q[..., 3:4], q[..., 4:5]
+        s2 = s * s
+        phi = torch.cat([base, base * co, base[..., 4 - form.n_sq :] * s2], dim=-1)
+        return phi / (1.0 + form.ratio * s2)
+
+    return fn
+
+
+@functools.lru_cache(maxsize=64)
+def _index(cols: tuple[int, ...], device: torch.device) -> Tensor:
+    """An index tensor on ``device``, made once (no host-to-device copy per call on a GPU;
+    ``index_select`` with an index tensor takes a quarter of the time of indexing with a
+    list)."""
+    return torch.tensor(cols, device=device)
+
+
+def _trig_vjp(form: TrigForm) -> Callable[[dict[str, int], Tensor, Tensor], Tensor]:
+    """Hand-written gradient of a :class:`TrigForm` map: with ``h = [base, c base, s^2
+    base[4 - n_sq:]]`` and ``r = 1 / (1 + k s^2)``, ``phi = r h``.
+
+    Written for few dispatched operations (it runs at every time step of every rollout): the
+    gradients on ``base``, ``s`` and ``c`` are scattered into the queries' columns by one
+    ``index_add_``."""
+    n0, k = 4 - form.n_sq, form.ratio
+
+    def vjp(c: dict[str, int], z: Tensor, g: Tensor) -> Tensor:
+        cols = tuple(c.values())
+        q = z.index_select(1, _index(cols, z.device))
+        base, s, co = q[:, :4], q[:, 3:4], q[:, 4:5]
+        s2 = s * s
+        r = torch.reciprocal(k * s2 + 1.0)
+        gr = g * r  # d phi / d h = r
+        g0, g1, g2 = gr[:, :4], gr[:, 4:8], gr[:, 8:]
+        g_base = torch.addcmul(g0, g1, co)
+        g_base[:, n0:].addcmul_(g2, s2)
+        g_co = (g1 * base).sum(1, keepdim=True)
+        g_sq = (g2 * base[:, n0:]).sum(1, keepdim=True)  # r g . d h / d(s^2)
+        rgh = (g0 * base).sum(1, keepdim=True).addcmul_(co, g_co).addcmul_(s2, g_sq)  # r g . h
+        # through s^2 in h (2 s g_sq) and through r (d r / d s = -2 k s r^2: -2 k s r rgh)
+        g_s = torch.addcmul(g_sq, r, rgh, value=-k).mul_(s).mul_(2.0)
+        out_cols = _index((*cols[:4], cols[3], cols[4]), z.device)
+        return torch.zeros_like(z).index_add_(1, out_cols, torch.cat([g_base, g_s, g_co], 1))
+
+    return vjp
+
+
+def _trig_builder(
+    name: str, needs: tuple[str, ...], base: tuple[str, ...], form: TrigForm
+) -> Callable[[StateSpec, int], FeatureMap]:
+    names = base + tuple(f"c*{n}" for n in base) + tuple(f"s^2*{n}" for n in base[4 - form.n_sq :])
+
+    def build(spec: StateSpec, input_dim: int) -> FeatureMap:
+        cols = _columns(spec, input_dim, needs, name)
+        return FeatureMap(name, len(names), cols, _trig_fn(form), names, _trig_vjp(form), form)
+
+    return build
+
+
 # -- Furuta pendulum --------------------------------------------------------------------------
-_FURUTA_NEEDS = ("dtheta", "dalpha", "sin(alpha)", "cos(alpha)", "u0")
+_FURUTA_NEEDS = ("u0", "dtheta", "dalpha", "sin(alpha)", "cos(alpha)")
 # Terms of the right-hand sides r1 (arm) and r2 (pendulum) of the equations of motion; True
 # marks the Coriolis/centripetal terms (quadratic in the velocities).
 _R1 = (("u", False), ("dtheta", False), ("s c dtheta dalpha", True), ("s dalpha^2", True))
 _R2 = (("dalpha", False), ("s c dtheta^2", True), ("s", False))
 
 
-def _furuta_fn(quadratic: bool) -> Callable[[dict[str, int], Tensor], Tensor]:
-    n1 = sum(1 for _, q in _R1 if quadratic or not q)
-
-    def fn(c: dict[str, int], z: Tensor) -> Tensor:
-        s, co = z[..., c["sin(alpha)"]], z[..., c["cos(alpha)"]]
-        if quadratic:
-            dth, dal = z[..., c["dtheta"]], z[..., c["dalpha"]]
-            sc = s * co
-            r1 = [z[..., c["u0"]], dth, sc * dth * dal, s * dal * dal]
-            r2 = [dal, sc * dth * dth, s]
-            base = torch.stack(r1 + r2, dim=-1)
-        else:  # (u, dtheta, dalpha, sin alpha): one gather instead of a stack
-            base = z.index_select(-1, _linear_base(c, z.device))
-        s2 = (s * s).unsqueeze(-1)
-        # adj(M) has entries J_p, -m12 (~ cos alpha) and m11 (~ const + J_p sin^2 alpha): the
-        # terms of r1 and r2, their cos multiples, and the sin^2 multiples of r2
-        phi = torch.cat([base, base * co.unsqueeze(-1), base[..., n1:] * s2], dim=-1)
-        return phi / (1.0 + s2)
-
-    return fn
+def _furuta_full_fn(c: dict[str, int], z: Tensor) -> Tensor:
+    s, co = z[..., c["sin(alpha)"]], z[..., c["cos(alpha)"]]
+    dth, dal = z[..., c["dtheta"]], z[..., c["dalpha"]]
+    sc = s * co
+    r1 = [z[..., c["u0"]], dth, sc * dth * dal, s * dal * dal]
+    r2 = [dal, sc * dth * dth, s]
+    base = torch.stack(r1 + r2, dim=-1)
+    s2 = (s * s).unsqueeze(-1)
+    # adj(M) has entries J_p, -m12 (~ cos alpha) and m11 (~ const + J_p sin^2 alpha): the
+    # terms of r1 and r2, their cos multiples, and the sin^2 multiples of r2
+    phi = torch.cat([base, base * co.unsqueeze(-1), base[..., len(r1) :] * s2], dim=-1)
+    return phi / (1.0 + s2)
 
 
-def _linear_base(c: dict[str, int], device: torch.device) -> Tensor:
-    """Columns of ``(u, dtheta, dalpha, sin alpha)`` (``index_select`` with an index tensor
-    takes a quarter of the time of indexing with a list)."""
-    return _index((c["u0"], c["dtheta"], c["dalpha"], c["sin(alpha)"]), device)
+def _furuta_full_builder(spec: StateSpec, input_dim: int) -> FeatureMap:
+    cols = _columns(spec, input_dim, _FURUTA_NEEDS, "furuta-full")
+    a, b = [n for n, _ in _R1], [n for n, _ in _R2]
+    names = tuple(a + b + [f"c*{n}" for n in a + b] + [f"s^2*{n}" for n in b])
+    return FeatureMap("furuta-full", len(names), cols, _furuta_full_fn, names)
 
 
-@functools.lru_cache(maxsize=64)
-def _index(cols: tuple[int, ...], device: torch.device) -> Tensor:
-    """An index tensor on ``device``, made once (no host-to-device copy per call on a GPU)."""
-    return torch.tensor(cols, device=device)
-
-
-def _furuta_linear_vjp(c: dict[str, int], z: Tensor, g: Tensor) -> Tensor:
-    """Hand-written gradient of the ``furuta`` map: with ``base = [u, dtheta, dalpha, s]``,
-    ``h = [base, co base, s^2 base[2:]]`` and ``r = 1 / (1 + s^2)``, ``phi = r h``.
-
-    Written for few dispatched operations (it runs at every time step of every rollout): the
-    gradients on ``base``, ``s`` and ``co`` are scattered into the queries' columns by one
-    ``index_add_``."""
-    sc = z.index_select(1, _index((c["sin(alpha)"], c["cos(alpha)"]), z.device))
-    s, co = sc[:, :1], sc[:, 1:]
-    base = z.index_select(1, _linear_base(c, z.device))
-    s2 = s * s
-    r = torch.reciprocal(s2 + 1.0)
-    gr = g * r  # d phi / d h = r
-    g0, g1, g2 = gr[:, :4], gr[:, 4:8], gr[:, 8:]
-    g_base = torch.addcmul(g0, g1, co)
-    g_base[:, 2:].addcmul_(g2, s2)
-    g_co = (g1 * base).sum(1, keepdim=True)
-    g_sq = (g2 * base[:, 2:]).sum(1, keepdim=True)  # r g . d h / d(s^2)
-    rgh = (g0 * base).sum(1, keepdim=True).addcmul_(co, g_co).addcmul_(s2, g_sq)  # r g . h
-    # through s^2 in h (2 s g_sq) and through r (d r / d s = -2 s r^2: -2 s r rgh)
-    g_s = torch.addcmul(g_sq, r, rgh, value=-1.0).mul_(s).mul_(2.0)
-    cols = (c["u0"], c["dtheta"], c["dalpha"], c["sin(alpha)"], c["sin(alpha)"], c["cos(alpha)"])
-    return torch.zeros_like(z).index_add_(
-        1, _index(cols, z.device), torch.cat([g_base, g_s, g_co], 1)
-    )
-
-
-def _furuta_names(quadratic: bool) -> tuple[str, ...]:
-    a = [n for n, q in _R1 if quadratic or not q]
-    b = [n for n, q in _R2 if quadratic or not q]
-    return tuple(a + b + [f"c*{n}" for n in a] + [f"c*{n}" for n in b] + [f"s^2*{n}" for n in b])
-
-
-def _furuta_builder(name: str, quadratic: bool) -> Callable[[StateSpec, int], FeatureMap]:
-    def build(spec: StateSpec, input_dim: int) -> FeatureMap:
-        cols = _columns(spec, input_dim, _FURUTA_NEEDS, name)
-        names = _furuta_names(quadratic)
-        vjp = None if quadratic else _furuta_linear_vjp
-        return FeatureMap(name, len(names), cols, _furuta_fn(quadratic), names, vjp)
-
-    return build
+# -- Cart-pole --------------------------------------------------------------------------------
+CARTPOLE_DET_RATIO = 0.6
+"""``b / a`` of the cart-pole's ``det(M) = a + b sin^2 theta`` (``4 M + m + 3 m sin^2 theta``
+for a uniform rod on a cart: ``3 m / (4 M + m)``, 0.6 for equal cart and pole masses)."""
 
 
 FEATURE_MAPS: dict[str, Callable[[StateSpec, int], FeatureMap]] = {
-    "furuta": _furuta_builder("furuta", quadratic=False),
-    "furuta-full": _furuta_builder("furuta-full", quadratic=True),
+    "furuta": _trig_builder(
+        "furuta", _FURUTA_NEEDS, ("u", "dtheta", "dalpha", "s"), TrigForm(n_sq=2, ratio=1.0)
+    ),
+    "furuta-full": _furuta_full_builder,
+    "cartpole": _trig_builder(
+        "cartpole",
+        ("u0", "dp", "dtheta", "sin(theta)", "cos(theta)"),
+        ("u", "dp", "dtheta", "s"),
+        TrigForm(n_sq=0, ratio=CARTPOLE_DET_RATIO),
+    ),
 }
 """Name -> ``builder(spec, input_dim) -> FeatureMap``.
 
@@ -192,6 +237,14 @@ SE part.
 * ``furuta``: the 10 products without the velocity-quadratic terms (input, the two viscous
   terms, gravity, and their ``cos``/``sin^2`` multiples): linear in the velocities, so the
   semi-parametric part extrapolates without blowing up; the SE part learns the rest.
+
+Cart-pole (:mod:`mcpilco.systems.cartpole`; ``s, c`` of theta). Times ``det(M) = 4 M + m + 3 m
+s^2``, the cart's acceleration is ``4 u - 4 b dp + 3 m g s c + 2 m l s dtheta^2`` and the
+pole's ``(-6 (M + m) g s - 6 u c + 6 b dp c - 3 m l s c dtheta^2) / l``.
+
+* ``cartpole``: ``[u, dp, dtheta, s]`` and their ``c`` multiples divided by ``1 + 0.6 s^2``
+  (:data:`CARTPOLE_DET_RATIO`): every term but the centripetal ones (left to the SE part, as
+  for ``furuta``), with ``dtheta`` for a rig whose pivot has friction.
 """
 
 
