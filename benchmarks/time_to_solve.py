@@ -18,7 +18,8 @@ after infinite time, so the median is given while more than half of the seeds we
 fraction solved by each learning trial with a 95 % Wilson interval, median steps of a run and per
 trial, peak resident memory of the seed processes when this script ran them (the largest one, from
 ``getrusage``), the hosts the phases ran on and the commit. ``--pair-with LABEL`` adds the paired
-comparison with an entry of the results file: per seed both ran, whether the first successful trial
+comparison with an entry of the results file (repeated: with several entries, their seeds
+together): per seed both ran, whether the first successful trial
 came earlier, later or the same (a seed never solved counts as solved after the last trial), and a
 two-sided sign test on the seeds that differ.
 
@@ -179,19 +180,20 @@ def collect(source: Path, label: str, peak_rss_mb: float | None = None) -> dict[
     }
 
 
-def paired(entry: dict[str, Any], other: dict[str, Any]) -> dict[str, Any]:
-    """First successful trial of ``entry`` against ``other`` on the seeds both ran."""
+def paired(entry: dict[str, Any], others: list[dict[str, Any]]) -> dict[str, Any]:
+    """First successful trial of ``entry`` against ``others`` (their seeds together) on the
+    seeds both ran."""
     from scipy.stats import binomtest
 
     never = len(entry["solved_by_trial"]) + 1
     mine = {s["seed"]: s["solved_by"] or never for s in entry["per_seed"]}
-    theirs = {s["seed"]: s["solved_by"] or never for s in other["per_seed"]}
+    theirs = {s["seed"]: s["solved_by"] or never for o in others for s in o["per_seed"]}
     common = sorted(set(mine) & set(theirs))
     earlier = [k for k in common if mine[k] < theirs[k]]
     later = [k for k in common if mine[k] > theirs[k]]
     n = len(earlier) + len(later)
     return {
-        "label": other["label"],
+        "label": " + ".join(o["label"] for o in others),
         "seeds": len(common),
         "earlier": earlier,
         "later": later,
@@ -239,7 +241,12 @@ def main() -> None:
     ap.add_argument("--out", help="sweep directory of run mode")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--json", default=str(OUT), help="results file (default: %(default)s)")
-    ap.add_argument("--pair-with", metavar="LABEL", help="compare per seed with this entry")
+    ap.add_argument(
+        "--pair-with",
+        metavar="LABEL",
+        action="append",
+        help="compare per seed with this entry (repeated: with their seeds together)",
+    )
     args = ap.parse_args()
     if args.collect:
         entry = collect(Path(args.collect), args.label)
@@ -250,11 +257,11 @@ def main() -> None:
         entry = collect(Path(args.out), args.label, peak_rss_mb=rss)
         entry["set"] = args.set
     if args.pair_with:
-        known = read_results(Path(args.json))["results"]
-        other = [e for e in known if e["label"] == args.pair_with]
-        if not other:
-            raise SystemExit(f"--pair-with: no entry labelled {args.pair_with!r} in {args.json}")
-        entry["paired"] = paired(entry, other[0])
+        known = {e["label"]: e for e in read_results(Path(args.json))["results"]}
+        missing = [k for k in args.pair_with if k not in known]
+        if missing:
+            raise SystemExit(f"--pair-with: no entry labelled {missing[0]!r} in {args.json}")
+        entry["paired"] = paired(entry, [known[k] for k in args.pair_with])
     write_labelled(Path(args.json), entry)
     show = ("seeds", "median_run_s", "median_first_success_s", "solved_by_trial", "median_steps")
     show += ("paired",) * bool(args.pair_with)

@@ -1,3 +1,5 @@
+import dataclasses
+
 import pytest
 
 from mcpilco import config
@@ -20,10 +22,13 @@ def test_reference_defaults():
     assert cfg.optim.alpha_s == 0.99 and cfg.optim.sigma_s == 0.08 and cfg.optim.n_s == 200
     assert cfg.optim.solved_stop == 0
     assert cfg.dtype == "float64"
-    default = config.load("cartpole")  # the paper's settings, the solved stop, float32 rollouts
+    # the paper's settings, the semi-parametric model, the solved stop, float32 rollouts
+    default = config.load("cartpole")
     assert default.optim.solved_stop == 0.98 and default.optim.particles == 400
     assert default.dtype == "float32"
-    assert default.model == cfg.model and default.system == cfg.system
+    assert (default.model.kernel, default.model.features) == ("se+features", "cartpole")
+    paper_model = dataclasses.replace(default.model, kernel="se+poly", features="none")
+    assert paper_model == cfg.model and default.system == cfg.system
 
 
 def test_toml_round_trip(tmp_path):

@@ -174,10 +174,9 @@ def _trig_builder(
 
 # -- Furuta pendulum --------------------------------------------------------------------------
 _FURUTA_NEEDS = ("u0", "dtheta", "dalpha", "sin(alpha)", "cos(alpha)")
-# Terms of the right-hand sides r1 (arm) and r2 (pendulum) of the equations of motion; True
-# marks the Coriolis/centripetal terms (quadratic in the velocities).
-_R1 = (("u", False), ("dtheta", False), ("s c dtheta dalpha", True), ("s dalpha^2", True))
-_R2 = (("dalpha", False), ("s c dtheta^2", True), ("s", False))
+# Terms of the right-hand sides r1 (arm) and r2 (pendulum) of the equations of motion
+_R1 = ("u", "dtheta", "s c dtheta dalpha", "s dalpha^2")
+_R2 = ("dalpha", "s c dtheta^2", "s")
 
 
 def _furuta_full_fn(c: dict[str, int], z: Tensor) -> Tensor:
@@ -196,8 +195,7 @@ def _furuta_full_fn(c: dict[str, int], z: Tensor) -> Tensor:
 
 def _furuta_full_builder(spec: StateSpec, input_dim: int) -> FeatureMap:
     cols = _columns(spec, input_dim, _FURUTA_NEEDS, "furuta-full")
-    a, b = [n for n, _ in _R1], [n for n, _ in _R2]
-    names = tuple(a + b + [f"c*{n}" for n in a + b] + [f"s^2*{n}" for n in b])
+    names = (*_R1, *_R2, *(f"c*{n}" for n in _R1 + _R2), *(f"s^2*{n}" for n in _R2))
     return FeatureMap("furuta-full", len(names), cols, _furuta_full_fn, names)
 
 
