@@ -46,12 +46,12 @@ from mcpilco.numerics import exp_floor
 log = logging.getLogger(__name__)
 
 KERNELS = ("auto", "numba", "torch")
+"""Values of ``optim.kernel`` (see the module docstring)."""
 FEATURES = 2
 """The GP's linear part in the compiled loops (their ``poly`` argument): 0 none, 1 a polynomial
 kernel (``idx``: the factors of its monomials), ``FEATURES`` a feature map of
 :class:`~mcpilco.gp.features.TrigForm` (``idx[0]``: the query columns of the input, the two
 velocities, sin and cos, then ``n_sq``; its ``ratio`` is the constants' ``cst[5]``)."""
-"""Values of ``optim.kernel`` (see the module docstring)."""
 
 try:  # numba is a dependency, but the torch path must keep working without it
     import numba
