@@ -9,9 +9,8 @@ the kept points of the difference of the GP means, in units of the output's nois
 deviation of the float32 rollout of the predictive mean path (no sampling noise, no dropout,
 the trial's policy, the same initial states, the torch path) from the float64 one: median and
 largest absolute difference per state component after 1, 10 and the horizon's steps.
-Results go to
-``benchmarks/results/float32_rounding.json`` (one entry per run and trial, replaced when run
-again).
+Results go to ``benchmarks/results/float32_rounding.json`` (one entry per run and trial,
+replaced when run again).
 """
 
 from __future__ import annotations

@@ -19,9 +19,9 @@ fraction solved by each learning trial with a 95 % Wilson interval, median steps
 trial, peak resident memory of the seed processes when this script ran them (the largest one, from
 ``getrusage``), the hosts the phases ran on and the commit. ``--pair-with LABEL`` adds the paired
 comparison with an entry of the results file (repeated: with several entries, their seeds
-together): per seed both ran, whether the first successful trial
-came earlier, later or the same (a seed never solved counts as solved after the last trial), and a
-two-sided sign test on the seeds that differ.
+together): per seed both ran, whether the first successful trial came earlier, later or the same
+(a seed never solved counts as solved after the last trial), and a two-sided sign test on the
+seeds that differ.
 
 Writes (or updates, keyed by ``--label``) ``benchmarks/results/time_to_solve.json``: a list
 ``results`` of entries holding ``label, seeds, median_run_s, run_s_quartiles,
