@@ -324,3 +324,75 @@ def test_unsolved_stages_counts_the_stages_across_a_resume(setup):
     assert res.trace == ref.trace and res.stop_reason == "unsolved"
     for k, v in pol.state_dict().items():
         assert torch.equal(v, ref_pol.state_dict()[k]), k
+
+
+def _scripted(counts, per_check=8):
+    """A criterion whose ``k``-th check passes ``counts[k]`` of its particles (none after)."""
+    calls = []
+
+    def crit(s):
+        k, j = divmod(len(calls), per_check)
+        calls.append(1)
+        return k < len(counts) and j < counts[k]
+
+    return crit
+
+
+def test_keep_best_check_returns_the_policy_checked_most_successful(setup):
+    cfg = dataclasses.replace(CFG, solved_stop=0.9, keep_best_check=0.01)
+    # checks at steps 0, 6, 8, ..., 20 and once more at the end: the best at step 8
+    res, pol, _ = _run(setup, cfg, success=_scripted([0, 2, 6, 2, 2, 2, 2, 2, 2, 3]))
+    off, never = dataclasses.replace(cfg, keep_best_check=0.0), lambda s: False
+    plain, _, _ = _run(setup, off, success=never)
+    _, pol_8, _ = _run(setup, off, steps=8, success=never)
+    assert res.stop_reason == "max_steps" and res.trace == plain.trace and res.kept_check == 8
+    assert res.solved_checks[-2:] == [[20, 0.25], [20, 3 / 8]]  # the last one at the end
+    for k, v in pol.state_dict().items():
+        assert torch.equal(v, pol_8.state_dict()[k]), k
+
+
+def test_keep_best_check_keeps_the_last_policy_where_it_ties(setup):
+    cfg = dataclasses.replace(CFG, solved_stop=0.9, keep_best_check=0.01)
+    res, pol, _ = _run(setup, cfg, success=_scripted([0] + [2] * 9))
+    off = dataclasses.replace(cfg, keep_best_check=0.0)
+    plain, plain_pol, _ = _run(setup, off, success=lambda s: False)
+    assert res.kept_check is None and res.trace == plain.trace
+    for k, v in pol.state_dict().items():
+        assert torch.equal(v, plain_pol.state_dict()[k]), k
+
+
+def test_keep_best_check_keeps_the_last_policy_within_the_margin(setup):
+    cfg = dataclasses.replace(CFG, solved_stop=0.9, keep_best_check=0.5)
+    res, _, _ = _run(setup, cfg, success=_scripted([0, 2, 6, 2, 2, 2, 2, 2, 2, 3]))
+    assert res.kept_check is None  # 6 / 8 at step 8 against 3 / 8 at the end
+    cfg = dataclasses.replace(cfg, keep_best_check=3 / 8)
+    res, _, _ = _run(setup, cfg, success=_scripted([0, 2, 6, 2, 2, 2, 2, 2, 2, 3]))
+    assert res.kept_check == 8
+
+
+def test_keep_best_check_leaves_a_solved_stop_alone(setup):
+    cfg = dataclasses.replace(CFG, solved_stop=0.9, keep_best_check=0.01)
+    res, _, _ = _run(setup, cfg, success=_scripted([0, 2, 6, 8]))
+    assert res.stop_reason == "solved" and res.steps == 10 and res.kept_check is None
+    assert res.solved_checks[-1] == [10, 1.0]
+
+
+def test_keep_best_check_survives_a_resume(setup):
+    cfg = dataclasses.replace(CFG, solved_stop=0.9, keep_best_check=0.01)
+    counts = [0, 2, 6, 2, 2, 2, 2, 2, 2, 3]
+    ref, ref_pol, _ = _run(setup, cfg, success=_scripted(counts))
+    states = []
+    keep = lambda s: states.append(torch_roundtrip(s))  # noqa: E731
+    _run(setup, cfg, success=_scripted(counts), checkpoint=keep, checkpoint_every_s=0.0)
+    cut = next(s for s in states if len(s["trace"]) == 12)  # after the best check (step 8)
+    crit = _scripted(counts[len(cut["solved_checks"]) :])
+    res, pol, _ = _run(setup, cfg, success=crit, resume=cut)
+    assert res.trace == ref.trace and res.kept_check == 8
+    for k, v in pol.state_dict().items():
+        assert torch.equal(v, ref_pol.state_dict()[k]), k
+
+
+def test_keep_best_check_needs_the_solved_check():
+    with pytest.raises(ConfigError, match=r"optim.keep_best_check.*solved_stop.*0"):
+        config.load("cartpole-paper", {"optim": {"keep_best_check": 0.1}})
+    assert config.load("cartpole", {"optim": {"keep_best_check": 0.1}}).optim.keep_best_check == 0.1

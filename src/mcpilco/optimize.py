@@ -29,6 +29,15 @@ schedule are spent after the policy already swings up in the model, and in 23 of
 after a first success of a 20-seed sweep the starting policy passed the check already (see
 docs/performance.md).
 
+``keep_best_check = d > 0`` (off by default; needs ``solved_stop``): an optimisation that ends
+without the ``solved`` stop returns, of the policies checked, the one the most fixed particles
+were predicted to succeed with, when that fraction exceeds the last policy's (checked once more
+at the end, on the same particles) by at least ``d`` (``OptimResult.kept_check``). The Monte
+Carlo cost and the success criterion disagree where the cost is flat: on the reference
+cart-pole, the third trials that missed the success window by a few centimetres ended the
+schedule converged with 6-44 % of the particles predicted to succeed after checks at 50-72 %
+earlier in the same phase (see docs/algorithm.md).
+
 ``unsolved_stages = K > 0`` (off by default; needs ``solved_stop``) stops an optimisation in
 which no check so far has predicted a single particle to succeed at the end of the schedule's
 ``K``-th stage (its ``K``-th learning-rate decay; ``stop_reason`` "unsolved"). In the first
@@ -100,6 +109,8 @@ class OptimResult:
     ``solved_checks``: ``[step, fraction]`` per check of ``OptimConfig.solved_stop``: the
     number of steps taken and the fraction of the fixed particles predicted to succeed; with
     ``solved_confirm`` a passing check has a third entry, the fraction on fresh particles.
+    ``kept_check``: with ``OptimConfig.keep_best_check``, the step of the checked policy
+    returned in place of the last one (more particles predicted to succeed), or None.
     ``starts``: with ``OptimConfig.starts > 1``, one dict per screened starting policy
     (``steps``, ``screen_cost``: None for one predicted solved, ``stop_reason``); ``start``:
     the index of the one that went on (0: the phase's own starting policy).
@@ -114,6 +125,7 @@ class OptimResult:
     restored_best: int | None = None
     restored_cost: float | None = None
     solved_checks: list[list[float]] = field(default_factory=list)
+    kept_check: int | None = None
     starts: list[dict[str, Any]] = field(default_factory=list)
     start: int | None = None
 
@@ -458,6 +470,7 @@ class _AdamSearch:
         self.best_state: dict[str, torch.Tensor] | None = None  # the policy at its end
         self.solved_seed: int | None = None
         self.predicted: Callable[[int], float] | None = None  # the solved check's fraction
+        self.best_check: tuple[float, int, dict[str, torch.Tensor]] | None = None
         if watch is not None:
             self.watch_success(watch)
 
@@ -498,6 +511,7 @@ class _AdamSearch:
                 saved = time.perf_counter()
         if final:
             self.restore_best()
+            self.keep_best_check()
         self.policy.eval()
         return res
 
@@ -525,6 +539,9 @@ class _AdamSearch:
         frac = self.predicted(self.solved_seed)
         res.solved_checks.append([res.steps, frac])
         log.debug("step %d: %.3f of the particles predicted to succeed", res.steps, frac)
+        if cfg.keep_best_check > 0 and (self.best_check is None or frac > self.best_check[0]):
+            state = {k: v.detach().clone() for k, v in self.policy.state_dict().items()}
+            self.best_check = (frac, res.steps, state)
         if frac >= cfg.solved_stop and cfg.solved_confirm:
             fresh = self.predicted((self.solved_seed + len(res.solved_checks)) % 2**62)
             res.solved_checks[-1].append(fresh)
@@ -533,6 +550,27 @@ class _AdamSearch:
             return False
         res.stop_reason = "solved"
         return True
+
+    def keep_best_check(self) -> None:
+        """Return the checked policy predicted to succeed most often when the search ends
+        without the ``solved`` stop and that policy's fraction exceeds the last one's (checked
+        now, on the same particles) by at least ``optim.keep_best_check``."""
+        res = self.res
+        if self.best_check is None or res.stop_reason == "solved":
+            return
+        assert self.predicted is not None and self.solved_seed is not None
+        final = self.predicted(self.solved_seed)
+        res.solved_checks.append([res.steps, final])
+        frac, step, state = self.best_check
+        if frac - final < self.cfg.keep_best_check - 1e-9:  # fractions of a few particles
+            return
+        log.info(
+            "policy optimisation ended with %.0f %% of the checked particles predicted to "
+            "succeed against %.0f %% at step %d: returning that policy",
+            100 * final, 100 * frac, step,
+        )  # fmt: skip
+        self.policy.load_state_dict(state)
+        res.kept_check = step
 
     def load(self, resume: dict[str, Any]) -> float:
         """Continue from a checkpoint's state; returns the seconds spent before it."""
@@ -549,6 +587,7 @@ class _AdamSearch:
         self.generator.set_state(resume["generator"])
         res.solved_checks = [list(c) for c in resume.get("solved_checks", [])]
         self.solved_seed = resume.get("solved_seed", self.solved_seed)
+        self.best_check = resume.get("best_check")
         res.starts, res.start = list(resume.get("starts", [])), resume.get("start")
         return float(resume["seconds"])
 
@@ -569,6 +608,7 @@ class _AdamSearch:
             "seconds": seconds,
             "solved_seed": self.solved_seed,
             "solved_checks": [list(c) for c in res.solved_checks],
+            "best_check": self.best_check,
             "starts": list(res.starts),
             "start": res.start,
         }

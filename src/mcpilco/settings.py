@@ -177,6 +177,10 @@ class OptimConfig:
     ``solved_confirm``: a check that passes ``solved_stop`` is repeated on a fresh set of
     ``particles_saved`` particles, and the optimisation stops only if that passes too (off by
     default; the fixed check particles make the first pass an optimistic one).
+    ``keep_best_check``: with ``solved_stop``, an optimisation that ends without the solved
+    stop returns the checked policy that the most particles were predicted to succeed with
+    when that fraction exceeds the last policy's by at least this much (0: off, the last
+    policy; see :mod:`mcpilco.optimize`).
     ``early_particles``: particles of the first ``early_trials`` learning trials, where the
     model has little data (0: ``particles`` in every trial; see docs/performance.md).
     ``unsolved_stages``: with ``solved_stop``, in the first ``early_trials`` learning trials, a
@@ -217,6 +221,7 @@ class OptimConfig:
     solved_stop: float = 0.0
     kernel: str = "auto"
     solved_confirm: bool = False
+    keep_best_check: float = 0.0
     early_particles: int = 0
     early_trials: int = 2
     unsolved_stages: int = 0
@@ -393,6 +398,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "optim.grad_clip": (0, None, True),
     "optim.floor_stop_tol": (0, 1, True),
     "optim.solved_stop": (0, 1, True),
+    "optim.keep_best_check": (0, 1, True),
     "optim.early_particles": (0, 10**7, True),
     "optim.early_trials": (0, 1000, True),
     "optim.unsolved_stages": (0, 1000, True),
@@ -646,6 +652,11 @@ def _check_solved_stop(cfg: ExperimentConfig) -> None:
             raise ConfigError(
                 "optim.unsolved_stages: stops where the checks of optim.solved_stop predicted "
                 "no success, but optim.solved_stop is 0 (off)"
+            )
+        if cfg.optim.keep_best_check > 0:
+            raise ConfigError(
+                "optim.keep_best_check: keeps a policy checked by optim.solved_stop, which is "
+                "0 (off)"
             )
         return
     if cfg.success == "none":

@@ -231,6 +231,7 @@ class MonteCarloAdam:
             "grad_clips": res.grad_clips,
             "restored_best": res.restored_best,
             **({"solved_checks": res.solved_checks} if oc.solved_stop > 0 else {}),
+            **({"kept_check": res.kept_check} if oc.keep_best_check > 0 else {}),
             **({"optimism": oc.optimism} if oc.optimism > 0 else {}),
             **({"starts": res.starts, "start": res.start} if res.starts else {}),
             **({} if resume is None else {"resumed_at_step": len(resume["trace"])}),
