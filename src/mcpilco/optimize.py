@@ -571,6 +571,7 @@ class _AdamSearch:
         )  # fmt: skip
         self.policy.load_state_dict(state)
         res.kept_check = step
+        res.restored_best = res.restored_cost = None  # not the best window's policy
 
     def load(self, resume: dict[str, Any]) -> float:
         """Continue from a checkpoint's state; returns the seconds spent before it."""

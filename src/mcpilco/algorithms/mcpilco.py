@@ -221,6 +221,8 @@ class MonteCarloAdam:
                 "this phase was written"
             )
         last = res.trace[-1]["cost"] if res.trace else None
+        if res.kept_check is not None and res.kept_check < res.steps:
+            last = res.trace[res.kept_check]["cost"]  # the next step's estimate, of that policy
         row = {
             "steps": res.steps,
             "particles": oc.particles,
