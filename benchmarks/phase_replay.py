@@ -205,6 +205,48 @@ def screen_saved(sweep: Path, threshold: float) -> dict[str, Any]:
     }
 
 
+def screen_kept(sweep: Path, margin: float, scratch: Path) -> dict[str, Any]:
+    """Which runs ``optim.keep_best_check = margin`` changes, from their records (see the module
+    docstring, ``--screen-kept``)."""
+    from mcpilco.algorithms.mcpilco import phase_seed, torch_generator
+    from mcpilco.optimize import predicted_success
+
+    runs = []
+    for run_path in sorted(p.parent for p in sweep.glob(f"seed_*/{CONFIG}")):
+        cfg = config.load(run_path / CONFIG)
+        src = RunDir.open(run_path)
+        run = RunDir.create(scratch / run_path.name, config.to_toml(cfg))
+        algo = make_algorithm(cfg, run)
+        first, seen = None, []
+        for pol in (r for r in src.metrics() if r["phase"] == "policy"):
+            k, checks = pol["trial"], pol.get("solved_checks") or []
+            if pol["stop_reason"] == "solved" or not checks:
+                continue
+            for rel in (model_file(k), policy_file(k)):
+                copy_run_file(src, run, rel)
+            algo.load_model(k)
+            algo.load_policy(k)
+            g = torch_generator(phase_seed(cfg.seed, k, "policy"), algo.device)
+            seed = int(torch.randint(0, 2**62, (1,), generator=g, device=algo.device))
+            last = predicted_success(
+                algo.model, algo.policy, algo.initial, cfg.episode_steps,
+                cfg.optim.particles_saved, seed, algo.particle_rollout, algo.particle_success(),
+            )  # fmt: skip
+            best = max(checks, key=lambda c: c[1])
+            seen.append([k, best[1], last])
+            if best[1] - last >= margin - 1e-9:
+                first = {"trial": k, "best_check": best[:2], "last": last}
+                break
+        runs.append({"seed": cfg.seed, "first_kept": first, "trial_best_last": seen})
+    return {
+        "sweep": str(sweep.relative_to(HERE) if sweep.is_relative_to(HERE) else sweep),
+        "margin": margin,
+        "runs": len(runs),
+        "changed": sorted(r["seed"] for r in runs if r["first_kept"]),
+        "per_run": runs,
+    }
+
+
 def project(sweep: Path, stop_steps: int) -> dict[str, Any]:
     """See the module docstring (``--project``)."""
     per_run = []
@@ -261,6 +303,7 @@ def main() -> None:
     ap.add_argument("--screen-saved", action="store_true", help="the saved-particle screen")
     ap.add_argument("--threshold", type=float, default=0.9)
     ap.add_argument("--project", action="store_true", help="project the steps and times")
+    ap.add_argument("--screen-kept", type=float, metavar="MARGIN", help="keep_best_check screen")
     ap.add_argument("--stop-steps", type=int, default=200)
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     ap.add_argument("--seeds", type=int, nargs="*", help="default: every seed of the sweep")
@@ -277,6 +320,13 @@ def main() -> None:
         data = read_results(Path(args.json))
         write_results(Path(args.json), {**data, "saved_particles_screen": res})
         print(json.dumps({k: v for k, v in res.items() if k != "trials"}, indent=1))
+        return
+    if args.screen_kept is not None:
+        with tempfile.TemporaryDirectory(prefix="phase_replay_") as scratch:
+            res = screen_kept(sweep, args.screen_kept, Path(scratch))
+        data = read_results(Path(args.json))
+        write_results(Path(args.json), {**data, "kept_check_screen": res})
+        print(json.dumps({k: v for k, v in res.items() if k != "per_run"}, indent=1))
         return
     if args.project:
         res = project(sweep, args.stop_steps)
