@@ -6,6 +6,8 @@
     # summarise a finished sweep (its folder or its study record)
     python benchmarks/time_to_solve.py --label paper \\
         --collect benchmarks/results/records/cartpole.jsonl
+    # a study run in parts: every part's folder or record, their runs together
+    python benchmarks/time_to_solve.py --label both --collect runs/a --collect records/b.jsonl
 
 Run mode calls ``mcpilco sweep`` (which resumes a sweep directory that exists) and then collects it.
 Collect mode reads only: every run's metrics, from its ``metrics.jsonl`` or a study record
@@ -128,16 +130,24 @@ def quartiles(values: list[float]) -> list[float | None]:
     return [None if x >= big / 10 else float(x) for x in q]
 
 
-def collect(source: Path, label: str, peak_rss_mb: float | None = None) -> dict[str, Any]:
-    """The entry of a sweep folder or a study record (``benchmarks/results/records``)."""
-    try:
-        sw = load_sweep(source)
-    except (FileNotFoundError, ValueError) as e:
-        raise SystemExit(str(e)) from None
-    seeds = [seed_figures(sw, r) for r in sw.runs]
+def collect(sources: list[Path], label: str, peak_rss_mb: float | None = None) -> dict[str, Any]:
+    """The entry of sweep folders or study records (``benchmarks/results/records``), their runs
+    together: one study run in parts (a seed in two of them is refused)."""
+    seeds: list[dict[str, Any]] = []
+    for source in sources:
+        try:
+            sw = load_sweep(source)
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(str(e)) from None
+        seeds += [seed_figures(sw, r) | {"preset": run_settings(sw, r)["name"]} for r in sw.runs]
+    twice = sorted(k for k, n in Counter(s["seed"] for s in seeds).items() if n > 1)
+    if twice:
+        raise SystemExit(f"--collect: seed {twice[0]} is in more than one source")
+    seeds.sort(key=lambda s: s["seed"])
     done = [s for s in seeds if s["finished"]]
+    names = ", ".join(map(str, sources))
     if not done:
-        raise SystemExit(f"{source}: no run has finished all its trials")
+        raise SystemExit(f"{names}: no run has finished all its trials")
     n_trials = len(done[0]["trials"])
     run_q = quartiles([s["run_s"] for s in done])
     first_q = quartiles([s["first_success_s"] or math.inf for s in done])
@@ -150,8 +160,10 @@ def collect(source: Path, label: str, peak_rss_mb: float | None = None) -> dict[
     hosts: Counter[str] = Counter(h for s in done for h in s["hosts"] or ["not recorded"])
     return {
         "label": label,
-        "sweep": str(source.relative_to(HERE) if source.is_relative_to(HERE) else source),
-        "preset": run_settings(sw, sw.runs[0])["name"],
+        "sweep": " + ".join(
+            str(p.relative_to(HERE) if p.is_relative_to(HERE) else p) for p in sources
+        ),
+        "preset": done[0]["preset"],
         "seeds": len(done),
         "seeds_unfinished": len(seeds) - len(done),
         "median_run_s": run_q[1],
@@ -232,7 +244,10 @@ def main() -> None:
     ap.add_argument(
         "--collect",
         metavar="SOURCE",
-        help="summarise the finished runs of a sweep folder or a study record (runs nothing)",
+        type=Path,
+        action="append",
+        help="summarise the finished runs of a sweep folder or a study record (runs nothing; "
+        "repeated: their runs together)",
     )
     ap.add_argument("--preset", default="cartpole")
     ap.add_argument("--seeds", type=int, default=20)
@@ -249,12 +264,12 @@ def main() -> None:
     )
     args = ap.parse_args()
     if args.collect:
-        entry = collect(Path(args.collect), args.label)
+        entry = collect(args.collect, args.label)
     else:
         if not args.out:
             raise SystemExit("--out: run mode needs a sweep directory")
         rss = run_sweep(args)
-        entry = collect(Path(args.out), args.label, peak_rss_mb=rss)
+        entry = collect([Path(args.out)], args.label, peak_rss_mb=rss)
         entry["set"] = args.set
     if args.pair_with:
         known = {e["label"]: e for e in read_results(Path(args.json))["results"]}
