@@ -45,6 +45,22 @@ def test_cartpole_cost_hand_values():
     assert c2[2].item() == pytest.approx(1 - math.exp(-4.0))
 
 
+def test_cartpole_goal_term_hand_values_and_errors():
+    x = torch.tensor(
+        [[0.0, math.pi, 0.0, 0.0], [0.05, math.pi - 0.1, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]],
+        dtype=torch.float64,
+    )
+    wide = cartpole_cost(x)
+    c = cartpole_cost(x, goal_weight=2.0, goal_theta=0.2, goal_p=0.1)
+    goal = 1 - math.exp(-(0.5**2) - 0.5**2)  # the second state, on the goal term
+    assert c[1].item() == pytest.approx((wide[1].item() + 2.0 * goal) / 3.0)
+    assert c[0].item() == 0.0 and c[2].item() == pytest.approx((wide[2].item() + 2.0) / 3.0, 1e-9)
+    torch.testing.assert_close(cartpole_cost(x, goal_weight=0.0, goal_theta=-1.0), wide)
+    for field, bad in (("goal_weight", -0.5), ("goal_theta", 0.0), ("goal_p", math.inf)):
+        with pytest.raises(ValueError, match=f"cost 'cartpole': {field} = "):
+            make_cost("cartpole", **{"goal_weight": 1.0, field: bad})
+
+
 def test_pendulum_cost_hand_values():
     x = torch.tensor([[math.pi, 1.0], [0.0, 0.0], [-math.pi + 0.3, 0.0]], dtype=torch.float64)
     expected = torch.tensor(
@@ -178,7 +194,7 @@ def test_registry_and_errors():
     torch.testing.assert_close(make_cost("cartpole")(x), cartpole_cost(x))
     with pytest.raises(ValueError, match=r"unknown cost 'foo'.*cartpole.*saturating"):
         make_cost("foo")
-    with pytest.raises(ValueError, match=r"'l_x'.*allowed: l_theta, l_p"):
+    with pytest.raises(ValueError, match=r"'l_x'.*allowed: l_theta, l_p, goal_weight"):
         make_cost("cartpole", l_x=1.0)
     with pytest.raises(ValueError, match="target"):
         make_cost("saturating", lengthscales=1.0)

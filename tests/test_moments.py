@@ -264,6 +264,11 @@ def test_expected_cost_matches_monte_carlo():
     check_mean(c[:, None], cost.expected(mf, sf)[None])
 
 
+def test_gaussian_cost_refuses_the_cartpole_goal_term():
+    with pytest.raises(ValueError, match=r"cost\.params\.goal_weight"):
+        mm.gaussian_cost(CARTPOLE_SPEC, "cartpole", {"goal_weight": 1.0})
+
+
 def test_gaussian_cost_is_the_configured_cost_near_the_target():
     cost = mm.gaussian_cost(CARTPOLE_SPEC, "cartpole", {"l_theta": 3.0, "l_p": 1.0})
     from mcpilco.costs import cartpole_cost

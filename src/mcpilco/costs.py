@@ -78,21 +78,46 @@ def saturating_cost(
     return _saturate(diff, _vector(lengthscales, x))
 
 
-def cartpole_cost(x: torch.Tensor, l_theta: float = 3.0, l_p: float = 1.0) -> torch.Tensor:
-    """MC-PILCO cart-pole swing-up cost.
+def cartpole_cost(
+    x: torch.Tensor,
+    l_theta: float = 3.0,
+    l_p: float = 1.0,
+    goal_weight: float = 0.0,
+    goal_theta: float = 0.1,
+    goal_p: float = 0.1,
+) -> torch.Tensor:
+    """MC-PILCO cart-pole swing-up cost, with an optional narrow goal term.
 
     ``c = 1 - exp(-((|theta| - pi) / l_theta)^2 - (p / l_p)^2)`` on the raw (unwrapped) angle;
-    the wide default lengthscales give a gradient far from the target.
+    the wide default lengthscales give a gradient far from the target. With ``goal_weight = w
+    > 0`` the cost is ``(c + w c_goal) / (1 + w)``, ``c_goal`` the same form with the
+    lengthscales ``goal_theta`` and ``goal_p`` (by default the size of the swing-up's success
+    window, 0.1 rad and 0.1 m): flat far from the target, it pulls a particle that is near it
+    into the window, where the wide term hardly changes. ``w = 0`` is the plain cost.
 
     Args:
         x: ``[..., 4]`` states ``[p, theta, dp, dtheta]``.
         l_theta: Angle lengthscale (rad).
         l_p: Cart position lengthscale (m).
+        goal_weight: Weight ``w >= 0`` of the goal term.
+        goal_theta: Angle lengthscale of the goal term (rad).
+        goal_p: Cart position lengthscale of the goal term (m).
 
     Returns:
-        ``[...]`` costs.
+        ``[...]`` costs in ``[0, 1)``.
+
+    Raises:
+        ValueError: a negative weight or a lengthscale that is not positive, named.
     """
-    return _raw_upright(x[..., 1], l_theta, x[..., 0], l_p)
+    c = _raw_upright(x[..., 1], l_theta, x[..., 0], l_p)
+    if not goal_weight:
+        return c
+    terms = {"goal_weight": goal_weight, "goal_theta": goal_theta, "goal_p": goal_p}
+    for name, v in terms.items():
+        if not 0 < v < math.inf:
+            raise ValueError(f"cost 'cartpole': {name} = {v} must be finite and > 0")
+    goal = _raw_upright(x[..., 1], goal_theta, x[..., 0], goal_p)
+    return (c + goal_weight * goal) / (1.0 + goal_weight)
 
 
 def cartpole_tip_cost(x: torch.Tensor, width: float = 0.25, length: float = 0.5) -> torch.Tensor:
@@ -415,6 +440,8 @@ def make_cost(name: str, **params: object) -> Cost:
             params.get("angle_distance", "circle"),  # type: ignore[arg-type]
             params.get("spec"),  # type: ignore[arg-type]
         )
+    if fn is cartpole_cost:
+        fn(torch.zeros(4), **params)  # refuses a bad goal term now, not at the first rollout
     if fn in (state_cost, planar_tip_cost):
         _input_params(
             params.get("input_weight", 0.0),
