@@ -121,13 +121,17 @@ def reference_trajectory(system, x0, inputs, rtol: float, atol: float) -> np.nda
     return np.array(xs)
 
 
-# A cart-pole MC-PILCO4PMS run of a few seconds, for the PMS and serve tests.
+# A cart-pole MC-PILCO4PMS run of a few seconds, for the PMS and serve tests: in float64 with
+# the paper's SE + polynomial model and no solved stop, as the tests compare numbers closely
+# (the preset's own model, dtype and stop: test_pms.py::test_the_preset_as_shipped_runs).
 TINY_PMS = {
     "trials": 1,
     "episode_steps": 30,
-    "model": {"fit_iterations": 30, "fit_lr": 0.05},
+    "dtype": "float64",
+    "model": {"fit_iterations": 30, "fit_lr": 0.05, "kernel": "se+poly", "features": "none"},
     "policy": {"num_basis": 10},
     "optim": {
+        "solved_stop": 0.0,
         "particles": 8,
         "max_steps_first": 6,
         "max_steps": 6,

@@ -43,6 +43,21 @@ def test_registered_and_presets_load():
     assert abs(pms.system.dt - 1 / 30) < 1e-12 and pms.measurement.position_noise_std == 3e-3
 
 
+def test_the_preset_as_shipped_runs(tmp_path):
+    # TINY_PMS pins the paper's model in float64; the preset ships the default cart-pole's
+    # semi-parametric model, float32 rollouts and solved stop, measured in docs/pms.md
+    s = config.load("cartpole-pms")
+    own = (s.dtype, s.model.kernel, s.model.features, s.optim.solved_stop)
+    assert own == ("float32", "se+features", "cartpole", 0.98)
+    model = {"kernel": "se+features", "features": "cartpole"}
+    over = {"dtype": "float32", "model": model, "optim": {"solved_stop": 0.98}}
+    _, run = run_tiny(tmp_path / "run", tiny(**over))
+    rows = run.metrics()
+    assert [r["phase"] for r in rows] == ["explore", "model", "policy", "execute"]
+    assert np.isfinite(rows[2]["cost"]) and 0 <= rows[2]["predicted_success"] <= 1
+    assert np.isfinite(rows[3]["cost"])
+
+
 def test_pms_run_end_to_end(pms_run):
     algo, run = pms_run
     assert isinstance(algo.system, MeasuredSystem)
@@ -256,7 +271,7 @@ def test_eval_runs_the_policy_behind_the_estimator(pms_run):
     ],
 )
 def test_pms_trajectories_check_trial_data(tmp_path, edit, match):
-    cfg = tiny_config("cartpole-pms", success="none")
+    cfg = tiny_config("cartpole-pms", success="none", optim={"solved_stop": 0.0})
     run = RunDir.create(tmp_path / "run", config.to_toml(cfg))
     algo = make_algorithm(cfg, run)
     algo._explore(0)

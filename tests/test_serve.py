@@ -278,7 +278,7 @@ def test_refused_file_touches_nothing_stored(tmp_path):
 def test_serve_outbox_has_the_c_header(tmp_path):
     from mcpilco.serve import make_served
 
-    cfg = tiny_config("cartpole-pms", success="none")
+    cfg = tiny_config("cartpole-pms", success="none", dtype="float64", optim={"solved_stop": 0.0})
     run = RunDir.create(tmp_path / "run", config.to_toml(cfg))
     algo = make_served(cfg, run, poll_s=0.01, timeout_s=0.0)
     algo.outbox.mkdir()
