@@ -145,9 +145,8 @@ def collect(sources: list[Path], label: str, peak_rss_mb: float | None = None) -
         raise SystemExit(f"--collect: seed {twice[0]} is in more than one source")
     seeds.sort(key=lambda s: s["seed"])
     done = [s for s in seeds if s["finished"]]
-    names = ", ".join(map(str, sources))
     if not done:
-        raise SystemExit(f"{names}: no run has finished all its trials")
+        raise SystemExit(f"{', '.join(map(str, sources))}: no run has finished all its trials")
     n_trials = len(done[0]["trials"])
     run_q = quartiles([s["run_s"] for s in done])
     first_q = quartiles([s["first_success_s"] or math.inf for s in done])

@@ -49,8 +49,8 @@ def test_the_preset_as_shipped_runs(tmp_path):
     s = config.load("cartpole-pms")
     own = (s.dtype, s.model.kernel, s.model.features, s.optim.solved_stop)
     assert own == ("float32", "se+features", "cartpole", 0.98)
-    model = {"kernel": "se+features", "features": "cartpole"}
-    over = {"dtype": "float32", "model": model, "optim": {"solved_stop": 0.98}}
+    model = {"kernel": s.model.kernel, "features": s.model.features}
+    over = {"dtype": s.dtype, "model": model, "optim": {"solved_stop": s.optim.solved_stop}}
     _, run = run_tiny(tmp_path / "run", tiny(**over))
     rows = run.metrics()
     assert [r["phase"] for r in rows] == ["explore", "model", "policy", "execute"]

@@ -412,7 +412,7 @@ def gaussian_cost(spec: StateSpec, name: str, params: dict | None = None) -> Gau
     if name == "cartpole-tip":
         return _tip_cost(spec, float(p["width"]), float(p["length"]))
     if name == "cartpole":
-        if float(p.get("goal_weight", 0.0)):
+        if float(p["goal_weight"]):
             raise ValueError(
                 "cost.params.goal_weight: the cart-pole cost's goal term is a second saturating "
                 "term, which PILCO's Gaussian expectation does not cover; leave it at 0"
