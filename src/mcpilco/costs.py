@@ -44,7 +44,15 @@ def _vector(value: float | Sequence[float] | torch.Tensor, like: torch.Tensor) -
     return torch.as_tensor(value, dtype=like.dtype, device=like.device)
 
 
-def _saturate(diff: torch.Tensor, lengthscales: torch.Tensor) -> torch.Tensor:
+def _saturate(
+    diff: torch.Tensor, lengthscales: torch.Tensor, angles: Sequence[int] = ()
+) -> torch.Tensor:
+    """``1 - exp(-sum ((diff / l)^2))`` over the last axis, the ``angles`` components of
+    ``diff`` first wrapped to ``(-pi, pi]``."""
+    if angles:
+        idx = list(angles)
+        diff = diff.clone()
+        diff[..., idx] = wrap_angle(diff[..., idx])
     scaled = diff * (1.0 / lengthscales)
     return -torch.expm1(-(scaled * scaled).sum(dim=-1))
 
@@ -70,12 +78,7 @@ def saturating_cost(
     Returns:
         ``[...]`` costs in ``[0, 1)``.
     """
-    diff = x - _vector(target, x)
-    if angles:
-        idx = list(angles)
-        diff = diff.clone()
-        diff[..., idx] = wrap_angle(diff[..., idx])
-    return _saturate(diff, _vector(lengthscales, x))
+    return _saturate(x - _vector(target, x), _vector(lengthscales, x), angles)
 
 
 def cartpole_cost(
@@ -212,12 +215,7 @@ def trajectory_cost(
             f"[{x.shape[0]}, {x.shape[-1]}] for states of shape {tuple(x.shape)}"
         )
     ref = ref.reshape(ref.shape[0], *([1] * (x.ndim - 2)), ref.shape[1])
-    diff = x - ref
-    if angles:
-        idx = list(angles)
-        diff = diff.clone()
-        diff[..., idx] = wrap_angle(diff[..., idx])
-    return _saturate(diff, _vector(lengthscales, x))
+    return _saturate(x - ref, _vector(lengthscales, x), angles)
 
 
 def state_cost(
@@ -264,13 +262,8 @@ def state_cost(
         ``[...]`` costs.
     """
     idx, tgt, wid, ang = _state_terms(target, widths, angle_distance, spec)
-    diff = x[..., idx] - _vector(tgt, x)
-    if ang:
-        diff = diff.clone()
-        diff[..., ang] = wrap_angle(diff[..., ang])
-    return _with_input(
-        _saturate(diff, _vector(wid, x)), u, input_weight, input_widths, input_penalty
-    )
+    c = _saturate(x[..., idx] - _vector(tgt, x), _vector(wid, x), ang)
+    return _with_input(c, u, input_weight, input_widths, input_penalty)
 
 
 def planar_tip_cost(
