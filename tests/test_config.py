@@ -29,6 +29,9 @@ def test_reference_defaults():
     assert (default.model.kernel, default.model.features) == ("se+features", "cartpole")
     paper_model = dataclasses.replace(default.model, kernel="se+poly", features="none")
     assert paper_model == cfg.model and default.system == cfg.system
+    # ... and the cost's goal term (the paper's cost with it off)
+    goal = {"goal_weight": 1.0, "goal_theta": 0.2, "goal_p": 0.2}
+    assert default.cost.params == {**cfg.cost.params, **goal}
 
 
 def test_toml_round_trip(tmp_path):
@@ -91,6 +94,6 @@ def test_params_merge_while_the_part_keeps_its_name():
     assert mc.system.params["env_id"] == "MountainCarContinuous-v0"  # kept
     assert mc.system.params["action_repeat"] == 2
     cp = config.load("cartpole", {"cost": {"params": {"l_theta": 2.0}}})
-    assert cp.cost.params == {"l_theta": 2.0, "l_p": 1.0}
+    assert cp.cost.params == {**config.load("cartpole").cost.params, "l_theta": 2.0}
     other = {"name": "saturating", "params": {"target": [0.0] * 4, "lengthscales": [1.0] * 4}}
     assert config.load("cartpole", {"cost": other}).cost.params == other["params"]  # replaced
